@@ -1,0 +1,1 @@
+"""Data: scan simulator, benchmark loaders, the Decision PCR dataset (builder and shard format)."""

@@ -1,0 +1,151 @@
+"""The on-disk format of a Decision PCR dataset: labelled merged clouds in sharded .npz files plus a manifest.
+
+Layout of a dataset directory::
+
+    manifest.json        {"format": "dpcr-merged-clouds", "version": 1, "voxel_m": ..., "shards": [...], ...}
+    shard_00000.npz      one shard, arrays below (no pickles: read with allow_pickle=False)
+
+Arrays of a shard holding S merged clouds with N points in all:
+
+    points   float32 (N, 3)  merged cloud points in the target frame, metres, already voxelised
+    tags     uint8   (N,)    1 = source point (moved by the hypothesis), 0 = target point
+    offsets  int64   (S + 1) cloud s is points[offsets[s]:offsets[s + 1]]
+    labels   uint8   (S,)    1 = correct hypothesis (RE / TE under the thresholds), 0 = wrong
+    kinds    uint8   (S,)    KIND_NAMES index: correct or one of the paper's four kinds of hard wrong transforms
+    re_deg, te_m, overlap  float32 (S,)  errors against ground truth and the overlap of the pair
+    pair_ids int32   (S,)    index of the source pair in the manifest's "pairs" list
+
+Shards are written atomically (temp file + rename) so an interrupted build never leaves a half shard.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dpcr_ros.errors import DatasetError
+
+FORMAT_NAME = "dpcr-merged-clouds"
+FORMAT_VERSION = 1
+KIND_NAMES = (
+    "correct",
+    "wrong_large_overlap_large_error",
+    "wrong_large_overlap_small_error",
+    "wrong_small_overlap_large_error",
+    "wrong_small_overlap_small_error",
+)
+_ARRAYS = ("points", "tags", "offsets", "labels", "kinds", "re_deg", "te_m", "overlap", "pair_ids")
+MAX_SHARD_POINTS = 200_000_000
+
+
+@dataclass
+class MergedCloud:
+    """One labelled sample: a merged cloud with tags and its label."""
+
+    points: np.ndarray
+    tags: np.ndarray
+    label: int
+    kind: int = 0
+    re_deg: float = float("nan")
+    te_m: float = float("nan")
+    overlap: float = float("nan")
+    pair_id: int = -1
+
+
+def write_shard(path: str | os.PathLike, samples: list[MergedCloud]) -> None:
+    """Write samples to one .npz shard atomically."""
+    path = Path(path)
+    sizes = np.array([len(sample.points) for sample in samples], dtype=np.int64)
+    arrays = {
+        "points": np.concatenate([s.points for s in samples]).astype(np.float32) if samples
+        else np.zeros((0, 3), np.float32),
+        "tags": np.concatenate([s.tags for s in samples]).astype(np.uint8) if samples else np.zeros(0, np.uint8),
+        "offsets": np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64),
+        "labels": np.array([s.label for s in samples], np.uint8),
+        "kinds": np.array([s.kind for s in samples], np.uint8),
+        "re_deg": np.array([s.re_deg for s in samples], np.float32),
+        "te_m": np.array([s.te_m for s in samples], np.float32),
+        "overlap": np.array([s.overlap for s in samples], np.float32),
+        "pair_ids": np.array([s.pair_id for s in samples], np.int32),
+    }
+    temporary = path.with_name(f".{path.name}.tmp")
+    with open(temporary, "wb") as handle:
+        np.savez(handle, **arrays)
+    os.replace(temporary, path)
+
+
+def read_shard(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Read and check one shard; raises DatasetError naming the file on anything malformed."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            missing = [name for name in _ARRAYS if name not in archive.files]
+            if missing:
+                raise DatasetError(f"shard {path} lacks arrays {missing}")
+            arrays = {name: archive[name] for name in _ARRAYS}
+    except DatasetError:
+        raise
+    except Exception as error:
+        raise DatasetError(f"shard {path} could not be read: {error}") from error
+    count = len(arrays["labels"])
+    offsets = arrays["offsets"]
+    if (len(offsets) != count + 1 or offsets[0] != 0 or offsets[-1] != len(arrays["points"])
+            or np.any(np.diff(offsets) < 0) or len(arrays["tags"]) != len(arrays["points"])):
+        raise DatasetError(f"shard {path} has inconsistent offsets / sizes")
+    return arrays
+
+
+def write_manifest(root: str | os.PathLike, manifest: dict) -> None:
+    """Write manifest.json atomically, stamping the format name and version."""
+    root = Path(root)
+    manifest = {"format": FORMAT_NAME, "version": FORMAT_VERSION, **manifest}
+    temporary = root / ".manifest.json.tmp"
+    temporary.write_text(json.dumps(manifest, indent=1))
+    os.replace(temporary, root / "manifest.json")
+
+
+def read_manifest(root: str | os.PathLike) -> dict:
+    """Read manifest.json of a dataset directory; raises DatasetError when absent or of another format."""
+    path = Path(root) / "manifest.json"
+    if not path.is_file():
+        raise DatasetError(f"{path} does not exist: not a Decision PCR dataset directory")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise DatasetError(f"{path} is not valid JSON: {error}") from error
+    if manifest.get("format") != FORMAT_NAME:
+        raise DatasetError(f"{path} is not a {FORMAT_NAME} manifest (format = {manifest.get('format')!r})")
+    return manifest
+
+
+class MergedCloudDataset:
+    """All samples of a dataset directory (every shard_*.npz), indexable; loads shards into memory once."""
+
+    def __init__(self, root: str | os.PathLike):
+        self.root = Path(root)
+        self.manifest = read_manifest(self.root) if (self.root / "manifest.json").exists() else {}
+        shard_paths = sorted(self.root.glob("shard_*.npz"))
+        if not shard_paths:
+            raise DatasetError(f"{self.root} holds no shard_*.npz files")
+        self._shards = [read_shard(path) for path in shard_paths]
+        self._index = [(s, i) for s, shard in enumerate(self._shards) for i in range(len(shard["labels"]))]
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def __getitem__(self, index: int) -> MergedCloud:
+        shard_number, i = self._index[index]
+        shard = self._shards[shard_number]
+        start, stop = shard["offsets"][i], shard["offsets"][i + 1]
+        return MergedCloud(points=shard["points"][start:stop], tags=shard["tags"][start:stop],
+                           label=int(shard["labels"][i]), kind=int(shard["kinds"][i]),
+                           re_deg=float(shard["re_deg"][i]), te_m=float(shard["te_m"][i]),
+                           overlap=float(shard["overlap"][i]), pair_id=int(shard["pair_ids"][i]))
+
+    @property
+    def labels(self) -> np.ndarray:
+        return np.concatenate([shard["labels"] for shard in self._shards])

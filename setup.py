@@ -1,0 +1,41 @@
+"""ament_python package definition of dpcr_ros (colcon or pip)."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = "dpcr_ros"
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(exclude=["test", "test.*"]),
+    package_data={package_name: ["weights/*.pt", "weights/*.md", "samples/*", "samples/**/*"]},
+    include_package_data=True,
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config", glob("config/*")),
+        ("share/" + package_name + "/launch", glob("launch/*.py")),
+    ],
+    install_requires=["setuptools", "numpy", "scipy", "pyyaml", "tqdm", "matplotlib", "open3d", "torch", "rosbags"],
+    extras_require={"test": ["pytest"]},
+    zip_safe=False,
+    maintainer="dpcr_ros developers",
+    maintainer_email="dpcr_ros@example.org",
+    description="Decision PCR registration verification (SVC + KPConv decision model) as a ROS 2 node",
+    license="Apache-2.0",
+    entry_points={
+        "console_scripts": [
+            "verifier_node = dpcr_ros.ros.verifier_node:main",
+            "train = dpcr_ros.train:main",
+            "evaluate = dpcr_ros.evaluate:main",
+            "register = dpcr_ros.cli.register:main",
+            "simulate = dpcr_ros.cli.simulate:main",
+            "build_dataset = dpcr_ros.cli.build_dataset:main",
+            "bag_replay = dpcr_ros.ros.bag_tools:replay_main",
+            "bag_record = dpcr_ros.ros.bag_tools:record_main",
+            "demo = dpcr_ros.ros.demo:main",
+        ],
+    },
+)

@@ -1,0 +1,28 @@
+"""Shared fixtures: the real scans of ../shared/data (skipped when absent) and seeded generators."""
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+_SHARED_DATA = Path(os.environ.get("DPCR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+
+
+@pytest.fixture
+def shared_data() -> Path:
+    """Path of ../shared/data with its manifest; skips the test when the folder is not beside the checkout."""
+    if not (_SHARED_DATA / "manifest.json").is_file():
+        pytest.skip(f"real scans not found at {_SHARED_DATA} (they live beside the checkout, not in it)")
+    return _SHARED_DATA
+
+
+@pytest.fixture
+def shared_manifest(shared_data) -> dict:
+    return json.loads((shared_data / "manifest.json").read_text())
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(0)
