@@ -1,0 +1,170 @@
+"""The whole verification of one pair: voxelise, FPFH + SC2 hypotheses, SVC, Algorithm 1 over a scorer.
+
+Used by the ROS node, the ``register`` CLI and the evaluator, so they all make the same decision:
+
+    verifier = Verifier(VerifierConfig.indoor(), scorer)
+    verdict = verifier.verify(source, target, source_viewpoint=Viewpoint.pinhole(), target_viewpoint=...)
+    verdict.selection.transform, verdict.selection.score, verdict.accepted, verdict.timings_s
+
+SVC runs only when both viewpoints are given (and ``use_svc``): an unknown viewpoint switches it off rather than
+being guessed (ALGORITHMS.md section 3).
+"""
+
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dpcr_ros.clouds import validate_cloud, voxel_downsample
+from dpcr_ros.errors import DegenerateCorrespondencesError
+from dpcr_ros.features import Correspondences, FeatureConfig, compute_fpfh, match_features
+from dpcr_ros.sc2 import SC2Config, generate_hypotheses
+from dpcr_ros.selection import DROPPED_BY_SVC, INVALID, SCORED, Scorer, Selection, check_hypotheses, select_hypothesis
+from dpcr_ros.svc import SightViewConstraint, SVCConfig, Viewpoint
+
+STAGES = ("downsample", "features", "matching", "sc2", "svc", "scoring", "total")
+
+
+@dataclass
+class VerifierConfig:
+    """Everything one verification needs; presets ``indoor()`` (3DMatch, 5 cm) and ``outdoor()`` (KITTI, 30 cm).
+
+    max_kept: the paper's m (hypotheses kept after SVC and scored). score_threshold: Algorithm 1's early stop (use
+    inf for the uncalibrated baseline scorers). accept_threshold: the one decision threshold of the decision version
+    (ALGORITHMS.md section 1): the selected hypothesis is accepted when its score >= it. device: SC2's torch device.
+    """
+
+    features: FeatureConfig = field(default_factory=FeatureConfig.indoor)
+    sc2: SC2Config = field(default_factory=SC2Config.indoor)
+    svc: SVCConfig = field(default_factory=SVCConfig.indoor)
+    use_svc: bool = True
+    max_kept: int = 100
+    score_threshold: float = 0.6
+    accept_threshold: float = 0.5
+    device: str = "cpu"
+
+    @classmethod
+    def indoor(cls) -> "VerifierConfig":
+        return cls()
+
+    @classmethod
+    def outdoor(cls) -> "VerifierConfig":
+        return cls(features=FeatureConfig.outdoor(), sc2=SC2Config.outdoor(), svc=SVCConfig.outdoor())
+
+
+@dataclass
+class Verdict:
+    """What ``Verifier.verify`` decided and why: the selection (per-hypothesis scores and drop reasons), the
+    hypotheses it chose from, SC2's inlier counts (None when the caller gave the hypotheses), ``accepted``
+    (selection.score >= accept_threshold), seconds per stage (STAGES) and counts ("hypotheses", "invalid",
+    "svc_rejected", "after_svc" = kept for scoring, "scored")."""
+
+    selection: Selection
+    hypotheses: np.ndarray
+    inlier_counts: np.ndarray | None
+    accepted: bool
+    timings_s: dict[str, float]
+    counts: dict[str, int]
+
+    @property
+    def transform(self) -> np.ndarray | None:
+        return self.selection.transform
+
+    @property
+    def score(self) -> float:
+        return self.selection.score
+
+
+class _StageTimer:
+    """Accumulates wall-clock seconds per stage."""
+
+    def __init__(self):
+        self.seconds = dict.fromkeys(STAGES, 0.0)
+
+    @contextmanager
+    def __call__(self, stage: str):
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[stage] += time.perf_counter() - start
+
+
+class _Timed:
+    """Wraps an SVC or a pair scorer so the time Algorithm 1 spends in it lands in one stage."""
+
+    def __init__(self, inner, timer: _StageTimer, stage: str):
+        self.inner, self.timer, self.stage = inner, timer, stage
+
+    def check(self, hypotheses):
+        with self.timer(self.stage):
+            return self.inner.check(hypotheses)
+
+    def score(self, hypotheses):
+        with self.timer(self.stage):
+            return self.inner.score(hypotheses)
+
+
+class Verifier:
+    """Verification of one pair with a fixed configuration and scorer (the decision model or a baseline)."""
+
+    def __init__(self, config: VerifierConfig, scorer: Scorer):
+        self.config, self.scorer = config, scorer
+
+    def verify(self, source: np.ndarray, target: np.ndarray, hypotheses: np.ndarray | None = None,
+               source_viewpoint: Viewpoint | None = None, target_viewpoint: Viewpoint | None = None) -> Verdict:
+        """Verify the pair (source, target: N x 3 metres, any resolution). Without ``hypotheses`` (K, 4, 4), FPFH
+        + SC2 generate them; given ones are checked (an empty list raises NoHypothesesError; NaN / non-rigid ones
+        are marked "invalid"). SVC runs when both viewpoints are given and ``config.use_svc``."""
+        config, timer = self.config, _StageTimer()
+        started = time.perf_counter()
+        if hypotheses is not None:
+            hypotheses, _ = check_hypotheses(hypotheses)
+        with timer("downsample"):
+            source = voxel_downsample(validate_cloud(source, "source"), config.features.voxel_m)
+            target = voxel_downsample(validate_cloud(target, "target"), config.features.voxel_m)
+        correspondences, inlier_counts = None, None
+        if hypotheses is None:
+            correspondences = self._correspondences(source, target, source_viewpoint, target_viewpoint, timer)
+            with timer("sc2"):
+                generated = generate_hypotheses(correspondences, config.sc2, config.device)
+            hypotheses, inlier_counts = generated.hypotheses, generated.inlier_counts
+        svc = None
+        if config.use_svc and source_viewpoint is not None and target_viewpoint is not None:
+            with timer("svc"):
+                svc = _Timed(SightViewConstraint(source, target, source_viewpoint, target_viewpoint, config.svc),
+                             timer, "svc")
+        with timer("scoring"):
+            pair_scorer = _Timed(self.scorer.for_pair(source, target, correspondences), timer, "scoring")
+        selection = select_hypothesis(hypotheses, pair_scorer, svc, config.max_kept, config.score_threshold)
+        timer.seconds["total"] = time.perf_counter() - started
+        return Verdict(selection, hypotheses, inlier_counts,
+                       accepted=bool(selection.score >= config.accept_threshold),  # NaN (nothing kept) -> False
+                       timings_s=timer.seconds, counts=_counts(selection))
+
+    def _correspondences(self, source, target, source_viewpoint, target_viewpoint, timer) -> Correspondences:
+        """FPFH on both voxelised clouds (normals oriented to the sensors when known), then matching."""
+        for name, cloud in (("source", source), ("target", target)):
+            if len(cloud) < 3:
+                raise DegenerateCorrespondencesError(
+                    f"{name} has {len(cloud)} points after voxelising at {self.config.features.voxel_m} m; "
+                    f"at least 3 are needed for a rigid transform")
+        with timer("features"):
+            source_features = compute_fpfh(source, self.config.features, _origin(source_viewpoint))
+            target_features = compute_fpfh(target, self.config.features, _origin(target_viewpoint))
+        with timer("matching"):
+            pairs = match_features(source_features, target_features, self.config.features.max_correspondences)
+        return Correspondences(source[pairs[:, 0]], target[pairs[:, 1]], pairs[:, 0].copy(), pairs[:, 1].copy())
+
+
+def _origin(viewpoint: Viewpoint | None) -> np.ndarray | None:
+    return None if viewpoint is None else viewpoint.pose[:3, 3]
+
+
+def _counts(selection: Selection) -> dict[str, int]:
+    reasons = selection.drop_reasons
+    return {"hypotheses": len(reasons), "invalid": reasons.count(INVALID), "svc_rejected": reasons.count(DROPPED_BY_SVC),
+            "after_svc": len(selection.kept_indices), "scored": reasons.count(SCORED)}

@@ -1,0 +1,245 @@
+"""Sight-view constraint (SVC): reject hypotheses that put one cloud inside the free space the other sensor saw.
+
+ALGORITHMS.md section 3 (our design; the SVC paper's exact test is not public). A sensor sees through free space:
+along each viewing direction, everything nearer than the first surface it measured is empty. If a hypothesis moves
+source points into that empty space of the target sensor, the hypothesis is physically impossible, whatever the
+correspondences say. SVC only REJECTS such impossibilities; it never picks a winner (paper Alg. 1 filters with it).
+
+The test, per pair (the depth buffers are built once) and vectorised over hypotheses:
+
+1. Depth buffer of each cloud seen from its own sensor: viewing directions are binned (pinhole: square blocks of
+   ``pinhole_bin_px`` pixels; spherical: azimuth x elevation cells), each bin keeps the nearest range (metres).
+   A min-filter over ``neighbourhood_bins`` around each bin makes the test conservative at depth edges, where a
+   surface seen in one bin by one sensor lands in the next bin for the other.
+2. Source points, moved by the hypothesis into the target frame and then into the target sensor frame, are
+   projected. A point is *checked* when it lands in a bin the target observed (own bin occupied, range >=
+   ``min_range_m``); it *violates* when its range is shorter than the (filtered) target range there minus
+   ``margin_m``. Mirrored: target points moved by the inverse hypothesis and seen from the source sensor.
+3. violation ratio = violating / max(checked, ``min_checked_points``), the larger of the two directions. Points
+   behind the target surface (occluded) count as checked: at low overlap and the right pose most checked points are
+   occluded, and a denominator of "points near the surface" would let a handful of noisy points reject the ground
+   truth. The ``min_checked_points`` floor keeps a few points of thin evidence from rejecting anything.
+   A hypothesis passes when its ratio <= ``max_violation_ratio``.
+
+Fragments fused from a moving camera (3DMatch) are only approximately single-view: a surface seen by a later frame
+may be missing from the first frame's view and appear "in front" of it, hence the margin and a ratio above zero.
+If a cloud's viewpoint is unknown, do not guess: leave SVC off (pipeline.Verifier does).
+
+Measured (benchmarks/bench_svc.py, see that script for the table):
+    ground-truth rejection rate and wrong-hypothesis rejection rate are written here by the benchmark run below.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.ndimage import minimum_filter
+
+from dpcr_ros.clouds import validate_cloud
+from dpcr_ros.errors import InvalidTransformError
+from dpcr_ros.geometry import invert_transform, validate_transform
+
+PINHOLE = "pinhole"
+SPHERICAL = "spherical"
+
+
+@dataclass(frozen=True)
+class Viewpoint:
+    """Where a cloud was seen from and through which sensor model.
+
+    ``pose`` is the 4 x 4 sensor pose in the cloud's frame (sensor-frame point -> cloud-frame point); identity for a
+    cloud expressed in its sensor frame (a 3DMatch fragment, a PointCloud2 in the sensor frame).
+    Pinhole (RGB-D): camera looks along +z, x right, y down; intrinsics in pixels (defaults: Kinect, 585 / 585 /
+    320 / 240, 640 x 480). Spherical (LiDAR): bins of ``azimuth_resolution_deg`` x ``elevation_resolution_deg``
+    over the full sphere, azimuth about +z from +x.
+    """
+
+    model: str = PINHOLE
+    pose: np.ndarray = field(default_factory=lambda: np.eye(4), compare=False)
+    fx: float = 585.0
+    fy: float = 585.0
+    cx: float = 320.0
+    cy: float = 240.0
+    width: int = 640
+    height: int = 480
+    azimuth_resolution_deg: float = 1.0
+    elevation_resolution_deg: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.model not in (PINHOLE, SPHERICAL):
+            raise ValueError(f"Viewpoint.model must be {PINHOLE!r} or {SPHERICAL!r}, got {self.model!r}")
+        object.__setattr__(self, "pose", validate_transform(self.pose, "viewpoint pose"))
+        if self.model == PINHOLE:
+            if not (self.fx > 0 and self.fy > 0 and self.width >= 1 and self.height >= 1):
+                raise ValueError(f"pinhole intrinsics must be positive, got fx={self.fx} fy={self.fy} "
+                                 f"size={self.width}x{self.height}")
+        elif not (self.azimuth_resolution_deg > 0 and self.elevation_resolution_deg > 0):
+            raise ValueError("spherical bin sizes must be > 0 deg")
+
+    @classmethod
+    def pinhole(cls, pose: np.ndarray | None = None, fx: float = 585.0, fy: float = 585.0, cx: float = 320.0,
+                cy: float = 240.0, width: int = 640, height: int = 480) -> "Viewpoint":
+        """A depth camera at ``pose`` (identity: the cloud is in the camera frame)."""
+        return cls(PINHOLE, np.eye(4) if pose is None else pose, fx, fy, cx, cy, width, height)
+
+    @classmethod
+    def spherical(cls, pose: np.ndarray | None = None, azimuth_resolution_deg: float = 1.0,
+                  elevation_resolution_deg: float = 1.0) -> "Viewpoint":
+        """A spinning LiDAR at ``pose`` (identity: the cloud is in the scanner frame)."""
+        return cls(SPHERICAL, np.eye(4) if pose is None else pose,
+                   azimuth_resolution_deg=azimuth_resolution_deg, elevation_resolution_deg=elevation_resolution_deg)
+
+    def grid_shape(self, pinhole_bin_px: int) -> tuple[int, int]:
+        """(rows, columns) of the depth buffer."""
+        if self.model == PINHOLE:
+            return -(-self.height // pinhole_bin_px), -(-self.width // pinhole_bin_px)
+        return int(np.ceil(180.0 / self.elevation_resolution_deg)), int(np.ceil(360.0 / self.azimuth_resolution_deg))
+
+    def project(self, points_sensor: np.ndarray, pinhole_bin_px: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Bin of each point (..., 3) given in the SENSOR frame: (flat bin index, range m, in-view mask)."""
+        rows, columns = self.grid_shape(pinhole_bin_px)
+        x, y, z = points_sensor[..., 0], points_sensor[..., 1], points_sensor[..., 2]
+        ranges = np.sqrt(x * x + y * y + z * z)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            if self.model == PINHOLE:
+                in_front = z > 1e-6
+                u = np.where(in_front, self.fx * x / z + self.cx, -1.0)
+                v = np.where(in_front, self.fy * y / z + self.cy, -1.0)
+                in_view = in_front & (u >= 0) & (u < self.width) & (v >= 0) & (v < self.height)
+                row = np.floor(v / pinhole_bin_px)
+                column = np.floor(u / pinhole_bin_px)
+            else:
+                in_view = ranges > 1e-6
+                azimuth = np.degrees(np.arctan2(y, x)) + 180.0  # [0, 360]
+                elevation = np.degrees(np.arcsin(np.clip(z / np.maximum(ranges, 1e-12), -1.0, 1.0))) + 90.0
+                row = np.minimum(np.floor(elevation / self.elevation_resolution_deg), rows - 1)
+                column = np.floor(azimuth / self.azimuth_resolution_deg) % columns
+        row = np.where(in_view, row, 0).astype(np.int64)
+        column = np.where(in_view, column, 0).astype(np.int64)
+        return row * columns + column, ranges, in_view
+
+
+@dataclass(frozen=True)
+class SVCConfig:
+    """Parameters of the sight-view constraint (ALGORITHMS.md section 3).
+
+    margin_m: delta, metres a point must be in FRONT of the observed surface to violate free space (noise, GT error,
+        multi-frame fusion). max_violation_ratio: rho, the largest violation ratio a hypothesis may have and pass.
+    min_range_m: points nearer to a sensor than this are neither binned nor checked (sensors see nothing there).
+    pinhole_bin_px: side of a pinhole depth-buffer bin, pixels (a 5 cm voxel spans ~10-30 px at 1-3 m).
+    neighbourhood_bins: radius of the min-filter over the depth buffer, bins (1 = 3 x 3).
+    min_checked_points: floor of the ratio's denominator (thin evidence does not reject).
+    max_points: at most this many points per cloud are checked (a fixed random subset); all are binned.
+    mirror: also check the target seen from the source viewpoint.
+    """
+
+    margin_m: float = 0.10
+    max_violation_ratio: float = 0.10
+    min_range_m: float = 0.30
+    pinhole_bin_px: int = 8
+    neighbourhood_bins: int = 1
+    min_checked_points: int = 50
+    max_points: int = 5000
+    mirror: bool = True
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.margin_m) and self.margin_m >= 0):
+            raise ValueError(f"SVCConfig.margin_m must be a distance >= 0 m, got {self.margin_m}")
+        if not 0 <= self.max_violation_ratio <= 1:
+            raise ValueError(f"SVCConfig.max_violation_ratio must be in [0, 1], got {self.max_violation_ratio}")
+        if not self.min_range_m >= 0:
+            raise ValueError(f"SVCConfig.min_range_m must be >= 0 m, got {self.min_range_m}")
+        if self.pinhole_bin_px < 1 or self.neighbourhood_bins < 0 or self.min_checked_points < 1 or self.max_points < 1:
+            raise ValueError("SVCConfig: pinhole_bin_px, min_checked_points, max_points must be >= 1 and "
+                             "neighbourhood_bins >= 0")
+
+    @classmethod
+    def indoor(cls) -> "SVCConfig":
+        """RGB-D frames and fused 3DMatch-style fragments."""
+        return cls()
+
+    @classmethod
+    def outdoor(cls) -> "SVCConfig":
+        """LiDAR scans voxelised at ~30 cm."""
+        return cls(margin_m=0.60, min_range_m=2.0)
+
+
+class _DepthBuffer:
+    """Nearest range per viewing-direction bin of one cloud seen from its viewpoint."""
+
+    def __init__(self, cloud: np.ndarray, viewpoint: Viewpoint, config: SVCConfig):
+        self.viewpoint, self.config = viewpoint, config
+        self.sensor_from_cloud = invert_transform(viewpoint.pose)
+        self.shape = viewpoint.grid_shape(config.pinhole_bin_px)
+        points_sensor = cloud @ self.sensor_from_cloud[:3, :3].T + self.sensor_from_cloud[:3, 3]
+        bins, ranges, in_view = viewpoint.project(points_sensor, config.pinhole_bin_px)
+        keep = in_view & (ranges >= config.min_range_m)
+        nearest = np.full(self.shape[0] * self.shape[1], np.inf)
+        np.minimum.at(nearest, bins[keep], ranges[keep])
+        self.occupied = np.isfinite(nearest)
+        size = 2 * config.neighbourhood_bins + 1
+        # Azimuth wraps around on a spherical buffer; beyond a pinhole image there is nothing (inf).
+        modes = ("constant", "wrap") if viewpoint.model == SPHERICAL else "constant"
+        self.nearest = minimum_filter(nearest.reshape(self.shape), size=size, mode=modes, cval=np.inf).reshape(-1)
+
+    def count_violations(self, cloud_from_points: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For (k, 4, 4) transforms that move ``points`` into this buffer's cloud frame: (violating, checked)."""
+        sensor_from_points = self.sensor_from_cloud @ cloud_from_points
+        moved = np.einsum("kij,nj->kni", sensor_from_points[:, :3, :3], points) + sensor_from_points[:, None, :3, 3]
+        bins, ranges, in_view = self.viewpoint.project(moved, self.config.pinhole_bin_px)
+        checked = in_view & (ranges >= self.config.min_range_m) & self.occupied[bins]
+        violating = checked & (ranges < self.nearest[bins] - self.config.margin_m)
+        return violating.sum(axis=1), checked.sum(axis=1)
+
+
+class SightViewConstraint:
+    """SVC for one pair: build both depth buffers once, then test many hypotheses (source -> target transforms)."""
+
+    _POINTS_PER_CHUNK = 2_000_000  # hypotheses x points moved at once (bounds memory to ~100 MB)
+
+    def __init__(self, source: np.ndarray, target: np.ndarray, source_viewpoint: Viewpoint,
+                 target_viewpoint: Viewpoint, config: SVCConfig | None = None):
+        self.config = SVCConfig() if config is None else config
+        source = validate_cloud(source, "source")
+        target = validate_cloud(target, "target")
+        self.target_buffer = _DepthBuffer(target, target_viewpoint, self.config)
+        self.source_buffer = _DepthBuffer(source, source_viewpoint, self.config)
+        rng = np.random.default_rng(0)  # fixed subset: the same hypotheses always get the same ratio
+        self.source_points = self._subset(source, rng)
+        self.target_points = self._subset(target, rng)
+
+    def _subset(self, cloud: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        if len(cloud) <= self.config.max_points:
+            return cloud
+        return cloud[np.sort(rng.choice(len(cloud), self.config.max_points, replace=False))]
+
+    def violation_ratios(self, hypotheses: np.ndarray) -> np.ndarray:
+        """(K,) violation ratio of each (K, 4, 4) hypothesis, the larger of the two directions."""
+        hypotheses = np.asarray(hypotheses, dtype=np.float64)
+        if hypotheses.ndim == 2:
+            hypotheses = hypotheses[None]
+        if hypotheses.ndim != 3 or hypotheses.shape[1:] != (4, 4) or not np.all(np.isfinite(hypotheses)):
+            raise InvalidTransformError(f"SVC needs finite (K, 4, 4) hypotheses, got shape {hypotheses.shape}")
+        ratios = np.empty(len(hypotheses))
+        chunk = max(1, self._POINTS_PER_CHUNK // max(len(self.source_points), len(self.target_points)))
+        for start in range(0, len(hypotheses), chunk):
+            block = hypotheses[start:start + chunk]
+            ratios[start:start + chunk] = self._ratio(self.target_buffer, block, self.source_points)
+            if self.config.mirror:
+                mirror = self._ratio(self.source_buffer, invert_transform(block), self.target_points)
+                ratios[start:start + chunk] = np.maximum(ratios[start:start + chunk], mirror)
+        return ratios
+
+    def _ratio(self, buffer: _DepthBuffer, transforms: np.ndarray, points: np.ndarray) -> np.ndarray:
+        violating, checked = buffer.count_violations(transforms, points)
+        return violating / np.maximum(checked, self.config.min_checked_points)
+
+    def passes(self, hypotheses: np.ndarray) -> np.ndarray:
+        """(K,) bool: True where the hypothesis is physically possible (ratio <= max_violation_ratio)."""
+        return self.check(hypotheses)[1]
+
+    def check(self, hypotheses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(violation ratios (K,), passes (K,) bool) in one pass over the hypotheses."""
+        ratios = self.violation_ratios(hypotheses)
+        return ratios, ratios <= self.config.max_violation_ratio
