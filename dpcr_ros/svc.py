@@ -37,7 +37,7 @@ import numpy as np
 from scipy.ndimage import minimum_filter
 
 from dpcr_ros.clouds import validate_cloud
-from dpcr_ros.errors import InvalidTransformError
+from dpcr_ros.errors import DpcrError, InvalidTransformError
 from dpcr_ros.geometry import invert_transform, validate_transform
 
 PINHOLE = "pinhole"
@@ -68,14 +68,14 @@ class Viewpoint:
 
     def __post_init__(self) -> None:
         if self.model not in (PINHOLE, SPHERICAL):
-            raise ValueError(f"Viewpoint.model must be {PINHOLE!r} or {SPHERICAL!r}, got {self.model!r}")
+            raise DpcrError(f"Viewpoint.model must be {PINHOLE!r} or {SPHERICAL!r}, got {self.model!r}")
         object.__setattr__(self, "pose", validate_transform(self.pose, "viewpoint pose"))
         if self.model == PINHOLE:
             if not (self.fx > 0 and self.fy > 0 and self.width >= 1 and self.height >= 1):
-                raise ValueError(f"pinhole intrinsics must be positive, got fx={self.fx} fy={self.fy} "
+                raise DpcrError(f"pinhole intrinsics must be positive, got fx={self.fx} fy={self.fy} "
                                  f"size={self.width}x{self.height}")
         elif not (self.azimuth_resolution_deg > 0 and self.elevation_resolution_deg > 0):
-            raise ValueError("spherical bin sizes must be > 0 deg")
+            raise DpcrError("spherical bin sizes must be > 0 deg")
 
     @classmethod
     def pinhole(cls, pose: np.ndarray | None = None, fx: float = 585.0, fy: float = 585.0, cx: float = 320.0,
@@ -145,13 +145,13 @@ class SVCConfig:
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.margin_m) and self.margin_m >= 0):
-            raise ValueError(f"SVCConfig.margin_m must be a distance >= 0 m, got {self.margin_m}")
+            raise DpcrError(f"SVCConfig.margin_m must be a distance >= 0 m, got {self.margin_m}")
         if not 0 <= self.max_violation_ratio <= 1:
-            raise ValueError(f"SVCConfig.max_violation_ratio must be in [0, 1], got {self.max_violation_ratio}")
+            raise DpcrError(f"SVCConfig.max_violation_ratio must be in [0, 1], got {self.max_violation_ratio}")
         if not self.min_range_m >= 0:
-            raise ValueError(f"SVCConfig.min_range_m must be >= 0 m, got {self.min_range_m}")
+            raise DpcrError(f"SVCConfig.min_range_m must be >= 0 m, got {self.min_range_m}")
         if self.pinhole_bin_px < 1 or self.neighbourhood_bins < 0 or self.min_checked_points < 1 or self.max_points < 1:
-            raise ValueError("SVCConfig: pinhole_bin_px, min_checked_points, max_points must be >= 1 and "
+            raise DpcrError("SVCConfig: pinhole_bin_px, min_checked_points, max_points must be >= 1 and "
                              "neighbourhood_bins >= 0")
 
     @classmethod
