@@ -1,0 +1,239 @@
+"""KPCNN over merged clouds (ALGORITHMS.md section 4; KPConv's ModelNet40 classifier, paper Sec. 3.3).
+
+Architecture (levels l = 0 .. L-1, cell of level l = first_cell_m * 2^l, conv radius 2.5 cells, kernel extent 1.2
+cells)::
+
+    simple, resnetb                           level 0, widths[0]  (simple outputs widths[0] / 2)
+    [resnetb_strided, resnetb x blocks]       levels 1 .. L-1, widths[l]
+    global average -> unary head -> 2 logits (v_t, v_f)
+
+The paper's network is ``KPCNNConfig.paper()``: 5 cm, widths 64 -> 1024, head 1024 (about 6 M parameters).
+
+Inputs, and the one design choice that makes per-pair reuse exact: a merged cloud is made of *parts* (the moved source
+and the target), and every part is grid-subsampled ON ITS OWN at every level; a level of the merged cloud is the
+union of its parts' points at that level. Neighbour lists are searched over the union. Training (train.py) and
+scoring (model.py) both build inputs this way, so there is no train / test mismatch; and because a rigid motion of
+the source does not change the source's own subsampling or its own neighbour lists, model.py computes those once per
+pair (in the source frame) and searches only the cross-cloud neighbours per hypothesis. Training sees the source
+subsampled on a grid aligned with the target frame (randomly rotated by the augmentation), scoring on a grid aligned
+with the source frame: the grid's pose relative to the surface is arbitrary in both, so the inputs have the same
+distribution.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+from torch import nn
+
+from dpcr_ros.kpconv import ops
+from dpcr_ros.kpconv.layers import ResnetBottleneckBlock, SimpleBlock, UnaryBlock, global_average
+
+
+@dataclass(frozen=True)
+class KPCNNConfig:
+    """KPCNN architecture and input geometry; lengths in metres of the (scaled) merged cloud."""
+
+    first_cell_m: float = 0.06
+    widths: tuple[int, ...] = (32, 64, 128, 256)
+    blocks_per_level: int = 2            # resnetb blocks after each strided block (paper: 2)
+    head_width: int = 256                # paper: 1024
+    conv_radius_cells: float = 2.5
+    kernel_extent_cells: float = 1.2
+    in_features: int = 2                 # [1, tag]
+    num_classes: int = 2                 # (v_t, v_f)
+    bn_momentum: float = 0.05
+    # neighbour caps per level (conv lists; pooling lists into the level use the same cap); calibrate on data
+    neighbour_caps: tuple[int, ...] = (40, 40, 40, 40)
+
+    def __post_init__(self):
+        if not self.first_cell_m > 0:
+            raise ValueError(f"first_cell_m must be > 0, got {self.first_cell_m}")
+        if len(self.widths) < 1 or any(w % 4 for w in self.widths):
+            raise ValueError(f"widths must be a non-empty list of multiples of 4, got {self.widths}")
+        if len(self.neighbour_caps) != len(self.widths):
+            raise ValueError(f"need one neighbour cap per level: {len(self.widths)} levels, caps "
+                             f"{self.neighbour_caps}")
+
+    @property
+    def num_levels(self) -> int:
+        return len(self.widths)
+
+    def cell_m(self, level: int) -> float:
+        return self.first_cell_m * 2 ** level
+
+    def radius_m(self, level: int) -> float:
+        return self.conv_radius_cells * self.cell_m(level)
+
+    @classmethod
+    def paper(cls) -> "KPCNNConfig":
+        """The paper's KPCNN: 5 cm first cell, 5 levels 64 -> 1024, head 1024."""
+        return cls(first_cell_m=0.05, widths=(64, 128, 256, 512, 1024), head_width=1024,
+                   neighbour_caps=(40, 40, 40, 40, 40))
+
+    def to_dict(self) -> dict:
+        return {key: list(value) if isinstance(value, tuple) else value for key, value in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "KPCNNConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = set(values) - known
+        if unknown:
+            raise ValueError(f"unknown KPCNN config keys {sorted(unknown)}")
+        return cls(**{key: tuple(value) if isinstance(value, list) else value for key, value in values.items()})
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Inputs: per-part pyramids, neighbour lists of one merged cloud, stacking into a batch
+
+
+def cloud_pyramid(points: np.ndarray, config: KPCNNConfig) -> list[np.ndarray]:
+    """One cloud's points at every level (float64), each level the grid subsampling of the previous one."""
+    levels = []
+    current = np.asarray(points, dtype=np.float64)
+    for level in range(config.num_levels):
+        current, _ = ops.grid_subsample(current, config.cell_m(level))
+        levels.append(current)
+    return levels
+
+
+@dataclass
+class PreparedCloud:
+    """Network inputs of one merged cloud, indices local to it (ops.MISSING = no neighbour)."""
+
+    points: list[np.ndarray]       # per level, float32 (n_l, 3)
+    neighbours: list[np.ndarray]   # per level, int64 (n_l, H_l) into level l
+    pools: list[np.ndarray]        # per level l < L-1, int64 (n_{l+1}, H) into level l
+    tags: np.ndarray               # uint8 (n_0,), 1 = source, 0 = target
+    label: int = -1
+
+    @property
+    def sizes(self) -> list[int]:
+        return [len(p) for p in self.points]
+
+
+def prepare_merged(part_pyramids: list[list[np.ndarray]], part_tags: list[int], config: KPCNNConfig,
+                   label: int = -1, workers: int = 1) -> PreparedCloud:
+    """Inputs of one merged cloud from its parts' pyramids: union per level, one KD-tree search per level.
+
+    This is the direct path (training, and the reference the fast per-pair path of model.py must equal).
+    """
+    points, neighbours, pools = [], [], []
+    for level in range(config.num_levels):
+        union = np.concatenate([pyramid[level] for pyramid in part_pyramids])
+        points.append(union)
+    trees = [cKDTree(level_points) for level_points in points]
+    for level in range(config.num_levels):
+        cap, radius = config.neighbour_caps[level], config.radius_m(level)
+        _, indices = ops.knn_within(trees[level], points[level], radius, cap, workers)
+        neighbours.append(ops.trim_missing_columns(indices))
+        if level + 1 < config.num_levels:
+            _, indices = ops.knn_within(trees[level], points[level + 1], radius, cap, workers)
+            pools.append(ops.trim_missing_columns(indices))
+    tags = np.concatenate([np.full(len(pyramid[0]), tag, np.uint8) for pyramid, tag in zip(part_pyramids, part_tags)])
+    return PreparedCloud([p.astype(np.float32) for p in points], neighbours, pools, tags, label)
+
+
+def prepare_tagged(points: np.ndarray, tags: np.ndarray, config: KPCNNConfig, label: int = -1,
+                   workers: int = 1) -> PreparedCloud:
+    """Inputs of a stored merged cloud (points + tags, as in a dataset shard): split by tag, subsample each part."""
+    points = np.asarray(points, dtype=np.float64)
+    tags = np.asarray(tags)
+    part_tags = [1, 0]  # source first, as in model.py's fast path
+    pyramids = [cloud_pyramid(points[tags == tag], config) for tag in part_tags]
+    return prepare_merged(pyramids, part_tags, config, label, workers)
+
+
+@dataclass
+class KPCNNBatch:
+    """A stacked batch of merged clouds as torch tensors (shadow index = number of points of the level)."""
+
+    points: list[torch.Tensor]
+    neighbours: list[torch.Tensor]
+    pools: list[torch.Tensor]
+    lengths: list[torch.Tensor]
+    features: torch.Tensor
+    labels: torch.Tensor
+
+    def to(self, device: str | torch.device) -> "KPCNNBatch":
+        move = lambda tensors: [t.to(device, non_blocking=True) for t in tensors]  # noqa: E731
+        return KPCNNBatch(move(self.points), move(self.neighbours), move(self.pools), move(self.lengths),
+                          self.features.to(device), self.labels.to(device))
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+
+def collate(clouds: list[PreparedCloud]) -> KPCNNBatch:
+    """Stack prepared merged clouds of different sizes into one batch (points + lengths per level)."""
+    num_levels = len(clouds[0].points)
+    sizes = [cloud.sizes for cloud in clouds]
+    points, neighbours, pools, lengths = [], [], [], []
+    for level in range(num_levels):
+        level_sizes = [s[level] for s in sizes]
+        points.append(torch.from_numpy(np.concatenate([c.points[level] for c in clouds])))
+        lengths.append(torch.tensor(level_sizes, dtype=torch.int64))
+        neighbours.append(torch.from_numpy(ops.stack_neighbours([c.neighbours[level] for c in clouds],
+                                                                level_sizes, level_sizes)))
+        if level + 1 < num_levels:
+            pools.append(torch.from_numpy(ops.stack_neighbours([c.pools[level] for c in clouds],
+                                                               [s[level + 1] for s in sizes], level_sizes)))
+    tags = torch.from_numpy(np.concatenate([c.tags for c in clouds]).astype(np.float32))
+    features = torch.stack([torch.ones_like(tags), tags], dim=1)  # input features [1, tag] (paper Sec. 4)
+    labels = torch.tensor([c.label for c in clouds], dtype=torch.int64)
+    return KPCNNBatch(points, neighbours, pools, lengths, features, labels)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The network
+
+
+class KPCNN(nn.Module):
+    """KPConv classifier of merged clouds; forward gives (B, num_classes) logits."""
+
+    def __init__(self, config: KPCNNConfig):
+        super().__init__()
+        self.config = config
+        sigma = lambda level: config.kernel_extent_cells * config.cell_m(level)  # noqa: E731
+        momentum = config.bn_momentum
+        self.simple = SimpleBlock(config.in_features, config.widths[0], config.radius_m(0), sigma(0), momentum)
+        self.first = ResnetBottleneckBlock(config.widths[0] // 2, config.widths[0], config.radius_m(0), sigma(0),
+                                           strided=False, bn_momentum=momentum)
+        self.levels = nn.ModuleList()
+        for level in range(1, config.num_levels):
+            # the strided block convolves with the finer level's kernel (radius, extent), as KPConv does
+            blocks = [ResnetBottleneckBlock(config.widths[level - 1], config.widths[level],
+                                            config.radius_m(level - 1), sigma(level - 1), strided=True,
+                                            bn_momentum=momentum)]
+            blocks += [ResnetBottleneckBlock(config.widths[level], config.widths[level], config.radius_m(level),
+                                             sigma(level), strided=False, bn_momentum=momentum)
+                       for _ in range(config.blocks_per_level)]
+            self.levels.append(nn.ModuleList(blocks))
+        self.head = nn.Sequential(UnaryBlock(config.widths[-1], config.head_width, batch_norm=False),
+                                  nn.Linear(config.head_width, config.num_classes))
+
+    def forward(self, batch: KPCNNBatch) -> torch.Tensor:
+        points, neighbours, pools = batch.points, batch.neighbours, batch.pools
+        # one influence tensor per neighbour structure, shared by every convolution that uses it
+        influence = self.first.conv.influence(points[0], points[0], neighbours[0])
+        features = self.simple(influence, neighbours[0], batch.features)
+        features = self.first(influence, neighbours[0], features)
+        for level, blocks in enumerate(self.levels, start=1):
+            influence = blocks[0].conv.influence(points[level], points[level - 1], pools[level - 1])
+            features = blocks[0](influence, pools[level - 1], features)
+            if len(blocks) > 1:
+                influence = blocks[1].conv.influence(points[level], points[level], neighbours[level])
+            for block in blocks[1:]:
+                features = block(influence, neighbours[level], features)
+        return self.head(global_average(features, batch.lengths[-1]))
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+__all__ = ["KPCNNConfig", "KPCNN", "KPCNNBatch", "PreparedCloud", "cloud_pyramid", "prepare_merged",
+           "prepare_tagged", "collate", "count_parameters"]

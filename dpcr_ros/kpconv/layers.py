@@ -1,0 +1,148 @@
+"""KPConv layers in pure PyTorch (Thomas et al., ICCV 2019; ALGORITHMS.md section 4): rigid kernel point convolution,
+unary / simple / resnetb / resnetb_strided blocks, max pooling and the global average per cloud.
+
+A layer sees its points only through index arrays made by ops.py: ``neighbours`` (M, H) rows into the support points,
+where the shadow index ``len(supports)`` means "no neighbour". The shadow point sits far away (influence 0) and
+carries a zero feature, so padding never changes a result and the output of a query does not depend on the order of
+its neighbours or of the points.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+NUM_KERNEL_POINTS = 15
+#: the shadow point of KPConv: far enough that its influence on every kernel point is zero
+_SHADOW_COORDINATE = 1.0e6
+_LEAKY_SLOPE = 0.1  # KPConv's leaky ReLU slope
+
+
+def kernel_points(radius: float) -> np.ndarray:
+    """The 15 rigid kernel points (float32 (15, 3), metres) of a KPConv of conv radius ``radius``.
+
+    Our own fixed, deterministic arrangement (no optimisation, no seed): one point at the centre and 14 on a shell of
+    radius 0.64 * ``radius`` along the 14 vertex directions of a rhombic dodecahedron, i.e. the 6 axis directions
+    (+-1, 0, 0)... and the 8 cube diagonals (+-1, +-1, +-1) / sqrt(3). Neighbouring shell directions are 54.7 or
+    70.5 degrees apart, so with the influence radius of 1.2 cells (conv radius 2.5 cells) the shell covers the ball
+    nearly evenly; the centre point covers the query's own surface patch. The arrangement is symmetric under the
+    cube's rotations, which keeps the kernel from preferring one half-space.
+    """
+    axes = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.float64)
+    diagonals = np.array([[x, y, z] for x in (1, -1) for y in (1, -1) for z in (1, -1)], dtype=np.float64)
+    diagonals /= math.sqrt(3.0)
+    shell = np.concatenate([axes, diagonals]) * 0.64 * radius
+    return np.concatenate([np.zeros((1, 3)), shell]).astype(np.float32)
+
+
+def kernel_influence(queries: torch.Tensor, supports: torch.Tensor, neighbours: torch.Tensor,
+                     kernel: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Linear influence max(0, 1 - ||y_h - x - k_k|| / sigma) of every neighbour h on every kernel point k:
+    (M, H, K), zero for the shadow. Pure geometry (no gradient), so one level's convolutions share it."""
+    with torch.no_grad():
+        shadow = torch.full((1, 3), _SHADOW_COORDINATE, dtype=supports.dtype, device=supports.device)
+        offsets = torch.cat([supports, shadow])[neighbours] - queries[:, None, :]    # (M, H, 3)
+        # squared distances via |o|^2 - 2 o.k + |k|^2, in place, without an (M, H, K, 3) temporary
+        influence = (offsets @ (-2.0 * kernel.T)).add_((kernel * kernel).sum(-1))
+        influence.add_((offsets * offsets).sum(-1, keepdim=True))
+        return influence.clamp_(min=0.0).sqrt_().mul_(-1.0 / sigma).add_(1.0).clamp_(min=0.0)
+
+
+class KPConv(nn.Module):
+    """Rigid kernel point convolution: linear influence max(0, 1 - d / sigma), sum over neighbours and kernel points.
+
+    out(x) = sum_h sum_k max(0, 1 - ||y_h - x - k_k|| / sigma) * f(y_h) W_k,   for neighbours y_h of x within radius.
+    The influence (kernel_influence) is computed by the caller, once per level and shared by the level's convs.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, radius: float, sigma: float):
+        super().__init__()
+        self.in_channels, self.out_channels = in_channels, out_channels
+        self.radius, self.sigma = float(radius), float(sigma)
+        self.register_buffer("kernel", torch.from_numpy(kernel_points(radius)), persistent=False)
+        self.weights = nn.Parameter(torch.empty(NUM_KERNEL_POINTS, in_channels, out_channels))
+        # Kaiming-uniform over the fan-in of all kernel points, as for an ordinary convolution
+        nn.init.kaiming_uniform_(self.weights.view(NUM_KERNEL_POINTS * in_channels, out_channels).T, a=math.sqrt(5))
+
+    def influence(self, queries: torch.Tensor, supports: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
+        return kernel_influence(queries, supports, neighbours, self.kernel, self.sigma)
+
+    def forward(self, influence: torch.Tensor, neighbours: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        """influence (M, H, K), neighbours (M, H) with shadow N, features (N, C_in) -> (M, C_out)."""
+        padded = torch.cat([features, features.new_zeros((1, features.shape[1]))])  # shadow feature 0
+        weighted = influence.transpose(1, 2) @ padded[neighbours]                  # (M, K, C_in)
+        return weighted.reshape(len(neighbours), -1) @ self.weights.reshape(-1, self.out_channels)
+
+
+def max_pool(features: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
+    """Max of each query's neighbour features (M, C); shadow entries are ignored (a query always has a neighbour:
+    its own cell's points lie within the pooling radius)."""
+    padded = torch.cat([features, torch.full((1, features.shape[1]), -torch.inf, dtype=features.dtype,
+                                             device=features.device)])
+    pooled = padded[neighbours].amax(dim=1)
+    return torch.where(torch.isinf(pooled), torch.zeros_like(pooled), pooled)
+
+
+def global_average(features: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+    """Mean feature of each cloud of a stacked batch: (N, C) with lengths (B,) -> (B, C)."""
+    cloud_of_point = torch.repeat_interleave(torch.arange(len(lengths), device=features.device), lengths)
+    sums = torch.zeros((len(lengths), features.shape[1]), dtype=features.dtype, device=features.device)
+    sums.index_add_(0, cloud_of_point, features)
+    return sums / lengths.clamp(min=1).to(features.dtype)[:, None]
+
+
+class UnaryBlock(nn.Module):
+    """Pointwise linear layer + batch norm + leaky ReLU (KPConv's 'unary')."""
+
+    def __init__(self, in_channels: int, out_channels: int, batch_norm: bool = True, relu: bool = True,
+                 bn_momentum: float = 0.05):
+        super().__init__()
+        self.linear = nn.Linear(in_channels, out_channels, bias=not batch_norm)
+        self.norm = nn.BatchNorm1d(out_channels, momentum=bn_momentum) if batch_norm else nn.Identity()
+        self.relu = nn.LeakyReLU(_LEAKY_SLOPE) if relu else nn.Identity()
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.relu(self.norm(self.linear(features)))
+
+
+class SimpleBlock(nn.Module):
+    """KPConv + batch norm + leaky ReLU; outputs half of ``out_channels`` (KPCNN's first block)."""
+
+    def __init__(self, in_channels: int, out_channels: int, radius: float, sigma: float, bn_momentum: float = 0.05):
+        super().__init__()
+        self.conv = KPConv(in_channels, out_channels // 2, radius, sigma)
+        self.norm = nn.BatchNorm1d(out_channels // 2, momentum=bn_momentum)
+        self.relu = nn.LeakyReLU(_LEAKY_SLOPE)
+
+    def forward(self, influence: torch.Tensor, neighbours: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        return self.relu(self.norm(self.conv(influence, neighbours, features)))
+
+
+class ResnetBottleneckBlock(nn.Module):
+    """KPConv's 'resnetb': unary down to C/4, KPConv, unary up to C, plus a shortcut; 'resnetb_strided' when
+    ``strided``: the KPConv and a max-pooled shortcut go from a level's points to the next coarser level's."""
+
+    def __init__(self, in_channels: int, out_channels: int, radius: float, sigma: float, strided: bool,
+                 bn_momentum: float = 0.05):
+        super().__init__()
+        middle = out_channels // 4
+        self.strided = strided
+        self.down = (UnaryBlock(in_channels, middle, bn_momentum=bn_momentum) if in_channels != middle
+                     else nn.Identity())
+        self.conv = KPConv(middle, middle, radius, sigma)
+        self.norm = nn.BatchNorm1d(middle, momentum=bn_momentum)
+        self.relu = nn.LeakyReLU(_LEAKY_SLOPE)
+        self.up = UnaryBlock(middle, out_channels, relu=False, bn_momentum=bn_momentum)
+        self.shortcut = (UnaryBlock(in_channels, out_channels, relu=False, bn_momentum=bn_momentum)
+                         if in_channels != out_channels else nn.Identity())
+
+    def forward(self, influence: torch.Tensor, neighbours: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        """Non-strided: the level's own neighbour lists; strided: the coarser level's pooling lists into this
+        level (and their influence)."""
+        hidden = self.relu(self.norm(self.conv(influence, neighbours, self.down(features))))
+        hidden = self.up(hidden)
+        shortcut = max_pool(features, neighbours) if self.strided else features
+        return self.relu(hidden + self.shortcut(shortcut))

@@ -1,0 +1,300 @@
+"""The decision model (paper Sec. 3.3, ALGORITHMS.md section 4): KPCNN over merged clouds, self-describing checkpoints,
+and fast scoring of many hypotheses of one pair.
+
+Score = softmax(v)_t where v = (v_t, v_f) are the network's two logits (column 0 = "correct"). Input features per
+point: [1, tag] (tag 1 = source, 0 = target). The merged cloud is multiplied by ``scale`` before anything else
+(paper Sec. 4.5: 0.4 for ETH-like outdoor scans), so cell sizes are in the model's units.
+
+Fast path (DecisionPairScorer): per pair, each cloud is scaled, grid-subsampled at every level in its OWN frame and
+its own neighbour lists (conv and pooling) and KD-trees are computed once. Per hypothesis only the moved source
+points and the cross-cloud neighbours are computed (source queries against the target trees in the target frame,
+target queries against the source trees in the source frame), and each query's own and cross lists are merged into
+its nearest ``cap``. This equals building the merged cloud's inputs from scratch with
+:func:`dpcr_ros.kpconv.kpcnn.prepare_merged` (the reference path, test_model.py checks it) because the model defines
+the merged cloud's levels as the union of its parts' own subsamplings (see kpcnn.py).
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+from torch import nn
+
+import dpcr_ros
+from dpcr_ros.clouds import validate_cloud
+from dpcr_ros.errors import CheckpointError, InvalidTransformError
+from dpcr_ros.kpconv import ops
+from dpcr_ros.kpconv.kpcnn import KPCNN, KPCNNBatch, KPCNNConfig, PreparedCloud, cloud_pyramid, collate
+
+CHECKPOINT_FORMAT = "dpcr-decision-model"
+CHECKPOINT_VERSION = 1
+INPUT_FEATURES = ("one", "tag")
+CORRECT_CLASS = 0  # logits are (v_t, v_f): column 0 is "the hypothesis is correct"
+
+
+@dataclass(frozen=True)
+class DecisionModelConfig:
+    """Everything needed to rebuild the model and feed it: network, scale, input features."""
+
+    network: KPCNNConfig = field(default_factory=KPCNNConfig)
+    scale: float = 1.0                      # merged cloud multiplied by this before scoring (paper: 0.4 on ETH)
+    input_features: tuple[str, ...] = INPUT_FEATURES
+
+    def __post_init__(self):
+        if not self.scale > 0:
+            raise ValueError(f"scale must be > 0, got {self.scale}")
+        if tuple(self.input_features) != INPUT_FEATURES:
+            raise ValueError(f"input features must be {INPUT_FEATURES}, got {self.input_features}")
+
+    def to_dict(self) -> dict:
+        return {"network": self.network.to_dict(), "scale": float(self.scale),
+                "input_features": list(self.input_features)}
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "DecisionModelConfig":
+        return cls(network=KPCNNConfig.from_dict(dict(values["network"])), scale=float(values["scale"]),
+                   input_features=tuple(values["input_features"]))
+
+
+def class_targets(labels: torch.Tensor) -> torch.Tensor:
+    """Dataset labels (1 = correct) -> class indices of the logits (0 = correct)."""
+    return torch.where(labels == 1, CORRECT_CLASS, 1 - CORRECT_CLASS)
+
+
+class DecisionModel(nn.Module):
+    """The KPCNN classifier of merged clouds plus its config."""
+
+    def __init__(self, config: DecisionModelConfig | None = None):
+        super().__init__()
+        self.config = config or DecisionModelConfig()
+        self.network = KPCNN(self.config.network)
+
+    def forward(self, batch: KPCNNBatch) -> torch.Tensor:
+        """Two logits (v_t, v_f) per merged cloud of the batch."""
+        return self.network(batch)
+
+    @torch.no_grad()
+    def scores(self, batch: KPCNNBatch) -> torch.Tensor:
+        """Score = softmax(v)_t per merged cloud, in [0, 1]."""
+        return torch.softmax(self.network(batch), dim=1)[:, CORRECT_CLASS]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Checkpoints
+
+
+def default_model_path() -> Path:
+    """The shipped model inside the installed package: dpcr_ros/weights/decision_kpcnn.pt."""
+    return Path(dpcr_ros.__file__).resolve().parent / "weights" / "decision_kpcnn.pt"
+
+
+def save_checkpoint(path: str | os.PathLike, model: DecisionModel, training_data: dict | None = None,
+                    validation_metrics: dict | None = None, extra: dict | None = None) -> None:
+    """Write a self-describing checkpoint atomically (temp file + os.replace).
+
+    ``extra`` holds anything else that torch.load(weights_only=True) can read back (train.py stores its optimiser,
+    scheduler, iteration and RNG state there for resuming).
+    """
+    path = Path(path)
+    network = model.config.network
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "format_version": CHECKPOINT_VERSION,
+        "package_version": dpcr_ros.__version__,
+        "config": model.config.to_dict(),
+        # the most asked-for facts, readable without rebuilding the config
+        "first_cell_m": float(network.first_cell_m),
+        "input_features": list(model.config.input_features),
+        "scale": float(model.config.scale),
+        "neighbour_caps": list(network.neighbour_caps),
+        "training_data": dict(training_data or {}),
+        "validation_metrics": dict(validation_metrics or {}),
+        "state_dict": {key: value.detach().cpu() for key, value in model.state_dict().items()},
+        "extra": dict(extra or {}),
+    }
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    temporary = path.with_name(f".{path.name}.tmp")
+    with open(temporary, "wb") as handle:
+        handle.write(buffer.getvalue())
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(temporary, path)
+
+
+def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    """Read and check a checkpoint's payload (weights_only=True); CheckpointError names the file and the problem."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # truncated zip, garbage bytes, disallowed pickle globals
+        raise CheckpointError(f"checkpoint {path} is truncated or corrupt and could not be read: {error}") from error
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise CheckpointError(f"checkpoint {path} is not a {CHECKPOINT_FORMAT} checkpoint (format = {found!r})")
+    if payload.get("format_version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"checkpoint {path} has format version {payload.get('format_version')}, this "
+                              f"dpcr_ros {dpcr_ros.__version__} reads version {CHECKPOINT_VERSION}")
+    for key in ("config", "state_dict"):
+        if key not in payload:
+            raise CheckpointError(f"checkpoint {path} lacks its {key!r} entry")
+    return payload
+
+
+def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[DecisionModel, dict]:
+    """Rebuild the model a checkpoint describes and load its weights; returns (model in eval mode, payload)."""
+    payload = read_checkpoint(path)
+    try:
+        config = DecisionModelConfig.from_dict(payload["config"])
+    except (KeyError, TypeError, ValueError) as error:
+        raise CheckpointError(f"checkpoint {path} has an invalid model config: {error}") from error
+    model = DecisionModel(config)
+    expected = model.state_dict()
+    stored = payload["state_dict"]
+    missing = sorted(set(expected) - set(stored))
+    unexpected = sorted(set(stored) - set(expected))
+    mismatched = sorted(key for key in set(expected) & set(stored)
+                        if tuple(expected[key].shape) != tuple(stored[key].shape))
+    if missing or unexpected or mismatched:
+        raise CheckpointError(f"checkpoint {path} does not match the model its config describes: missing "
+                              f"{missing[:5]}, unexpected {unexpected[:5]}, wrong shapes {mismatched[:5]}")
+    model.load_state_dict(stored)
+    return model.to(device).eval(), payload
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Scoring many hypotheses of one pair
+
+
+def _validate_hypotheses(hypotheses: np.ndarray) -> np.ndarray:
+    hypotheses = np.asarray(hypotheses, dtype=np.float64)
+    if hypotheses.ndim == 2:
+        hypotheses = hypotheses[None]
+    if hypotheses.ndim != 3 or hypotheses.shape[1:] != (4, 4):
+        raise InvalidTransformError(f"hypotheses must be a (k, 4, 4) stack, got shape {hypotheses.shape}")
+    if not np.all(np.isfinite(hypotheses)):
+        raise InvalidTransformError("hypotheses hold NaN or Inf")
+    return hypotheses
+
+
+def _shift(indices: np.ndarray, offset: int) -> np.ndarray:
+    return np.where(indices == ops.MISSING, ops.MISSING, indices + offset)
+
+
+class DecisionPairScorer:
+    """Scores hypotheses of one (source, target) pair; per-pair work done once at construction."""
+
+    def __init__(self, model: DecisionModel, source: np.ndarray, target: np.ndarray, batch_size: int = 16,
+                 device: str | torch.device = "cpu", workers: int = 1):
+        self.model, self.batch_size, self.device, self.workers = model, max(1, int(batch_size)), device, workers
+        config = model.config.network
+        scale = model.config.scale
+        self.config, self.scale = config, scale
+        self.source_levels = cloud_pyramid(validate_cloud(source, "source") * scale, config)
+        self.target_levels = cloud_pyramid(validate_cloud(target, "target") * scale, config)
+        self.source_trees = [cKDTree(points) for points in self.source_levels]
+        self.target_trees = [cKDTree(points) for points in self.target_levels]
+        self.source_own, self.target_own = [], []   # per level: (conv lists, pooling lists into the level or None)
+        for level in range(config.num_levels):
+            cap, radius = config.neighbour_caps[level], config.radius_m(level)
+            for levels, trees, own in ((self.source_levels, self.source_trees, self.source_own),
+                                       (self.target_levels, self.target_trees, self.target_own)):
+                conv = ops.knn_within(trees[level], levels[level], radius, cap, workers)
+                pool = (ops.knn_within(trees[level], levels[level + 1], radius, cap, workers)
+                        if level + 1 < config.num_levels else None)
+                own.append((conv, pool))
+        # time spent per stage of score(), seconds (benchmarks read it)
+        self.timings = {"neighbours_s": 0.0, "network_s": 0.0}
+
+    def _merged_lists(self, level: int, moved_source: np.ndarray, target_in_source: np.ndarray,
+                      source_own, target_own) -> np.ndarray:
+        """Neighbour lists of merged query points (moved source rows, then target rows; ``*_own`` their own-cloud
+        lists) into level ``level``'s merged points."""
+        cap, radius = self.config.neighbour_caps[level], self.config.radius_m(level)
+        offset = len(self.source_levels[level])  # target rows come after source rows in the union
+        cross_source = ops.knn_within(self.target_trees[level], moved_source, radius, cap, self.workers)
+        cross_target = ops.knn_within(self.source_trees[level], target_in_source, radius, cap, self.workers)
+        _, source_rows = ops.merge_neighbour_lists(source_own[0], source_own[1], cross_source[0],
+                                                   _shift(cross_source[1], offset), cap)
+        _, target_rows = ops.merge_neighbour_lists(target_own[0], _shift(target_own[1], offset), cross_target[0],
+                                                   cross_target[1], cap)
+        return ops.trim_missing_columns(np.concatenate([source_rows, target_rows]))
+
+    def prepare(self, transform: np.ndarray) -> PreparedCloud:
+        """Network inputs of the merged cloud {T P, Q} (scaled), reusing the per-pair structures."""
+        rotation, translation = transform[:3, :3], transform[:3, 3] * self.scale
+        moved = [points @ rotation.T + translation for points in self.source_levels]
+        # target points expressed in the source frame: R^T (q - t), for searching the source's own trees
+        target_in_source = [(points - translation) @ rotation for points in self.target_levels]
+        neighbours, pools = [], []
+        for level in range(self.config.num_levels):
+            source_conv, source_pool = self.source_own[level]
+            target_conv, target_pool = self.target_own[level]
+            neighbours.append(self._merged_lists(level, moved[level], target_in_source[level],
+                                                 source_conv, target_conv))
+            if source_pool is not None:
+                pools.append(self._merged_lists(level, moved[level + 1], target_in_source[level + 1],
+                                                source_pool, target_pool))
+        points = [np.concatenate([m, t]).astype(np.float32) for m, t in zip(moved, self.target_levels)]
+        tags = np.concatenate([np.ones(len(moved[0]), np.uint8), np.zeros(len(self.target_levels[0]), np.uint8)])
+        return PreparedCloud(points, neighbours, pools, tags)
+
+    def score(self, hypotheses: np.ndarray) -> np.ndarray:
+        """Score = softmax(v)_t in [0, 1] of each hypothesis ((k, 4, 4), mapping source into target)."""
+        hypotheses = _validate_hypotheses(hypotheses)
+        scores = np.zeros(len(hypotheses))
+        for start in range(0, len(hypotheses), self.batch_size):
+            began = time.perf_counter()
+            prepared = [self.prepare(transform) for transform in hypotheses[start:start + self.batch_size]]
+            batch = collate(prepared).to(self.device)
+            searched = time.perf_counter()
+            scores[start:start + len(prepared)] = self.model.scores(batch).cpu().numpy()
+            self.timings["neighbours_s"] += searched - began
+            self.timings["network_s"] += time.perf_counter() - searched
+        return scores
+
+
+class DecisionScorer:
+    """The decision model as a selection.Scorer: ``for_pair(source, target)`` -> DecisionPairScorer."""
+
+    name = "decision_kpcnn"
+
+    def __init__(self, model: DecisionModel, device: str | torch.device = "cpu", batch_size: int = 16,
+                 workers: int = 1, metadata: dict | None = None):
+        self.model = model.to(device).eval()
+        self.device, self.batch_size, self.workers = device, batch_size, workers
+        self.metadata = dict(metadata or {})
+
+    def for_pair(self, source: np.ndarray, target: np.ndarray, correspondences=None) -> DecisionPairScorer:
+        """Per-pair precomputation; correspondences are not used (the model looks only at the merged cloud)."""
+        del correspondences
+        return DecisionPairScorer(self.model, source, target, self.batch_size, self.device, self.workers)
+
+    def score_prepared(self, prepared: list[PreparedCloud]) -> np.ndarray:
+        """Scores of already prepared merged clouds (e.g. a labelled dataset), in batches."""
+        scores = []
+        for start in range(0, len(prepared), self.batch_size):
+            batch = collate(prepared[start:start + self.batch_size]).to(self.device)
+            scores.append(self.model.scores(batch).cpu().numpy())
+        return np.concatenate(scores) if scores else np.zeros(0)
+
+
+def load_decision_model(path: str | os.PathLike | None = None, device: str | torch.device = "cpu",
+                        batch_size: int = 16, workers: int = 1) -> DecisionScorer:
+    """The decision scorer of a checkpoint (default: the shipped model, default_model_path())."""
+    path = Path(path) if path is not None else default_model_path()
+    model, payload = load_checkpoint(path, device)
+    metadata = {key: payload.get(key) for key in ("package_version", "training_data", "validation_metrics",
+                                                   "first_cell_m", "scale", "neighbour_caps")}
+    metadata["path"] = str(path)
+    return DecisionScorer(model, device, batch_size, workers, metadata)

@@ -1,0 +1,192 @@
+"""KPConv ops, layers and KPCNN: subsampling, neighbour lists, invariance to point order, batching, learning."""
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial import cKDTree
+
+from dpcr_ros.kpconv import ops
+from dpcr_ros.kpconv.kpcnn import KPCNN, KPCNNConfig, cloud_pyramid, collate, count_parameters, prepare_merged, \
+    prepare_tagged
+from dpcr_ros.kpconv.layers import KPConv, global_average, kernel_points, max_pool
+
+torch.set_num_threads(1)
+
+TINY = KPCNNConfig(first_cell_m=0.1, widths=(8, 16, 32), head_width=16, neighbour_caps=(24, 24, 24))
+
+
+def corner_scene(rng: np.random.Generator, points_per_plane: int = 300, size_m: float = 1.5) -> np.ndarray:
+    """Three orthogonal planes meeting in a corner (floor and two walls), with a little noise; metres."""
+    planes = []
+    for axis in range(3):
+        plane = rng.uniform(0.0, size_m, size=(points_per_plane, 3))
+        plane[:, axis] = rng.normal(0.0, 0.003, points_per_plane)
+        planes.append(plane)
+    return np.concatenate(planes)
+
+
+def merged_sample(rng, shift_m: float = 0.0):
+    """A merged cloud of two noisy views of the same corner; the source part moved by ``shift_m`` along x."""
+    source = corner_scene(rng) + np.array([shift_m, 0.0, 0.0])
+    target = corner_scene(rng)
+    points = np.concatenate([source, target])
+    tags = np.concatenate([np.ones(len(source), np.uint8), np.zeros(len(target), np.uint8)])
+    return points, tags
+
+
+def test_kernel_points_are_fifteen_fixed_points_inside_the_conv_radius():
+    kernel = kernel_points(0.25)
+    assert kernel.shape == (15, 3)
+    assert np.allclose(kernel[0], 0.0)
+    assert np.all(np.linalg.norm(kernel, axis=1) <= 0.25)
+    assert np.array_equal(kernel, kernel_points(0.25))  # deterministic, no seed
+    assert np.allclose(kernel.mean(axis=0), 0.0, atol=1e-6)  # no preferred direction
+
+
+def test_grid_subsample_keeps_one_barycentre_per_occupied_cell(rng):
+    points = rng.uniform(0.0, 1.0, size=(2000, 3))
+    subsampled, cells = ops.grid_subsample(points, 0.25)
+    keys = np.floor(points / 0.25).astype(int)
+    assert len(subsampled) == len(np.unique(keys, axis=0))
+    for cell in range(0, len(subsampled), 7):
+        assert np.allclose(subsampled[cell], points[cells == cell].mean(axis=0))
+    shuffled, _ = ops.grid_subsample(points[rng.permutation(len(points))], 0.25)
+    assert np.allclose(np.sort(shuffled, axis=0), np.sort(subsampled, axis=0))
+
+
+def test_knn_within_returns_nearest_first_within_radius_with_missing_padding(rng):
+    supports = rng.uniform(0.0, 1.0, size=(500, 3))
+    queries = rng.uniform(0.0, 1.0, size=(50, 3))
+    distances, indices = ops.knn_within(cKDTree(supports), queries, 0.15, 10)
+    assert indices.shape == (50, 10)
+    for q in range(50):
+        true = np.linalg.norm(supports - queries[q], axis=1)
+        inside = np.sort(true[true <= 0.15])[:10]
+        found = indices[q][indices[q] != ops.MISSING]
+        assert np.allclose(np.sort(true[found]), inside)
+        assert np.all(np.diff(distances[q][np.isfinite(distances[q])]) >= 0)
+
+
+def test_merging_own_and_cross_lists_equals_searching_the_union(rng):
+    a = rng.uniform(0.0, 1.0, size=(300, 3))
+    b = rng.uniform(0.0, 1.0, size=(300, 3))
+    queries = a[:40]
+    union = np.concatenate([a, b])
+    _, direct = ops.knn_within(cKDTree(union), queries, 0.2, 12)
+    own = ops.knn_within(cKDTree(a), queries, 0.2, 12)
+    cross_d, cross_i = ops.knn_within(cKDTree(b), queries, 0.2, 12)
+    _, merged = ops.merge_neighbour_lists(*own, cross_d, np.where(cross_i == ops.MISSING, ops.MISSING, cross_i + 300),
+                                          12)
+    assert np.array_equal(np.sort(direct, axis=1), np.sort(merged, axis=1))
+
+
+def test_kpconv_output_is_invariant_to_point_and_neighbour_order(rng):
+    torch.manual_seed(0)
+    conv = KPConv(4, 6, radius=0.25, sigma=0.12)
+    supports = rng.uniform(0.0, 1.0, size=(400, 3))
+    features = torch.randn(400, 4)
+    _, lists = ops.knn_within(cKDTree(supports), supports[:30], 0.25, 20)
+    neighbours = torch.from_numpy(np.where(lists == ops.MISSING, 400, lists))
+    queries = torch.from_numpy(supports[:30]).float()
+    points = torch.from_numpy(supports).float()
+    reference = conv(conv.influence(queries, points, neighbours), neighbours, features)
+    permutation = rng.permutation(400)
+    inverse = np.argsort(permutation)  # new row of every old point
+    renamed = torch.from_numpy(np.where(lists == ops.MISSING, 400, inverse[np.maximum(lists, 0)]))
+    renamed = renamed[:, torch.randperm(renamed.shape[1])]  # neighbour order shuffled as well
+    moved_points, moved_features = points[permutation], features[permutation]
+    result = conv(conv.influence(queries, moved_points, renamed), renamed, moved_features)
+    assert torch.allclose(result, reference, atol=1e-5)
+    assert reference.abs().max() > 0  # the convolution actually saw its neighbours
+
+
+def test_shadow_neighbours_contribute_nothing(rng):
+    torch.manual_seed(0)
+    conv = KPConv(3, 5, radius=0.25, sigma=0.12)
+    points = torch.from_numpy(rng.uniform(0.0, 0.2, size=(10, 3))).float()
+    features = torch.randn(10, 3)
+    neighbours = torch.arange(10).repeat(10, 1)
+    padded = torch.cat([neighbours, torch.full((10, 7), 10)], dim=1)  # seven shadow columns
+    assert torch.allclose(conv(conv.influence(points, points, neighbours), neighbours, features),
+                          conv(conv.influence(points, points, padded), padded, features), atol=1e-6)
+    assert torch.equal(max_pool(features, padded), features.max(dim=0).values.expand(10, 3))
+
+
+def test_global_average_is_the_mean_of_each_cloud():
+    features = torch.arange(12, dtype=torch.float32).reshape(6, 2)
+    averages = global_average(features, torch.tensor([2, 4]))
+    assert torch.allclose(averages, torch.stack([features[:2].mean(0), features[2:].mean(0)]))
+
+
+def test_kpcnn_scores_a_cloud_alone_or_in_a_batch_identically(rng):
+    torch.manual_seed(0)
+    network = KPCNN(TINY).eval()
+    clouds = [prepare_tagged(*merged_sample(rng, shift), TINY) for shift in (0.0, 0.4, 1.0)]
+    with torch.no_grad():
+        alone = torch.cat([network(collate([cloud])) for cloud in clouds])
+        together = network(collate(clouds))
+        reordered = network(collate(clouds[::-1])).flip(0)
+    assert torch.allclose(alone, together, atol=1e-5)
+    assert torch.allclose(alone, reordered, atol=1e-5)
+
+
+def test_kpcnn_output_is_invariant_to_the_order_of_input_points(rng):
+    torch.manual_seed(0)
+    network = KPCNN(TINY).eval()
+    points, tags = merged_sample(rng, 0.3)
+    permutation = rng.permutation(len(points))
+    with torch.no_grad():
+        reference = network(collate([prepare_tagged(points, tags, TINY)]))
+        shuffled = network(collate([prepare_tagged(points[permutation], tags[permutation], TINY)]))
+    assert torch.allclose(reference, shuffled, atol=1e-4)
+
+
+def test_the_merged_levels_are_the_union_of_each_parts_own_subsampling(rng):
+    points, tags = merged_sample(rng, 0.05)
+    prepared = prepare_tagged(points, tags, TINY)
+    source_levels = cloud_pyramid(points[tags == 1], TINY)
+    target_levels = cloud_pyramid(points[tags == 0], TINY)
+    for level in range(TINY.num_levels):
+        expected = np.concatenate([source_levels[level], target_levels[level]]).astype(np.float32)
+        assert np.array_equal(prepared.points[level], expected)
+    assert prepared.tags.sum() == len(source_levels[0])
+
+
+def test_kpcnn_trains_to_near_zero_loss_on_a_tiny_separable_set(rng):
+    torch.manual_seed(0)
+    network = KPCNN(TINY)
+    samples = [prepare_tagged(*merged_sample(rng, shift), TINY, label=int(shift == 0.0))
+               for shift in (0.0, 0.0, 0.0, 0.0, 0.6, 0.8, 1.0, 1.2)]
+    batch = collate(samples)
+    targets = 1 - batch.labels  # class 0 = correct
+    optimiser = torch.optim.Adam(network.parameters(), lr=1e-2)
+    for _ in range(40):
+        optimiser.zero_grad()
+        loss = torch.nn.functional.cross_entropy(network(batch), targets)
+        loss.backward()
+        optimiser.step()
+    assert loss.item() < 0.05
+    network.eval()
+    with torch.no_grad():
+        assert torch.equal(network(batch).argmax(1), targets)
+
+
+def test_the_papers_network_is_expressible():
+    config = KPCNNConfig.paper()
+    network = KPCNN(config)
+    assert config.first_cell_m == 0.05 and config.widths == (64, 128, 256, 512, 1024)
+    assert 5_000_000 < count_parameters(network) < 9_000_000  # ALGORITHMS.md: about 6 M
+    assert KPCNNConfig.from_dict(config.to_dict()) == config
+
+
+def test_config_rejects_a_cap_per_level_mismatch():
+    with pytest.raises(ValueError, match="one neighbour cap per level"):
+        KPCNNConfig(widths=(8, 16), neighbour_caps=(10,))
+
+
+def test_prepare_merged_handles_an_empty_part(rng):
+    target = corner_scene(rng)
+    prepared = prepare_merged([cloud_pyramid(np.zeros((0, 3)), TINY), cloud_pyramid(target, TINY)], [1, 0], TINY)
+    with torch.no_grad():
+        logits = KPCNN(TINY).eval()(collate([prepared]))
+    assert torch.all(torch.isfinite(logits))

@@ -1,0 +1,150 @@
+"""The decision model: fast per-pair scoring equals the direct path, checkpoints round-trip and fail clearly."""
+
+import numpy as np
+import pytest
+import torch
+
+import dpcr_ros
+from dpcr_ros.clouds import voxel_downsample
+from dpcr_ros.errors import CheckpointError, InvalidTransformError
+from dpcr_ros.geometry import make_transform, perturb_transform
+from dpcr_ros.kpconv.kpcnn import KPCNNConfig, cloud_pyramid, collate, prepare_merged
+from dpcr_ros.model import DecisionModel, DecisionModelConfig, DecisionScorer, default_model_path, \
+    load_checkpoint, load_decision_model, save_checkpoint
+from dpcr_ros.selection import Scorer
+
+torch.set_num_threads(1)
+
+TINY = KPCNNConfig(first_cell_m=0.1, widths=(8, 16, 32), head_width=16, neighbour_caps=(24, 24, 24))
+
+
+def room_views(rng: np.random.Generator, points: int = 1500):
+    """Two partial noisy views of a corner room (floor + two walls + a box), and the transform source -> target."""
+    def surface():
+        parts = []
+        for axis in range(3):
+            plane = rng.uniform(0.0, 2.0, size=(points // 4, 3))
+            plane[:, axis] = 0.0
+            parts.append(plane)
+        box = rng.uniform(0.5, 0.9, size=(points // 4, 3))
+        box[np.arange(len(box)), rng.integers(0, 3, len(box))] = 0.9
+        return np.concatenate(parts + [box]) + rng.normal(0.0, 0.003, size=(points // 4 * 4, 3))
+    target = surface()
+    target = target[target[:, 0] < 1.6]
+    transform = make_transform(perturb_transform(np.eye(4), 20.0, 0.0, rng)[:3, :3], [0.3, -0.2, 0.1])
+    source_in_target = surface()
+    source_in_target = source_in_target[source_in_target[:, 1] < 1.5]
+    source = (source_in_target - transform[:3, 3]) @ transform[:3, :3]  # inverse motion: source frame
+    return source, target, transform
+
+
+def tiny_model(scale: float = 1.0) -> DecisionModel:
+    torch.manual_seed(0)
+    return DecisionModel(DecisionModelConfig(network=TINY, scale=scale)).eval()
+
+
+def direct_score(model: DecisionModel, source, target, transform) -> float:
+    """The reference path: per hypothesis, build the merged cloud's inputs from scratch."""
+    config, scale = model.config.network, model.config.scale
+    moved = [level @ transform[:3, :3].T + transform[:3, 3] * scale for level in cloud_pyramid(source * scale, config)]
+    prepared = prepare_merged([moved, cloud_pyramid(target * scale, config)], [1, 0], config)
+    return model.scores(collate([prepared])).item()
+
+
+def test_fast_pair_scoring_equals_building_every_merged_cloud_from_scratch(rng):
+    source, target, transform = room_views(rng)
+    model = tiny_model(scale=0.8)
+    hypotheses = np.stack([transform] + [perturb_transform(transform, angle, shift, rng)
+                                         for angle, shift in ((3, 0.05), (20, 0.3), (60, 1.0), (170, 2.0))])
+    fast = DecisionScorer(model, batch_size=2).for_pair(source, target).score(hypotheses)
+    direct = np.array([direct_score(model, source, target, h) for h in hypotheses])
+    assert fast.shape == (5,)
+    assert np.all((fast >= 0) & (fast <= 1))
+    assert np.allclose(fast, direct, atol=1e-5)
+    assert np.ptp(fast) > 0  # the hypotheses do change the input
+
+
+def test_the_decision_scorer_is_a_selection_scorer():
+    assert isinstance(DecisionScorer(tiny_model()), Scorer)
+
+
+def test_scoring_rejects_malformed_hypotheses(rng):
+    source, target, _ = room_views(rng, 400)
+    pair = DecisionScorer(tiny_model()).for_pair(source, target)
+    with pytest.raises(InvalidTransformError):
+        pair.score(np.zeros((3, 3, 3)))
+    with pytest.raises(InvalidTransformError):
+        pair.score(np.full((1, 4, 4), np.nan))
+
+
+def test_checkpoint_round_trips_weights_config_and_description(tmp_path, rng):
+    model = tiny_model(scale=0.4)
+    path = tmp_path / "model.pt"
+    save_checkpoint(path, model, training_data={"dataset": "synthetic", "samples": 8},
+                    validation_metrics={"average_accuracy": 0.9})
+    loaded, payload = load_checkpoint(path)
+    assert loaded.config == model.config
+    assert payload["package_version"] == dpcr_ros.__version__
+    assert payload["scale"] == 0.4 and payload["first_cell_m"] == TINY.first_cell_m
+    assert payload["input_features"] == ["one", "tag"]
+    assert payload["neighbour_caps"] == list(TINY.neighbour_caps)
+    assert payload["training_data"]["dataset"] == "synthetic"
+    assert payload["validation_metrics"]["average_accuracy"] == 0.9
+    source, target, transform = room_views(rng, 600)
+    before = DecisionScorer(model).for_pair(source, target).score(transform[None])
+    after = load_decision_model(path).for_pair(source, target).score(transform[None])
+    assert np.allclose(before, after)
+    assert not list(tmp_path.glob(".*tmp"))  # the atomic write left no temporary behind
+
+
+def test_missing_checkpoint_raises_checkpoint_error_naming_the_file(tmp_path):
+    path = tmp_path / "absent.pt"
+    with pytest.raises(CheckpointError, match="absent.pt.*does not exist"):
+        load_decision_model(path)
+
+
+def test_truncated_checkpoint_raises_checkpoint_error_naming_the_file(tmp_path):
+    path = tmp_path / "model.pt"
+    save_checkpoint(path, tiny_model())
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="model.pt.*truncated or corrupt"):
+        load_checkpoint(path)
+
+
+def test_corrupt_checkpoint_raises_checkpoint_error_naming_the_file(tmp_path):
+    path = tmp_path / "garbage.pt"
+    path.write_bytes(np.random.default_rng(1).bytes(4096))
+    with pytest.raises(CheckpointError, match="garbage.pt"):
+        load_checkpoint(path)
+
+
+def test_mismatched_checkpoint_raises_checkpoint_error_naming_the_file(tmp_path):
+    path = tmp_path / "mismatch.pt"
+    model = tiny_model()
+    save_checkpoint(path, model)
+    payload = torch.load(path, weights_only=True)
+    payload["config"]["network"]["widths"] = [8, 16, 64]  # weights no longer fit the described network
+    torch.save(payload, path)
+    with pytest.raises(CheckpointError, match="mismatch.pt.*does not match"):
+        load_checkpoint(path)
+    torch.save({"format": "something-else"}, path)
+    with pytest.raises(CheckpointError, match="mismatch.pt.*not a dpcr-decision-model"):
+        load_checkpoint(path)
+
+
+def test_default_model_path_is_inside_the_package():
+    path = default_model_path()
+    assert path.name == "decision_kpcnn.pt"
+    assert path.parent.parent == __import__("pathlib").Path(dpcr_ros.__file__).resolve().parent
+
+
+@pytest.mark.skipif(not default_model_path().is_file(), reason="the shipped model is not trained yet")
+def test_shipped_model_ranks_the_aligned_merged_cloud_above_a_misaligned_one(shared_data, shared_manifest):
+    pair = next(p for p in shared_manifest["pairs"] if p["name"] == "redkitchen_1_to_0")
+    source = voxel_downsample(np.load(shared_data / f"{pair['src']}.npy"), 0.05)
+    target = voxel_downsample(np.load(shared_data / f"{pair['tgt']}.npy"), 0.05)
+    transform_gt = np.array(pair["T_src_to_tgt"])
+    wrong = perturb_transform(transform_gt, 30.0, 1.0, np.random.default_rng(0))
+    scores = load_decision_model().for_pair(source, target).score(np.stack([transform_gt, wrong]))
+    assert scores[0] > 0.5 > scores[1]
