@@ -1,0 +1,66 @@
+"""Verifier: the whole verification of one pair (voxelise, FPFH + SC2, SVC, Algorithm 1)."""
+
+import numpy as np
+import pytest
+from rendered_views import indoor_frame_pair
+
+from dpcr_ros.errors import InvalidCloudError, NoHypothesesError
+from dpcr_ros.features import FeatureConfig
+from dpcr_ros.geometry import make_transform, perturb_transform, transform_errors
+from dpcr_ros.pipeline import STAGES, Verifier, VerifierConfig
+from dpcr_ros.selection import ChamferScorer, InlierCountScorer
+from dpcr_ros.svc import Viewpoint
+
+
+@pytest.fixture(scope="module")
+def pair():
+    return indoor_frame_pair(seed=2)
+
+
+def _config(**overrides) -> VerifierConfig:
+    # Fewer correspondences than the 8000 default keep SC2 to about a second on two cores.
+    config = VerifierConfig.indoor()
+    config.features = FeatureConfig(max_correspondences=1500)
+    config.score_threshold = np.inf  # uncalibrated baseline: score all m, take the best
+    for name, value in overrides.items():
+        setattr(config, name, value)
+    return config
+
+
+def test_end_to_end_recovers_the_ground_truth_with_inlier_count(pair):
+    verdict = Verifier(_config(accept_threshold=20.0), InlierCountScorer(0.10)).verify(
+        pair.source, pair.target, source_viewpoint=Viewpoint.pinhole(), target_viewpoint=Viewpoint.pinhole())
+    re_deg, te_m = transform_errors(verdict.transform, pair.transform_gt)
+    assert re_deg < 5.0 and te_m < 0.10
+    assert verdict.accepted and verdict.score >= 20.0
+    assert verdict.inlier_counts is not None and len(verdict.inlier_counts) == len(verdict.hypotheses)
+    assert set(verdict.timings_s) == set(STAGES)
+    assert verdict.timings_s["total"] >= sum(t for stage, t in verdict.timings_s.items() if stage != "total")
+    counts = verdict.counts
+    assert counts["hypotheses"] == len(verdict.hypotheses)
+    assert counts["scored"] == counts["after_svc"] == min(100, counts["hypotheses"] - counts["svc_rejected"]
+                                                          - counts["invalid"])
+    assert np.isfinite(verdict.selection.violation_ratios[verdict.selection.kept_indices]).all()
+
+
+def test_given_hypotheses_nan_is_invalid_and_svc_drops_the_impossible_one(pair):
+    pushed = make_transform(np.eye(3), [0.0, 0.0, -0.5]) @ pair.transform_gt  # through the target's free space
+    broken = np.full((4, 4), np.nan)
+    near_gt = perturb_transform(pair.transform_gt, 1.0, 0.02, np.random.default_rng(0))
+    hypotheses = np.stack([pushed, broken, near_gt])
+    verifier = Verifier(_config(), ChamferScorer(0.10))
+    verdict = verifier.verify(pair.source, pair.target, hypotheses, Viewpoint.pinhole(), Viewpoint.pinhole())
+    assert verdict.selection.drop_reasons == ["svc", "invalid", ""]
+    assert verdict.selection.index == 2 and verdict.inlier_counts is None
+    # Without a target viewpoint SVC is off (never guessed): the impossible pose is scored, not dropped.
+    blind = verifier.verify(pair.source, pair.target, hypotheses, Viewpoint.pinhole(), None)
+    assert blind.selection.drop_reasons == ["", "invalid", ""]
+    assert np.isnan(blind.selection.violation_ratios).all()
+
+
+def test_empty_hypothesis_list_and_empty_cloud_raise(pair):
+    verifier = Verifier(_config(), ChamferScorer(0.10))
+    with pytest.raises(NoHypothesesError):
+        verifier.verify(pair.source, pair.target, np.zeros((0, 4, 4)))
+    with pytest.raises(InvalidCloudError, match="source"):
+        verifier.verify(np.full((10, 3), np.nan), pair.target, np.eye(4)[None])
