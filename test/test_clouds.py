@@ -43,3 +43,13 @@ def test_corrupt_cloud_file_names_the_file(tmp_path):
 def test_merged_cloud_tags_source_one_target_zero():
     points, tags = merge_clouds(np.zeros((3, 3)), np.ones((2, 3)))
     assert points.shape == (5, 3) and tags.tolist() == [1, 1, 1, 0, 0]
+
+
+def test_normals_of_a_plane_are_perpendicular_and_face_the_viewpoint(rng):
+    from dpcr_ros.clouds import estimate_normals
+
+    plane = np.c_[rng.uniform(-1, 1, (2000, 2)), np.full(2000, 2.0)]  # z = 2 m, seen from the origin
+    normals = estimate_normals(plane, radius_m=0.15, max_neighbours=30)
+    np.testing.assert_allclose(np.abs(normals[:, 2]), 1.0, atol=1e-6)
+    assert (normals[:, 2] < 0).all()  # towards the sensor at the origin
+    assert (estimate_normals(plane, 0.15, 30, viewpoint=np.array([0.0, 0.0, 5.0]))[:, 2] > 0).all()
