@@ -1,0 +1,123 @@
+"""geometry_msgs <-> numpy for the node's inputs and outputs: PoseArray of hypotheses, TransformStamped, stamps.
+
+Hypothesis convention (docs/ROS_INTERFACE.md): pose i of the ``hypotheses`` PoseArray maps source-frame points into
+the target frame, p_target = R_i p_source + t_i, with the array in the front end's rank order; the PoseArray's
+frame is the target frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from builtin_interfaces.msg import Time as TimeMsg
+from geometry_msgs.msg import Pose, PoseArray, Transform, TransformStamped
+
+from dpcr_ros.errors import InvalidTransformError, NoHypothesesError
+from dpcr_ros.geometry import make_transform, quaternion_to_rotation, rotation_to_quaternion
+
+# A quaternion whose norm is off by more than this is reported (it is still normalised and used).
+_UNIT_TOLERANCE = 1e-3
+
+
+def stamp_to_ns(stamp: TimeMsg) -> int:
+    """builtin_interfaces/Time -> integer nanoseconds."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def ns_to_stamp(stamp_ns: int) -> TimeMsg:
+    """Integer nanoseconds -> builtin_interfaces/Time."""
+    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    return TimeMsg(sec=sec, nanosec=nanosec)
+
+
+@dataclass(frozen=True)
+class HypothesesFromMsg:
+    """Hypotheses read from a PoseArray, with what had to be repaired or refused."""
+
+    hypotheses: np.ndarray  # (K, 4, 4) float64; NaN-filled where the pose was refused
+    invalid: list[int]  # indices whose pose has a NaN / Inf component or a zero quaternion
+    normalised: list[int]  # indices whose quaternion was not unit (normalised and kept)
+    problems: list[str]  # one message per refused pose (first few), for logs and diagnostics
+
+
+def _pose_to_transform(pose: Pose) -> tuple[np.ndarray, bool]:
+    """(4 x 4 transform, quaternion was non-unit) of one Pose; raises InvalidTransformError for NaN / zero."""
+    translation = np.array([pose.position.x, pose.position.y, pose.position.z], dtype=np.float64)
+    quaternion = np.array([pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w],
+                          dtype=np.float64)
+    if not np.all(np.isfinite(translation)):
+        raise InvalidTransformError(f"position {translation.tolist()} holds NaN or Inf")
+    rotation = quaternion_to_rotation(quaternion)  # raises for NaN / Inf / zero norm
+    return make_transform(rotation, translation), abs(np.linalg.norm(quaternion) - 1.0) > _UNIT_TOLERANCE
+
+
+def hypotheses_from_pose_array(msg: PoseArray, max_count: int | None = None) -> HypothesesFromMsg:
+    """(K, 4, 4) hypotheses of a PoseArray, in its order (at most ``max_count``: the best-ranked first).
+
+    A pose with a non-unit quaternion is normalised; one with NaN / Inf or a zero quaternion becomes a NaN matrix,
+    which selection.check_hypotheses marks invalid, so one broken pose does not cost the whole pair. Raises
+    NoHypothesesError for an empty array and InvalidTransformError when no pose at all is usable.
+    """
+    poses = list(msg.poses)
+    if not poses:
+        raise NoHypothesesError("the hypotheses PoseArray is empty")
+    if max_count is not None:
+        poses = poses[:max_count]
+    hypotheses = np.full((len(poses), 4, 4), np.nan)
+    invalid, normalised, problems = [], [], []
+    for index, pose in enumerate(poses):
+        try:
+            hypotheses[index], non_unit = _pose_to_transform(pose)
+        except InvalidTransformError as error:
+            invalid.append(index)
+            if len(problems) < 5:
+                problems.append(f"pose {index}: {error}")
+            continue
+        if non_unit:
+            normalised.append(index)
+    if len(invalid) == len(poses):
+        raise InvalidTransformError(f"none of the {len(poses)} hypothesis poses is usable ({'; '.join(problems)})")
+    return HypothesesFromMsg(hypotheses, invalid, normalised, problems)
+
+
+def pose_array_from_hypotheses(hypotheses: np.ndarray, frame_id: str, stamp: TimeMsg | None = None) -> PoseArray:
+    """A PoseArray (frame = target frame) of a (K, 4, 4) hypothesis stack, in its order."""
+    msg = PoseArray()
+    msg.header.frame_id = frame_id
+    if stamp is not None:
+        msg.header.stamp = stamp
+    for transform in np.asarray(hypotheses, dtype=np.float64).reshape(-1, 4, 4):
+        pose = Pose()
+        pose.position.x, pose.position.y, pose.position.z = (float(v) for v in transform[:3, 3])
+        q = rotation_to_quaternion(transform[:3, :3])
+        pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = (float(v) for v in q)
+        msg.poses.append(pose)
+    return msg
+
+
+def transform_to_msg(transform: np.ndarray, frame_id: str, child_frame_id: str,
+                     stamp: TimeMsg | None = None) -> TransformStamped:
+    """TransformStamped of a 4 x 4 source -> target transform: header.frame_id = target, child_frame_id = source."""
+    msg = TransformStamped()
+    msg.header.frame_id = frame_id
+    msg.child_frame_id = child_frame_id
+    if stamp is not None:
+        msg.header.stamp = stamp
+    transform = np.asarray(transform, dtype=np.float64)
+    msg.transform.translation.x, msg.transform.translation.y, msg.transform.translation.z = (
+        float(v) for v in transform[:3, 3])
+    q = rotation_to_quaternion(transform[:3, :3])
+    (msg.transform.rotation.x, msg.transform.rotation.y, msg.transform.rotation.z,
+     msg.transform.rotation.w) = (float(v) for v in q)
+    return msg
+
+
+def transform_from_msg(msg: Transform | TransformStamped) -> np.ndarray:
+    """4 x 4 transform of a geometry_msgs Transform (or TransformStamped); raises InvalidTransformError."""
+    transform = msg.transform if isinstance(msg, TransformStamped) else msg
+    t, q = transform.translation, transform.rotation
+    translation = np.array([t.x, t.y, t.z], dtype=np.float64)
+    if not np.all(np.isfinite(translation)):
+        raise InvalidTransformError(f"translation {translation.tolist()} holds NaN or Inf")
+    return make_transform(quaternion_to_rotation(np.array([q.x, q.y, q.z, q.w])), translation)

@@ -1,0 +1,563 @@
+"""verifier_node: Decision PCR as a ROS 2 node, a thin adapter over dpcr_ros.pipeline.Verifier.
+
+Inputs (relative, remappable names): ``source_cloud``, ``target_cloud`` (sensor_msgs/PointCloud2, sensor-data QoS,
+overridable by ``qos_overrides.*`` parameters) and ``hypotheses`` (geometry_msgs/PoseArray in the target frame; pose i
+maps source points into the target frame; rank order of the front end). The three are paired by header stamp
+(sync.py); with ``target.latched`` the last target cloud is reused for every source; with ``hypotheses.generate``
+there is no hypotheses topic and FPFH + SC2 run inside.
+
+Outputs per verified pair: ``selected_transform`` (TransformStamped, frame = target, child = source, stamp of the
+inputs), ``confidence`` (Float32), ``accepted`` (Bool), ``hypothesis_scores`` (Float32MultiArray, one per input
+hypothesis, NaN where not scored), optional ``merged_cloud`` (PointCloud2 with a ``tag`` field) and a status on
+``/diagnostics`` that says why (counts, best score, latency per stage, stamp skew, consecutive rejections, reason).
+
+Threading: subscription callbacks only convert stamps and feed the synchroniser; verification runs on a worker
+thread that takes pairs from a bounded queue (oldest dropped when full), so the executor keeps serving messages
+while a pair is verified. Bad input (malformed clouds, broken poses, frame mismatches, stale or unpaired stamps, a
+missing or corrupt model file) costs only the pair it came with: a log line and a diagnostics status each.
+
+Model file policy: if the decision model cannot be loaded at start-up, the node logs an ERROR naming the path, keeps
+running, and answers each pair with an ERROR diagnostics status (and no transform); set ``fallback_scorer`` to a
+baseline name to verify with that baseline instead (diagnostics then say WARN, naming both).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import math
+import threading
+import time
+import traceback
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseArray, TransformStamped
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, qos_profile_sensor_data
+from rclpy.qos_overriding_options import QoSOverridingOptions
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import Bool, Float32, Float32MultiArray, MultiArrayDimension
+
+from dpcr_ros.clouds import merge_clouds, voxel_downsample
+from dpcr_ros.errors import DpcrError
+from dpcr_ros.geometry import make_transform, quaternion_to_rotation, transform_points
+from dpcr_ros.ros.conversions import hypotheses_from_pose_array, ns_to_stamp, stamp_to_ns, transform_to_msg
+from dpcr_ros.ros.pointcloud2 import cloud_from_msg, cloud_to_msg
+from dpcr_ros.ros.sync import Drop, Match, StampSynchronizer
+
+NODE_NAME = "verifier_node"
+SCORERS = ("decision", "inlier_count", "icp_fitness", "chamfer")
+BASELINES = SCORERS[1:]
+VIEWPOINT_MODELS = ("none", "pinhole", "spherical")
+SOURCE, TARGET, HYPOTHESES = "source", "target", "hypotheses"
+
+# Levels as ints (the message constants are 1-byte bytes objects).
+_OK, _WARN, _ERROR = (ord(DiagnosticStatus.OK), ord(DiagnosticStatus.WARN), ord(DiagnosticStatus.ERROR))
+
+
+def _float_range(low: float, high: float) -> list[FloatingPointRange]:
+    return [FloatingPointRange(from_value=float(low), to_value=float(high), step=0.0)]
+
+
+def _int_range(low: int, high: int) -> list[IntegerRange]:
+    return [IntegerRange(from_value=int(low), to_value=int(high), step=1)]
+
+
+# name -> (default, description, range or None, read_only). Ranges are enforced by rclpy on every set, so an
+# out-of-range value in a params file fails at start-up with the parameter's name, and at run time is refused.
+_PARAMETERS: dict[str, tuple[Any, str, Any, bool]] = {
+    "preset": ("indoor", "Base configuration of features / SC2 / SVC: 'indoor' (RGB-D, 5 cm voxel) or 'outdoor' "
+               "(LiDAR, 30 cm voxel)", None, True),
+    "scorer": ("decision", "Hypothesis scorer: decision (the KPConv decision model) | inlier_count | icp_fitness | "
+               "chamfer", None, True),
+    "model_path": ("", "Decision model checkpoint (.pt); empty = the model shipped with the package", None, True),
+    "fallback_scorer": ("", "Baseline used when the decision model cannot be loaded (inlier_count | icp_fitness | "
+                        "chamfer); empty = report the error on every pair instead", None, True),
+    "device": ("cpu", "Torch device for SC2 and the decision model: cpu | cuda (cuda falls back to cpu with a "
+               "warning when absent)", None, True),
+    "max_kept": (0, "Algorithm 1's m: hypotheses kept after SVC and scored; 0 = the preset's (100)",
+                 _int_range(0, 10000), False),
+    "score_threshold": (0.6, "Algorithm 1's early stop for the decision model (probability); baselines always "
+                        "score all m", _float_range(0.0, 1.0), False),
+    "accept_threshold": (0.5, "A pair is accepted when the selected score >= this: a probability for the decision "
+                         "model; the baseline's own units otherwise (inlier count, ICP fitness, -chamfer m)",
+                         _float_range(-1.0e6, 1.0e6), False),
+    "voxel_size": (0.0, "Voxel grid edge in metres for features, SVC and scoring; 0 = the preset's (0.05 indoor, "
+                   "0.30 outdoor)", _float_range(0.0, 10.0), True),
+    "scale": (0.0, "Factor applied to the merged cloud before the decision model scores it (paper: 0.4 outdoor); "
+              "0 = the checkpoint's own (the scale it was trained at)", _float_range(0.0, 100.0), True),
+    "svc.enabled": (True, "Run the sight-view constraint (needs both viewpoints; model 'none' switches it off)",
+                    None, True),
+    "hypotheses.generate": (False, "No hypotheses topic: generate hypotheses with FPFH + SC2 inside the node",
+                            None, True),
+    "hypotheses.max_count": (2000, "At most this many poses of a PoseArray are used (the best-ranked first)",
+                             _int_range(1, 100000), True),
+    "sync.slop": (0.0, "Seconds by which the stamps of source, target and hypotheses may differ; 0 = exact",
+                  _float_range(0.0, 60.0), True),
+    "sync.queue_size": (5, "Messages queued per input while waiting for partners (oldest dropped first)",
+                        _int_range(1, 1000), True),
+    "target.latched": (False, "Reuse the last target cloud (a map that changes rarely) for every source", None,
+                       True),
+    "frames.source": ("", "Expected frame_id of source clouds; empty = any", None, True),
+    "frames.target": ("", "Expected frame_id of target clouds (and of the hypotheses); empty = any", None, True),
+    "stale_stamp_limit": (0.0, "Seconds: pairs whose stamp is older than now minus this are refused; 0 = off",
+                          _float_range(0.0, 86400.0), False),
+    "pending_queue_size": (2, "Synchronised pairs waiting for the worker (oldest dropped when full)",
+                           _int_range(1, 100), True),
+    "publish_merged_cloud": (False, "Publish merged_cloud (selected transform applied, tag 1 source / 0 target)",
+                             None, False),
+    "diagnostics_period": (1.0, "Seconds between periodic input/model status messages on /diagnostics",
+                           _float_range(0.05, 3600.0), True),
+}
+for _side in ("source", "target"):
+    _PARAMETERS.update({
+        f"svc.{_side}.model": ("none", f"Sensor model of the {_side} cloud: none (unknown: SVC off) | pinhole | "
+                               "spherical", None, True),
+        f"svc.{_side}.pose": ([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0], f"Sensor pose in the {_side} cloud's frame: "
+                              "[x, y, z, qx, qy, qz, qw] (m); identity = cloud in the sensor frame", None, True),
+        f"svc.{_side}.fx": (585.0, "Pinhole focal length x, pixels", _float_range(1e-3, 1e5), True),
+        f"svc.{_side}.fy": (585.0, "Pinhole focal length y, pixels", _float_range(1e-3, 1e5), True),
+        f"svc.{_side}.cx": (320.0, "Pinhole principal point x, pixels", _float_range(-1e5, 1e5), True),
+        f"svc.{_side}.cy": (240.0, "Pinhole principal point y, pixels", _float_range(-1e5, 1e5), True),
+        f"svc.{_side}.width": (640, "Pinhole image width, pixels", _int_range(1, 100000), True),
+        f"svc.{_side}.height": (480, "Pinhole image height, pixels", _int_range(1, 100000), True),
+        f"svc.{_side}.azimuth_resolution_deg": (1.0, "Spherical bin width in azimuth, degrees",
+                                                _float_range(0.01, 90.0), True),
+        f"svc.{_side}.elevation_resolution_deg": (1.0, "Spherical bin height in elevation, degrees",
+                                                  _float_range(0.01, 90.0), True),
+    })
+
+
+@dataclass
+class _Pair:
+    """A synchronised set waiting for the worker."""
+
+    match: Match
+    received_s: float  # time.monotonic() when the set completed
+
+
+class VerifierNode(Node):
+    """The verifier node; see the module docstring. ``kwargs`` go to rclpy's Node (parameter_overrides, ...)."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        self._declare_parameters()
+        self._lock = threading.Lock()
+        self._consecutive_rejections = 0
+        self._pairs_verified = 0
+        self._pairs_refused = 0
+        self._pending_dropped = 0
+        self._last_sync_drops: list[str] = []
+        self._target_cache: tuple[int, np.ndarray] | None = None  # (id of latched msg, points)
+        self._startup_problems: list[tuple[int, str]] = []
+
+        self._preset = self._choice("preset", ("indoor", "outdoor"))
+        self._config = self._make_config()
+        self._source_viewpoint, self._target_viewpoint = self._viewpoint("source"), self._viewpoint("target")
+        self._scorer, self._scorer_name, self._scorer_error = self._make_scorer()
+        self._generate = bool(self._param("hypotheses.generate"))
+        self._max_poses = int(self._param("hypotheses.max_count"))
+        self._expected_frames = {SOURCE: self._param("frames.source"), TARGET: self._param("frames.target")}
+
+        latched = TARGET if self._param("target.latched") else None
+        streams = (SOURCE, TARGET) if self._generate else (SOURCE, TARGET, HYPOTHESES)
+        self._sync = StampSynchronizer(streams, slop_ns=int(round(self._param("sync.slop") * 1e9)),
+                                       queue_size=int(self._param("sync.queue_size")), latched=latched)
+        self._pending: collections.deque[_Pair] = collections.deque()
+        self._pending_size = int(self._param("pending_queue_size"))
+        self._wakeup = threading.Condition(self._lock)
+        self._stopping = False
+
+        reliable = QoSProfile(depth=10)
+        self._pub_transform = self.create_publisher(TransformStamped, "selected_transform", reliable)
+        self._pub_confidence = self.create_publisher(Float32, "confidence", reliable)
+        self._pub_accepted = self.create_publisher(Bool, "accepted", reliable)
+        self._pub_scores = self.create_publisher(Float32MultiArray, "hypothesis_scores", reliable)
+        self._pub_merged = self.create_publisher(PointCloud2, "merged_cloud", reliable)
+        self._pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", reliable)
+
+        overrides = QoSOverridingOptions.with_default_policies()
+        self.create_subscription(PointCloud2, "source_cloud", lambda m: self._on_input(SOURCE, m),
+                                 qos_profile_sensor_data, qos_overriding_options=overrides)
+        self.create_subscription(PointCloud2, "target_cloud", lambda m: self._on_input(TARGET, m),
+                                 qos_profile_sensor_data, qos_overriding_options=overrides)
+        if not self._generate:
+            self.create_subscription(PoseArray, "hypotheses", lambda m: self._on_input(HYPOTHESES, m),
+                                     qos_profile_sensor_data, qos_overriding_options=overrides)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._diagnostics_timer = self.create_timer(float(self._param("diagnostics_period")), self._publish_status)
+
+        self._worker = threading.Thread(target=self._work, name="verifier_worker", daemon=True)
+        self._worker.start()
+        mode = "generating hypotheses (FPFH + SC2)" if self._generate else "verifying hypotheses from 'hypotheses'"
+        self.get_logger().info(
+            f"ready: scorer {self._scorer_name}, preset {self._preset}, voxel {self._config.features.voxel_m} m, "
+            f"m = {self._config.max_kept}, SVC {'on' if self._svc_active() else 'off'}, {mode}, "
+            f"target {'latched' if latched else 'synchronised'}")
+
+    # -- parameters --------------------------------------------------------------------------------------------
+
+    def _declare_parameters(self) -> None:
+        for name, (default, description, value_range, read_only) in _PARAMETERS.items():
+            descriptor = ParameterDescriptor(description=description, read_only=read_only)
+            if value_range is not None:
+                if isinstance(value_range[0], FloatingPointRange):
+                    descriptor.floating_point_range = value_range
+                else:
+                    descriptor.integer_range = value_range
+            self.declare_parameter(name, default, descriptor)
+
+    def _param(self, name: str):
+        return self.get_parameter(name).value
+
+    def _choice(self, name: str, allowed: tuple[str, ...]) -> str:
+        value = str(self._param(name))
+        if value not in allowed:
+            fallback = allowed[0]
+            self._startup_problem(_ERROR, f"parameter {name}={value!r} is not one of {list(allowed)}; using "
+                                          f"{fallback!r}")
+            return fallback
+        return value
+
+    def _startup_problem(self, level: int, message: str) -> None:
+        self._startup_problems.append((level, message))
+        (self.get_logger().error if level == _ERROR else self.get_logger().warning)(message)
+
+    def _on_set_parameters(self, parameters) -> SetParametersResult:
+        # Ranges and read-only flags are checked by rclpy; the run-time ones are read again for every pair.
+        return SetParametersResult(successful=True)
+
+    def _make_config(self):
+        from dpcr_ros.features import FeatureConfig
+        from dpcr_ros.pipeline import VerifierConfig
+
+        config = VerifierConfig.outdoor() if self._preset == "outdoor" else VerifierConfig.indoor()
+        voxel = float(self._param("voxel_size"))
+        if voxel > 0:
+            config = dataclasses.replace(
+                config, features=FeatureConfig.for_voxel(voxel, config.features.max_correspondences))
+        device = self._choice("device", ("cpu", "cuda"))
+        if device == "cuda":
+            import torch
+
+            if not torch.cuda.is_available():
+                self._startup_problem(_WARN, "device 'cuda' requested but torch sees no CUDA device; using cpu")
+                device = "cpu"
+        return dataclasses.replace(config, device=device, use_svc=bool(self._param("svc.enabled")))
+
+    def _viewpoint(self, side: str):
+        from dpcr_ros.svc import Viewpoint
+
+        model = self._choice(f"svc.{side}.model", VIEWPOINT_MODELS)
+        if model == "none":
+            return None
+        try:
+            pose = np.asarray(self._param(f"svc.{side}.pose"), dtype=np.float64)
+            if pose.shape != (7,):
+                raise ValueError(f"svc.{side}.pose must be [x, y, z, qx, qy, qz, qw], got {pose.tolist()}")
+            pose = make_transform(quaternion_to_rotation(pose[3:]), pose[:3])
+            if model == "pinhole":
+                return Viewpoint.pinhole(pose, *(float(self._param(f"svc.{side}.{k}")) for k in ("fx", "fy", "cx", "cy")),
+                                         int(self._param(f"svc.{side}.width")), int(self._param(f"svc.{side}.height")))
+            return Viewpoint.spherical(pose, float(self._param(f"svc.{side}.azimuth_resolution_deg")),
+                                       float(self._param(f"svc.{side}.elevation_resolution_deg")))
+        except (ValueError, DpcrError) as error:
+            self._startup_problem(_ERROR, f"{side} viewpoint unusable ({error}); SVC is off")
+            return None
+
+    def _svc_active(self) -> bool:
+        return self._config.use_svc and self._source_viewpoint is not None and self._target_viewpoint is not None
+
+    def _make_scorer(self):
+        """(scorer or None, its name, the start-up error that applies to every pair or None)."""
+        name = self._choice("scorer", SCORERS)
+        if name != "decision":
+            return self._baseline(name), name, None
+        from dpcr_ros.model import default_model_path, load_decision_model
+
+        path = str(self._param("model_path")) or str(default_model_path())
+        try:
+            scorer = load_decision_model(path, self._config.device)
+            scale = float(self._param("scale"))
+            if scale > 0:
+                # The checkpoint records the scale it was trained at (model.DecisionModelConfig.scale); overriding
+                # it is for experiments, e.g. a model trained indoors run on LiDAR clouds.
+                scorer.model.config = dataclasses.replace(scorer.model.config, scale=scale)
+            return scorer, "decision", None
+        except Exception as error:  # noqa: BLE001 - a broken model file must not kill the node
+            message = f"cannot load the decision model from {path}: {type(error).__name__}: {error}"
+            fallback = str(self._param("fallback_scorer"))
+            if fallback in BASELINES:
+                self._startup_problem(_WARN, f"{message}; verifying with the fallback scorer {fallback}")
+                return self._baseline(fallback), f"{fallback} (fallback)", None
+            if fallback:
+                message += f" (fallback_scorer {fallback!r} is not one of {list(BASELINES)})"
+            self._startup_problem(_ERROR, message + "; every pair will be refused until the node is restarted "
+                                  "with a valid model_path or a fallback_scorer")
+            return None, "decision", message
+
+    def _baseline(self, name: str):
+        from dpcr_ros.selection import ChamferScorer, ICPFitnessScorer, InlierCountScorer
+
+        voxel = self._config.features.voxel_m
+        if name == "inlier_count":
+            return InlierCountScorer(inlier_threshold_m=self._config.sc2.inlier_threshold)
+        if name == "icp_fitness":
+            return ICPFitnessScorer(max_correspondence_m=2.0 * voxel)
+        return ChamferScorer(truncation_m=2.0 * voxel)
+
+    # -- inputs ------------------------------------------------------------------------------------------------
+
+    def _on_input(self, stream: str, msg) -> None:
+        """Executor thread: only stamps and the synchroniser, so subscriptions stay responsive."""
+        stamp_ns = stamp_to_ns(msg.header.stamp)
+        with self._lock:
+            matches, drops = self._sync.add(stream, stamp_ns, msg)
+            for match in matches:
+                if len(self._pending) >= self._pending_size:
+                    old = self._pending.popleft()
+                    self._pending_dropped += 1
+                    self._refuse(old.match, "worker busy: pair dropped from the pending queue "
+                                 f"(pending_queue_size {self._pending_size})", level=_WARN, locked=True)
+                self._pending.append(_Pair(match, time.monotonic()))
+                self._wakeup.notify()
+        if drops:
+            self._report_drops(drops)
+
+    def _report_drops(self, drops: list[Drop]) -> None:
+        summary = collections.Counter((d.stream, d.reason) for d in drops)
+        text = ", ".join(f"{count} {stream} ({reason})" for (stream, reason), count in summary.items())
+        self._last_sync_drops = [text] + self._last_sync_drops[:4]
+        self.get_logger().warning(
+            f"synchroniser dropped {text}; stamps within sync.slop={self._sync.slop_ns / 1e9} s are needed "
+            f"(latest dropped stamp {drops[-1].stamp_ns / 1e9:.9f} s)", throttle_duration_sec=2.0)
+
+    # -- worker ------------------------------------------------------------------------------------------------
+
+    def _work(self) -> None:
+        while True:
+            with self._wakeup:
+                while not self._pending and not self._stopping:
+                    self._wakeup.wait(timeout=0.5)
+                if self._stopping:
+                    return
+                pair = self._pending.popleft()
+            try:
+                self._verify(pair)
+            except Exception as error:  # noqa: BLE001 - the node outlives any one pair
+                self.get_logger().error(f"internal error on pair {pair.match.stamp_ns / 1e9:.9f} s: "
+                                        f"{type(error).__name__}: {error}\n{traceback.format_exc()}")
+                self._refuse(pair.match, f"internal error: {type(error).__name__}: {error}")
+
+    def _cloud(self, match: Match, stream: str) -> np.ndarray:
+        msg = match.items[stream]
+        if stream == TARGET and self._sync.latched == TARGET:
+            cached = self._target_cache
+            if cached is not None and cached[0] == id(msg):
+                return cached[1]
+            points = cloud_from_msg(msg, name="target_cloud")
+            self._target_cache = (id(msg), points)
+            return points
+        return cloud_from_msg(msg, name=f"{stream}_cloud")
+
+    def _check_frames(self, match: Match) -> None:
+        source_frame = match.items[SOURCE].header.frame_id
+        target_frame = match.items[TARGET].header.frame_id
+        for stream, frame in ((SOURCE, source_frame), (TARGET, target_frame)):
+            expected = self._expected_frames[stream]
+            if expected and frame != expected:
+                raise DpcrError(f"{stream}_cloud frame_id {frame!r} is not the expected frames.{stream} "
+                                f"{expected!r}")
+        if HYPOTHESES in match.items:
+            frame = match.items[HYPOTHESES].header.frame_id
+            if frame and target_frame and frame != target_frame:
+                raise DpcrError(f"hypotheses are in frame {frame!r} but the target cloud is in {target_frame!r}; "
+                                "poses must map source points into the target frame")
+
+    def _verify(self, pair: _Pair) -> None:
+        from dpcr_ros.pipeline import Verifier
+
+        match = pair.match
+        started = time.perf_counter()
+        queued_s = time.monotonic() - pair.received_s
+        if self._scorer is None:
+            self._refuse(match, self._scorer_error)
+            return
+        limit = float(self._param("stale_stamp_limit"))
+        age_s = (self.get_clock().now().nanoseconds - match.stamp_ns) / 1e9
+        if limit > 0 and age_s > limit:
+            self._refuse(match, f"stale stamp: the pair is {age_s:.3f} s old, more than stale_stamp_limit "
+                                f"{limit} s", level=_WARN)
+            return
+        notes: list[str] = []
+        try:
+            self._check_frames(match)
+            source = self._cloud(match, SOURCE)
+            target = self._cloud(match, TARGET)
+            hypotheses = None
+            if HYPOTHESES in match.items:
+                read = hypotheses_from_pose_array(match.items[HYPOTHESES], self._max_poses)
+                hypotheses = read.hypotheses
+                if read.invalid:
+                    notes.append(f"{len(read.invalid)} hypotheses refused ({'; '.join(read.problems)})")
+                    self.get_logger().warning(f"pair {match.stamp_ns / 1e9:.9f} s: {notes[-1]}")
+                if read.normalised:
+                    notes.append(f"{len(read.normalised)} non-unit quaternions normalised")
+                if len(match.items[HYPOTHESES].poses) > self._max_poses:
+                    notes.append(f"only the first {self._max_poses} of {len(match.items[HYPOTHESES].poses)} "
+                                 "poses used (hypotheses.max_count)")
+            convert_s = time.perf_counter() - started
+            max_kept = int(self._param("max_kept")) or self._config.max_kept
+            baseline = self._scorer_name != "decision"
+            config = dataclasses.replace(
+                self._config, max_kept=max_kept, accept_threshold=float(self._param("accept_threshold")),
+                # Baseline scores are not probabilities: Algorithm 1's early stop is off for them (selection.py).
+                score_threshold=math.inf if baseline else float(self._param("score_threshold")))
+            verdict = Verifier(config, self._scorer).verify(source, target, hypotheses,
+                                                           self._source_viewpoint, self._target_viewpoint)
+        except DpcrError as error:
+            self._refuse(match, str(error))
+            return
+        self._publish_verdict(match, verdict, source, target, notes,
+                              dict(verdict.timings_s, convert=convert_s, queue=queued_s), started)
+
+    # -- outputs -----------------------------------------------------------------------------------------------
+
+    def _publish_verdict(self, match, verdict, source, target, notes, timings_s, started) -> None:
+        selection = verdict.selection
+        stamp = ns_to_stamp(match.stamp_ns)
+        source_frame = match.items[SOURCE].header.frame_id
+        target_frame = match.items[TARGET].header.frame_id
+        scores = Float32MultiArray()
+        scores.layout.dim = [MultiArrayDimension(label="hypotheses", size=len(selection.scores),
+                                                 stride=len(selection.scores))]
+        scores.data = np.asarray(selection.scores, dtype=np.float32).tolist()
+        self._pub_scores.publish(scores)
+        self._pub_confidence.publish(Float32(data=float(selection.score)))
+        self._pub_accepted.publish(Bool(data=bool(verdict.accepted)))
+        if selection.transform is not None:
+            if self._param("publish_merged_cloud"):
+                voxel = self._config.features.voxel_m
+                points, tags = merge_clouds(transform_points(selection.transform, voxel_downsample(source, voxel)),
+                                            voxel_downsample(target, voxel))
+                self._pub_merged.publish(cloud_to_msg(points, target_frame, stamp, tags))
+            self._pub_transform.publish(transform_to_msg(selection.transform, target_frame, source_frame, stamp))
+        with self._lock:
+            self._pairs_verified += 1
+            self._consecutive_rejections = 0 if verdict.accepted else self._consecutive_rejections + 1
+            rejections = self._consecutive_rejections
+        total_s = time.perf_counter() - started
+        if verdict.accepted:
+            level, message = _OK, f"accepted hypothesis {selection.index} with score {selection.score:.4g}"
+        elif selection.index is None:
+            level, message = _WARN, ("rejected: no hypothesis left to score "
+                                     f"({verdict.counts.get('svc_rejected', 0)} removed by SVC, "
+                                     f"{verdict.counts.get('invalid', 0)} invalid)")
+        else:
+            level, message = _WARN, (f"rejected: best score {selection.score:.4g} < accept_threshold "
+                                     f"{self._param('accept_threshold')}")
+        if self._scorer_name.endswith("(fallback)"):
+            level = max(level, _WARN)
+            message += f" [scorer {self._scorer_name}: the decision model did not load]"
+        if notes:
+            message += "; " + "; ".join(notes)
+        values = {
+            "stamp": f"{match.stamp_ns / 1e9:.9f}", "source_frame": source_frame, "target_frame": target_frame,
+            "scorer": self._scorer_name, "accepted": str(bool(verdict.accepted)),
+            "selected_index": str(selection.index), "best_score": f"{selection.score:.6g}",
+            "accept_threshold": str(self._param("accept_threshold")), "early_stopped": str(selection.early_stopped),
+            "source_points": str(len(source)), "target_points": str(len(target)),
+            "stamp_skew_s": f"{match.skew_ns / 1e9:.9f}", "consecutive_rejections": str(rejections),
+            "rejection_reason": "" if verdict.accepted else message,
+        }
+        values.update({f"count_{key}": str(value) for key, value in verdict.counts.items()})
+        values.update({f"latency_{stage}_s": f"{seconds:.6f}" for stage, seconds in timings_s.items()})
+        values["latency_node_s"] = f"{total_s:.6f}"
+        self._publish_diagnostic(level, message, values)
+        self.get_logger().info(f"pair {match.stamp_ns / 1e9:.9f} s: {message} "
+                               f"({verdict.counts.get('hypotheses', 0)} in, {verdict.counts.get('after_svc', 0)} "
+                               f"after SVC, {verdict.counts.get('scored', 0)} scored, {total_s:.3f} s)")
+
+    def _refuse(self, match: Match, reason: str, level: int = _ERROR, locked: bool = False) -> None:
+        """A pair that could not be verified: a log line and a diagnostics status; nothing else is published."""
+        if locked:
+            self._pairs_refused += 1
+            self._consecutive_rejections += 1
+            rejections = self._consecutive_rejections
+        else:
+            with self._lock:
+                self._pairs_refused += 1
+                self._consecutive_rejections += 1
+                rejections = self._consecutive_rejections
+        frames = {stream: getattr(getattr(item, "header", None), "frame_id", "") for stream, item in
+                  match.items.items()}
+        values = {"stamp": f"{match.stamp_ns / 1e9:.9f}", "accepted": "False", "rejection_reason": reason,
+                  "consecutive_rejections": str(rejections), "stamp_skew_s": f"{match.skew_ns / 1e9:.9f}",
+                  "scorer": self._scorer_name}
+        values.update({f"{stream}_frame": frame for stream, frame in frames.items()})
+        self._publish_diagnostic(level, f"pair refused: {reason}", values)
+        log = self.get_logger().error if level == _ERROR else self.get_logger().warning
+        log(f"pair {match.stamp_ns / 1e9:.9f} s refused: {reason}")
+
+    def _publish_diagnostic(self, level: int, message: str, values: dict[str, str], name: str = "verification"):
+        status = DiagnosticStatus(level=bytes([level]), name=f"{self.get_name()}: {name}", message=message,
+                                  hardware_id=self.get_fully_qualified_name())
+        status.values = [KeyValue(key=key, value=str(value)) for key, value in values.items()]
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status = [status]
+        self._pub_diagnostics.publish(array)
+
+    def _publish_status(self) -> None:
+        """Periodic status of the inputs (synchroniser drops, queue) and of the scorer (start-up problems)."""
+        with self._lock:
+            drops = dict(self._sync.drops)
+            pending = self._sync.pending()
+            values = {"pairs_verified": str(self._pairs_verified), "pairs_refused": str(self._pairs_refused),
+                      "pending_pairs": str(len(self._pending)), "pending_dropped": str(self._pending_dropped),
+                      "consecutive_rejections": str(self._consecutive_rejections)}
+        values.update({f"sync_dropped_{reason}": str(count) for reason, count in drops.items()})
+        values.update({f"sync_queued_{stream}": str(count) for stream, count in pending.items()})
+        values["scorer"] = self._scorer_name
+        level, message = _OK, "inputs pairing"
+        if drops:
+            level, message = _WARN, f"synchroniser dropped {sum(drops.values())} messages: " + (
+                self._last_sync_drops[0] if self._last_sync_drops else "")
+        if self._startup_problems:
+            level = max(level, max(lvl for lvl, _ in self._startup_problems))
+            message = "; ".join(text for _, text in self._startup_problems) + "; " + message
+        self._publish_diagnostic(level, message, values, name="status")
+
+    def destroy_node(self) -> None:
+        with self._wakeup:
+            self._stopping = True
+            self._wakeup.notify_all()
+        self._worker.join(timeout=5.0)
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> None:
+    """Console script ``verifier_node`` (ros2 run dpcr_ros verifier_node --ros-args --params-file ...)."""
+    rclpy.init(args=args)
+    node = VerifierNode()
+    executor = MultiThreadedExecutor(num_threads=2)
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        if rclpy.ok():
+            rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()
