@@ -1,0 +1,198 @@
+"""``register``: register two cloud files with FPFH + SC2 (+ SVC + a scorer) and print the verdict.
+
+    register source.ply target.ply --preset indoor --scorer decision --json verdict.json
+
+Reads .ply / .pcd / .npy / .npz (clouds.load_cloud), runs ``pipeline.Verifier`` (voxel grid, FPFH, matching,
+SC2-PCR, SVC, Algorithm 1 over the chosen scorer) and prints the selected transform (source -> target), its score,
+whether it is accepted, and the seconds spent in each stage. SVC needs the sensor viewpoint of each cloud; this
+command assumes each cloud is expressed in its own sensor frame (the 3DMatch fragment / KITTI scan convention:
+sensor at the origin, a pinhole camera looking along +z indoors, a spinning LiDAR outdoors). When that is not true,
+pass ``--no-svc``: an unknown viewpoint must switch SVC off rather than be guessed (ALGORITHMS.md section 3).
+Exit status: 0 when a hypothesis was selected, 1 when none survived, 2 on bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dpcr_ros.errors import DpcrError
+
+SCORERS = ("inlier_count", "icp_fitness", "chamfer", "decision")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="register", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("source", type=Path, help="source cloud file (.ply, .pcd, .npy, .npz), metres")
+    parser.add_argument("target", type=Path, help="target cloud file")
+    parser.add_argument("--preset", choices=("indoor", "outdoor"), default="indoor",
+                        help="indoor: 3DMatch-like RGB-D fragments (5 cm voxel); outdoor: KITTI-like scans (30 cm)")
+    parser.add_argument("--voxel", type=float, default=None, metavar="M",
+                        help="voxel size in metres (FPFH radii scale with it); default: the preset's")
+    parser.add_argument("--scorer", choices=SCORERS, default="inlier_count",
+                        help="how Algorithm 1 scores hypotheses: SC2 inlier count, ICP fitness, truncated chamfer, "
+                             "or the decision model")
+    parser.add_argument("--model", type=Path, default=None,
+                        help="decision model checkpoint for --scorer decision (default: the shipped model)")
+    parser.add_argument("--no-svc", action="store_true", help="switch the sight-view constraint off")
+    parser.add_argument("--max-kept", type=int, default=None, metavar="M",
+                        help="hypotheses kept after SVC and scored (the paper's m); default: the preset's")
+    parser.add_argument("--transform-gt", type=Path, default=None, metavar="FILE",
+                        help="optional 4 x 4 ground truth (.npy or text) to print RE / TE against")
+    parser.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the verdict as JSON")
+    parser.add_argument("--device", default="cpu", help="torch device for SC2 and the decision model (cpu, cuda)")
+    return parser
+
+
+def _verifier_config(args: argparse.Namespace):
+    from dpcr_ros.features import FeatureConfig
+    from dpcr_ros.pipeline import VerifierConfig
+
+    config = VerifierConfig.outdoor() if args.preset == "outdoor" else VerifierConfig.indoor()
+    changes: dict = {"device": args.device, "use_svc": not args.no_svc}
+    if args.voxel is not None:
+        if not (math.isfinite(args.voxel) and args.voxel > 0):
+            raise DpcrError(f"--voxel must be a distance > 0 m, got {args.voxel}")
+        changes["features"] = FeatureConfig.for_voxel(args.voxel, config.features.max_correspondences)
+    if args.max_kept is not None:
+        changes["max_kept"] = args.max_kept
+    if args.scorer != "decision":
+        # Rule-based scores are not calibrated probabilities: score all m, take the best (ARCHITECTURE.md).
+        changes["score_threshold"] = math.inf
+    return dataclasses.replace(config, **changes)
+
+
+def _scorer(args: argparse.Namespace, config):
+    """The scorer named on the command line; distances follow the preset's inlier threshold."""
+    from dpcr_ros import selection
+
+    threshold_m = config.sc2.inlier_threshold
+    if args.scorer == "inlier_count":
+        return selection.InlierCountScorer(threshold_m)
+    if args.scorer == "icp_fitness":
+        return selection.ICPFitnessScorer(threshold_m)
+    if args.scorer == "chamfer":
+        return selection.ChamferScorer(threshold_m)
+    from dpcr_ros.model import load_decision_model  # imported only when asked: it pulls in the KPConv model
+
+    return load_decision_model(args.model, device=args.device)
+
+
+def _viewpoints(args: argparse.Namespace):
+    if args.no_svc:
+        return None, None
+    from dpcr_ros.svc import Viewpoint
+
+    make = Viewpoint.spherical if args.preset == "outdoor" else Viewpoint.pinhole
+    return make(), make()
+
+
+def _load_transform(path: Path) -> np.ndarray:
+    from dpcr_ros.geometry import validate_transform
+
+    try:
+        matrix = np.load(path, allow_pickle=False) if path.suffix == ".npy" else np.loadtxt(path)
+    except (OSError, ValueError) as error:
+        raise DpcrError(f"ground truth {path} could not be read: {error}") from error
+    return validate_transform(np.asarray(matrix, dtype=np.float64).reshape(-1)[:16].reshape(4, 4)
+                              if np.size(matrix) == 16 else matrix, name=f"ground truth in {path}")
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Load, verify, and return the report (a JSON-ready dict)."""
+    from dpcr_ros.clouds import load_cloud
+    from dpcr_ros.pipeline import Verifier
+
+    config = _verifier_config(args)
+    started = time.perf_counter()
+    source, target = load_cloud(args.source), load_cloud(args.target)
+    load_s = time.perf_counter() - started
+    scorer = _scorer(args, config)
+    source_viewpoint, target_viewpoint = _viewpoints(args)
+    verdict = Verifier(config, scorer).verify(source, target, source_viewpoint=source_viewpoint,
+                                              target_viewpoint=target_viewpoint)
+    selection = verdict.selection
+    index = selection.index
+    report = {
+        "source": str(args.source), "target": str(args.target), "preset": args.preset,
+        "voxel_m": config.features.voxel_m, "scorer": getattr(scorer, "name", args.scorer),
+        "svc": config.use_svc and source_viewpoint is not None,
+        "points": {"source": int(len(source)), "target": int(len(target))},
+        "selected_index": index,
+        "transform": None if selection.transform is None else np.asarray(selection.transform).tolist(),
+        "score": None if not math.isfinite(selection.score) else float(selection.score),
+        # The accept threshold is a calibrated probability: it means something for the decision model only.
+        "accepted": bool(verdict.accepted) if args.scorer == "decision" else None,
+        "inlier_count": (None if index is None or verdict.inlier_counts is None
+                         else int(verdict.inlier_counts[index])),
+        "early_stopped": bool(selection.early_stopped),
+        "counts": {key: int(value) for key, value in verdict.counts.items()},
+        "timings_s": {"load": load_s, **{key: float(value) for key, value in verdict.timings_s.items()}},
+    }
+    if args.transform_gt is not None and selection.transform is not None:
+        from dpcr_ros.geometry import transform_errors
+
+        re_deg, te_m = transform_errors(selection.transform, _load_transform(args.transform_gt))
+        report["re_deg"], report["te_m"] = float(re_deg), float(te_m)
+    return report
+
+
+def _decision_text(accepted: bool | None) -> str:
+    if accepted is None:
+        return "no accept decision (the score of a rule-based scorer is not calibrated)"
+    return "ACCEPTED" if accepted else "REJECTED (score below the accept threshold)"
+
+
+def format_report(report: dict) -> str:
+    lines = [f"source {report['source']} ({report['points']['source']} points) -> target {report['target']} "
+             f"({report['points']['target']} points); preset {report['preset']}, voxel {report['voxel_m']:.3f} m, "
+             f"scorer {report['scorer']}, SVC {'on' if report['svc'] else 'off'}"]
+    counts = report["counts"]
+    lines.append(f"hypotheses {counts.get('hypotheses', 0)}, invalid {counts.get('invalid', 0)}, "
+                 f"rejected by SVC {counts.get('svc_rejected', 0)}, kept {counts.get('after_svc', 0)}, "
+                 f"scored {counts.get('scored', 0)}")
+    if report["transform"] is None:
+        lines.append("no hypothesis survived: nothing selected")
+    else:
+        lines.append(f"selected hypothesis #{report['selected_index']} (SC2 inliers {report['inlier_count']}), "
+                     f"score {report['score']}, {_decision_text(report['accepted'])}"
+                     f"{' (early stop)' if report['early_stopped'] else ''}")
+        lines.append("transform (source -> target):")
+        lines += ["  " + " ".join(f"{value:+.6f}" for value in row) for row in report["transform"]]
+    if "re_deg" in report:
+        lines.append(f"against ground truth: RE {report['re_deg']:.3f} deg, TE {report['te_m'] * 100:.2f} cm")
+    lines.append("seconds per stage: " + ", ".join(f"{stage} {seconds:.3f}"
+                                                   for stage, seconds in report["timings_s"].items()))
+    return "\n".join(lines)
+
+
+def _write_json(path: Path, report: dict) -> None:
+    temporary = path.with_name(f".{path.name}.tmp")
+    temporary.write_text(json.dumps(report, indent=2) + "\n")
+    os.replace(temporary, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        report = run(args)
+    except DpcrError as error:
+        print(f"register: error: {error}", file=sys.stderr)
+        return 2
+    print(format_report(report))
+    if args.json is not None:
+        _write_json(args.json, report)
+    return 0 if report["transform"] is not None else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

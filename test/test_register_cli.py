@@ -1,0 +1,66 @@
+"""The ``register`` console script end to end on two small cloud files written by the test."""
+
+import json
+
+import numpy as np
+import pytest
+
+from dpcr_ros.clouds import save_cloud
+from dpcr_ros.cli.register import main
+from dpcr_ros.geometry import transform_errors
+from synthetic_scene import make_pair
+
+
+@pytest.fixture(scope="module")
+def cloud_files(tmp_path_factory):
+    pair = make_pair(0, voxel_m=0.04)
+    folder = tmp_path_factory.mktemp("clouds")
+    save_cloud(folder / "source.ply", pair.source)
+    np.save(folder / "target.npy", pair.target)
+    np.save(folder / "transform_gt.npy", pair.transform_gt)
+    return folder, pair.transform_gt
+
+
+def test_register_recovers_the_pose_and_writes_json(cloud_files, capsys):
+    folder, transform_gt = cloud_files
+    out = folder / "verdict.json"
+    status = main([str(folder / "source.ply"), str(folder / "target.npy"), "--voxel", "0.08", "--no-svc",
+                   "--transform-gt", str(folder / "transform_gt.npy"), "--json", str(out)])
+    assert status == 0
+    printed = capsys.readouterr().out
+    assert "transform (source -> target)" in printed and "seconds per stage" in printed and "sc2" in printed
+    report = json.loads(out.read_text())
+    re_deg, te_m = transform_errors(np.array(report["transform"]), transform_gt)
+    assert re_deg < 2.0 and te_m < 0.05
+    assert np.isclose(report["re_deg"], re_deg)
+    assert report["scorer"] == "inlier_count" and report["accepted"] is None and report["svc"] is False
+    assert set(report["timings_s"]) >= {"load", "features", "matching", "sc2", "scoring", "total"}
+    assert report["counts"]["hypotheses"] > 10
+
+
+def test_register_with_chamfer_scorer_and_svc_runs(cloud_files, capsys):
+    folder, _ = cloud_files
+    status = main([str(folder / "source.ply"), str(folder / "target.npy"), "--voxel", "0.08",
+                   "--scorer", "chamfer", "--max-kept", "20"])
+    printed = capsys.readouterr().out
+    assert status in (0, 1)  # SVC with assumed viewpoints may reject everything on a non-sensor-frame scene
+    assert "scorer chamfer, SVC on" in printed
+
+
+def test_missing_file_is_a_clear_error(tmp_path, capsys):
+    status = main([str(tmp_path / "absent.ply"), str(tmp_path / "absent.npy")])
+    assert status == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_bad_voxel_is_a_clear_error(cloud_files, capsys):
+    folder, _ = cloud_files
+    status = main([str(folder / "source.ply"), str(folder / "target.npy"), "--voxel", "-1"])
+    assert status == 2
+    assert "--voxel" in capsys.readouterr().err
+
+
+def test_unknown_scorer_is_refused_by_the_parser(cloud_files):
+    folder, _ = cloud_files
+    with pytest.raises(SystemExit):
+        main([str(folder / "source.ply"), str(folder / "target.npy"), "--scorer", "magic"])
