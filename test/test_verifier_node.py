@@ -484,3 +484,27 @@ def test_node_in_a_separate_process_answers_a_good_pair(context, pair):
         probe.destroy_node()
         output = stop_process(process)
     assert "ready: scorer chamfer" in output
+
+
+def test_large_best_effort_clouds_reach_a_node_process_with_the_shipped_profile():
+    """>1 MB best-effort clouds between two processes: Fast DDS's default transports lose most of them
+    (benchmarks/bench_dds_large_clouds.py), config/fastdds_large_clouds.xml gets every one through."""
+    import json
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    env = {"FASTRTPS_DEFAULT_PROFILES_FILE": str(root / "config" / "fastdds_large_clouds.xml")}
+    process = start_node_process(CHAMFER, extra_args=["-r", "__ns:=/large"], env=env)
+    try:
+        probe = subprocess.run([sys.executable, str(root / "test" / "probe_process.py"), "--namespace", "large",
+                                "--points-per-face", "26000", "--pairs", "3", "--best-effort", "--timeout", "60"],
+                               env={**os.environ, **env}, capture_output=True, text=True, timeout=120)
+    finally:
+        output = stop_process(process)
+    assert probe.returncode == 0, probe.stderr[-2000:]
+    result = json.loads(probe.stdout.strip().splitlines()[-1])
+    assert result["discovered"], output[-2000:]
+    assert result["source_bytes"] > 1_000_000 and result["target_bytes"] > 1_000_000
+    assert result["answered"] == 3, output[-2000:]
+    assert all(re_deg < 0.5 and te_m < 0.005 for re_deg, te_m in result["errors"])
