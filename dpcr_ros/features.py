@@ -109,7 +109,7 @@ def match_features(source_features: np.ndarray, target_features: np.ndarray, max
     if source_indices.size > max_correspondences:
         rng = np.random.default_rng(0) if rng is None else rng
         source_indices = np.sort(rng.choice(source_indices, size=max_correspondences, replace=False))
-    _, target_indices = cKDTree(target_features).query(source_features[source_indices], k=1)
+    _, target_indices = cKDTree(target_features).query(source_features[source_indices], k=1, workers=-1)
     return np.stack([source_indices, np.asarray(target_indices, dtype=np.int64)], axis=1).astype(np.int64)
 
 
