@@ -40,11 +40,16 @@ def kernel_points(radius: float) -> np.ndarray:
 
 def kernel_influence(queries: torch.Tensor, supports: torch.Tensor, neighbours: torch.Tensor,
                      kernel: torch.Tensor, sigma: float) -> torch.Tensor:
-    """Linear influence max(0, 1 - ||y_h - x - k_k|| / sigma) of every neighbour h on every kernel point k:
-    (M, H, K), zero for the shadow. Pure geometry (no gradient), so one level's convolutions share it."""
+    """Linear influence max(0, 1 - ||y_h - x - k_k|| / sigma) of every neighbour h on every kernel point k of every
+    query x: (M, H, K), zero for shadow neighbours. Pure geometry (no gradient), so one level's convs share it.
+
+    Dense on purpose: only ~7 % of the entries are nonzero, but on a CPU a gather + index_add over the nonzero
+    entries measured 1.3-2.7x slower (forward + backward) than the dense batched matmul.
+    """
     with torch.no_grad():
         shadow = torch.full((1, 3), _SHADOW_COORDINATE, dtype=supports.dtype, device=supports.device)
-        offsets = torch.cat([supports, shadow])[neighbours] - queries[:, None, :]    # (M, H, 3)
+        offsets = torch.cat([supports, shadow]).index_select(0, neighbours.reshape(-1))
+        offsets = offsets.reshape(*neighbours.shape, 3) - queries[:, None, :]           # (M, H, 3)
         # squared distances via |o|^2 - 2 o.k + |k|^2, in place, without an (M, H, K, 3) temporary
         influence = (offsets @ (-2.0 * kernel.T)).add_((kernel * kernel).sum(-1))
         influence.add_((offsets * offsets).sum(-1, keepdim=True))
@@ -73,17 +78,18 @@ class KPConv(nn.Module):
     def forward(self, influence: torch.Tensor, neighbours: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
         """influence (M, H, K), neighbours (M, H) with shadow N, features (N, C_in) -> (M, C_out)."""
         padded = torch.cat([features, features.new_zeros((1, features.shape[1]))])  # shadow feature 0
-        weighted = influence.transpose(1, 2) @ padded[neighbours]                  # (M, K, C_in)
+        # index_select rather than fancy indexing: its backward is a fast index_add, not an index_put
+        gathered = padded.index_select(0, neighbours.reshape(-1)).reshape(*neighbours.shape, -1)   # (M, H, C_in)
+        weighted = influence.transpose(1, 2) @ gathered                                             # (M, K, C_in)
         return weighted.reshape(len(neighbours), -1) @ self.weights.reshape(-1, self.out_channels)
 
 
 def max_pool(features: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
-    """Max of each query's neighbour features (M, C); shadow entries are ignored (a query always has a neighbour:
-    its own cell's points lie within the pooling radius)."""
+    """Max of each query's neighbour features (M, C); shadow entries are ignored. Every pooling query has a real
+    neighbour (the points of its own coarse cell lie within the pooling radius), so the -inf padding never wins."""
     padded = torch.cat([features, torch.full((1, features.shape[1]), -torch.inf, dtype=features.dtype,
                                              device=features.device)])
-    pooled = padded[neighbours].amax(dim=1)
-    return torch.where(torch.isinf(pooled), torch.zeros_like(pooled), pooled)
+    return padded.index_select(0, neighbours.reshape(-1)).reshape(*neighbours.shape, -1).amax(dim=1)
 
 
 def global_average(features: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
@@ -140,8 +146,8 @@ class ResnetBottleneckBlock(nn.Module):
                          if in_channels != out_channels else nn.Identity())
 
     def forward(self, influence: torch.Tensor, neighbours: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-        """Non-strided: the level's own neighbour lists; strided: the coarser level's pooling lists into this
-        level (and their influence)."""
+        """Non-strided: the level's own neighbour lists and influence; strided: the coarser level's pooling lists
+        into this level and their influence."""
         hidden = self.relu(self.norm(self.conv(influence, neighbours, self.down(features))))
         hidden = self.up(hidden)
         shortcut = max_pool(features, neighbours) if self.strided else features

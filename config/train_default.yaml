@@ -1,0 +1,45 @@
+# Training config of the decision model (dpcr_ros.train; paper Sec. 3.3 / ALGORITHMS.md section 4).
+# Every key can be overridden on the command line: train --data DIR --out RUN --set key=value (model.key=value nests).
+
+# data and split
+seed: 0                      # fixes the 80 / 20 split (by source pair), batch order and augmentation
+validation_fraction: 0.2
+
+# schedule: epochs over the training split, optionally capped by a number of optimiser steps (0 = no cap)
+epochs: 4
+max_iterations: 0
+batch_size: 8
+learning_rate: 0.002         # AdamW, decayed exponentially to final_learning_rate_fraction over the run
+final_learning_rate_fraction: 0.05
+weight_decay: 0.0001
+grad_clip: 10.0
+
+# class balance (the paper's set is 1 : 3.7 correct : wrong): weighted_loss | sampler | none
+balance: weighted_loss
+
+# augmentation of the whole merged cloud: rotation z | so3 | none, scale in [1 - scaling, 1 + scaling], jitter (m)
+rotation: z
+scaling: 0.05
+jitter_m: 0.003
+
+# resumable checkpoints (RUN/last.pt) every N optimiser steps; best.pt by best_metric on the validation split
+checkpoint_every: 50
+best_metric: average_accuracy  # the paper's "average": accuracy over all validation samples
+
+# machine
+num_workers: 1               # DataLoader workers computing subsampling + neighbours
+threads: 2                   # torch threads per process
+device: auto                 # auto | cpu | cuda | cuda:N
+
+# neighbour caps per level, calibrated on training samples (KPConv keeps ~90 % of neighbourhoods untouched)
+calibration_samples: 100
+cap_percentile: 90.0
+
+# network (KPCNN): the paper's is first_cell_m 0.05, widths [64, 128, 256, 512, 1024], head_width 1024;
+# this smaller default trains on 2 CPU cores. scale multiplies the merged cloud first (paper: 0.4 on ETH).
+model:
+  first_cell_m: 0.06
+  widths: [32, 64, 128, 256]
+  head_width: 256
+  blocks_per_level: 2
+  scale: 1.0

@@ -1,0 +1,429 @@
+"""`train`: train the decision model on a Decision PCR dataset (paper Sec. 3.3; ALGORITHMS.md sections 4-5).
+
+    train --data DATASET_DIR --out RUN_DIR [--config config/train_default.yaml] [--set key=value ...]
+    torchrun --nproc_per_node 2 -m dpcr_ros.train --data ... --out ...       (DistributedDataParallel)
+
+One readable loop: split (80 / 20 by source pair, seeded), augment (rotation of the whole merged cloud, small scaling,
+jitter), class balance (weighted loss or balanced sampler: the paper's set is 1 : 3.7 correct : wrong), forward, loss,
+step, a checkpoint every N iterations (model + optimiser + scheduler + position + RNG, atomically) so a killed run
+resumes where it stopped, the paper's Table 1 metrics on the validation split after every epoch (metrics.csv /
+metrics.json, printed as a table), and the best checkpoint kept as best.pt. Augmentation and batch order are pure
+functions of (seed, epoch, sample), so a resumed run reaches the same final state as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+
+from dpcr_ros.data.shards import MergedCloudDataset
+from dpcr_ros.errors import CheckpointError, DatasetError
+from dpcr_ros.kpconv import ops
+from dpcr_ros.kpconv.kpcnn import KPCNNConfig, PreparedCloud, collate, prepare_tagged
+from dpcr_ros.model import DecisionModel, DecisionModelConfig, class_targets, read_checkpoint, save_checkpoint
+
+DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "config" / "train_default.yaml"
+
+
+@dataclass
+class TrainConfig:
+    """Training settings; lengths in metres, angles in degrees."""
+
+    data: str = ""
+    out: str = "runs/decision_kpcnn"
+    seed: int = 0
+    validation_fraction: float = 0.2
+    epochs: int = 4
+    max_iterations: int = 0              # stop after this many optimiser steps in all (0: no limit)
+    batch_size: int = 8
+    learning_rate: float = 2e-3
+    final_learning_rate_fraction: float = 0.05  # exponential decay to this fraction over the whole run
+    weight_decay: float = 1e-4
+    grad_clip: float = 10.0
+    balance: str = "weighted_loss"       # weighted_loss | sampler | none
+    rotation: str = "z"                  # z | so3 | none: random rotation of the whole merged cloud
+    scaling: float = 0.05                # uniform scale factor in [1 - s, 1 + s]
+    jitter_m: float = 0.003              # Gaussian noise per point (model units)
+    checkpoint_every: int = 50           # iterations between resumable checkpoints
+    num_workers: int = 1                 # DataLoader workers preparing neighbour structures
+    threads: int = 2                     # torch intra-op threads per process
+    device: str = "auto"                 # auto | cpu | cuda | cuda:N
+    calibration_samples: int = 100       # merged clouds measured to calibrate the neighbour caps
+    cap_percentile: float = 90.0         # KPConv keeps ~90 % of neighbourhoods untouched
+    model: dict = field(default_factory=lambda: {"first_cell_m": 0.06, "widths": [32, 64, 128, 256],
+                                                 "head_width": 256, "blocks_per_level": 2, "scale": 1.0})
+    best_metric: str = "average_accuracy"
+
+    def check(self) -> None:
+        if self.balance not in ("weighted_loss", "sampler", "none"):
+            raise ValueError(f"balance must be weighted_loss, sampler or none, got {self.balance!r}")
+        if self.rotation not in ("z", "so3", "none"):
+            raise ValueError(f"rotation must be z, so3 or none, got {self.rotation!r}")
+        if not 0.0 < self.validation_fraction < 1.0:
+            raise ValueError(f"validation_fraction must be in (0, 1), got {self.validation_fraction}")
+
+
+def load_config(path: str | os.PathLike | None, overrides: list[str]) -> TrainConfig:
+    """TrainConfig from a YAML file plus ``key=value`` overrides (values parsed as YAML; ``model.x=`` nests)."""
+    values: dict = {}
+    if path is not None:
+        values = yaml.safe_load(Path(path).read_text()) or {}
+    config = TrainConfig()
+    known = {f.name for f in fields(TrainConfig)}
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"override {item!r} is not key=value")
+        key, raw = item.split("=", 1)
+        value = yaml.safe_load(raw)
+        if key.startswith("model."):
+            values.setdefault("model", dict(config.model))[key[len("model."):]] = value
+        else:
+            values[key] = value
+    unknown = set(values) - known
+    if unknown:
+        raise ValueError(f"unknown training settings {sorted(unknown)}")
+    model = {**config.model, **values.pop("model", {})}
+    config = TrainConfig(**{**asdict(config), **values, "model": model})
+    config.check()
+    return config
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Data
+
+
+def split_indices(dataset: MergedCloudDataset, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """80 / 20 split fixed by ``seed``; by source pair id when known, so validation pairs are unseen."""
+    pair_ids = np.array([dataset[i].pair_id for i in range(len(dataset))])
+    rng = np.random.default_rng(seed)
+    if np.all(pair_ids >= 0) and len(np.unique(pair_ids)) >= 2:
+        pairs = rng.permutation(np.unique(pair_ids))
+        held_out = pairs[: max(1, int(round(fraction * len(pairs))))]
+        validation = np.isin(pair_ids, held_out)
+    else:
+        validation = np.zeros(len(dataset), bool)
+        validation[rng.permutation(len(dataset))[: max(1, int(round(fraction * len(dataset))))]] = True
+    return np.flatnonzero(~validation), np.flatnonzero(validation)
+
+
+def augment(points: np.ndarray, config: TrainConfig, rng: np.random.Generator) -> np.ndarray:
+    """Random rotation of the whole merged cloud about its centroid, small scaling, jitter (model units)."""
+    centre = points.mean(axis=0)
+    if config.rotation == "z":
+        angle = rng.uniform(0.0, 2.0 * np.pi)
+        c, s = np.cos(angle), np.sin(angle)
+        rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    elif config.rotation == "so3":
+        from dpcr_ros.geometry import random_rotation
+
+        rotation = random_rotation(rng)
+    else:
+        rotation = np.eye(3)
+    factor = rng.uniform(1.0 - config.scaling, 1.0 + config.scaling) if config.scaling > 0 else 1.0
+    moved = (points - centre) @ rotation.T * factor + centre
+    if config.jitter_m > 0:
+        moved = moved + rng.normal(0.0, config.jitter_m, size=moved.shape)
+    return moved
+
+
+class PreparedDataset(torch.utils.data.Dataset):
+    """Merged clouds -> network inputs (scaled, augmented when training); runs in DataLoader workers."""
+
+    def __init__(self, dataset: MergedCloudDataset, network: KPCNNConfig, scale: float, config: TrainConfig,
+                 training: bool):
+        self.dataset, self.network, self.scale, self.config, self.training = dataset, network, scale, config, training
+        self.epoch = 0
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int) -> PreparedCloud:
+        sample = self.dataset[index]
+        points = np.asarray(sample.points, dtype=np.float64) * self.scale
+        if self.training:
+            # a pure function of (seed, epoch, sample): resumed runs see the same augmentation
+            points = augment(points, self.config, np.random.default_rng([self.config.seed, self.epoch, index]))
+        return prepare_tagged(points, sample.tags, self.network, label=sample.label)
+
+
+def epoch_batches(indices: np.ndarray, labels: np.ndarray, config: TrainConfig, epoch: int, rank: int,
+                  world: int) -> list[list[int]]:
+    """The batches of one epoch for one rank: shuffled (or class-balanced draws), split across ranks."""
+    rng = np.random.default_rng([config.seed, 1_000_003, epoch])
+    if config.balance == "sampler":
+        weights = np.where(labels[indices] == 1, 1.0 / max(1, (labels[indices] == 1).sum()),
+                           1.0 / max(1, (labels[indices] == 0).sum()))
+        order = rng.choice(indices, size=len(indices), replace=True, p=weights / weights.sum())
+    else:
+        order = rng.permutation(indices)
+    per_step = config.batch_size * world
+    steps = len(order) // per_step
+    if steps == 0:
+        raise DatasetError(f"{len(order)} training samples cannot fill one step of {per_step} "
+                           f"(batch_size {config.batch_size} x {world} processes)")
+    return [order[s * per_step:(s + 1) * per_step][rank::world].tolist() for s in range(steps)]
+
+
+def calibrate_caps(dataset: MergedCloudDataset, indices: np.ndarray, network: KPCNNConfig, scale: float,
+                   config: TrainConfig) -> tuple[int, ...]:
+    """Neighbour caps per level: the ``cap_percentile``-th percentile of neighbour counts on training samples."""
+    generous = KPCNNConfig.from_dict({**network.to_dict(), "neighbour_caps": [256] * network.num_levels})
+    rng = np.random.default_rng(config.seed)
+    chosen = rng.choice(indices, size=min(len(indices), config.calibration_samples), replace=False)
+    counts: list[list[np.ndarray]] = [[] for _ in range(network.num_levels)]
+    for index in chosen:
+        sample = dataset[int(index)]
+        prepared = prepare_tagged(np.asarray(sample.points, np.float64) * scale, sample.tags, generous)
+        for level, lists in enumerate(prepared.neighbours):
+            counts[level].append((lists != ops.MISSING).sum(axis=1))
+    return tuple(ops.calibrate_cap(np.concatenate(c), config.cap_percentile) for c in counts)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Metrics (paper Table 1)
+
+
+def table1_metrics(scores: np.ndarray, labels: np.ndarray, threshold: float = 0.5) -> dict[str, float]:
+    """Correct accuracy (correct merged clouds scored > threshold), wrong accuracy (wrong ones <= threshold) and the
+    paper's "average", which is the accuracy over all samples (91.7 / 98.2 / 96.8 % at 1 : 3.7); also the balanced
+    mean of the two class accuracies."""
+    predicted = scores > threshold
+    correct, wrong = labels == 1, labels == 0
+    correct_accuracy = float(predicted[correct].mean()) if correct.any() else float("nan")
+    wrong_accuracy = float((~predicted[wrong]).mean()) if wrong.any() else float("nan")
+    return {"correct_accuracy": correct_accuracy, "wrong_accuracy": wrong_accuracy,
+            "average_accuracy": float((predicted == correct).mean()) if len(labels) else float("nan"),
+            "balanced_accuracy": float(np.nanmean([correct_accuracy, wrong_accuracy])),
+            "samples": int(len(labels)), "correct_samples": int(correct.sum()), "wrong_samples": int(wrong.sum())}
+
+
+def format_table(rows: list[dict]) -> str:
+    header = "| epoch | iteration | train loss | correct acc % | wrong acc % | average % | balanced % |"
+    lines = [header, "|" + "---|" * 7]
+    for row in rows:
+        lines.append(f"| {row['epoch']} | {row['iteration']} | {row['train_loss']:.4f} | "
+                     f"{100 * row['correct_accuracy']:.1f} | {100 * row['wrong_accuracy']:.1f} | "
+                     f"{100 * row['average_accuracy']:.1f} | {100 * row['balanced_accuracy']:.1f} |")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The loop
+
+
+def _distributed() -> tuple[int, int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    return int(os.environ.get("RANK", "0")), world, int(os.environ.get("LOCAL_RANK", "0"))
+
+
+def _device(config: TrainConfig, local_rank: int) -> torch.device:
+    if config.device == "auto":
+        return torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
+    return torch.device(config.device)
+
+
+@torch.no_grad()
+def predict(model: torch.nn.Module, loader, device: torch.device) -> tuple[np.ndarray, np.ndarray]:
+    """Scores and labels of every batch of a loader."""
+    model.eval()
+    scores, labels = [], []
+    for batch in loader:
+        logits = model(batch.to(device))
+        scores.append(torch.softmax(logits, dim=1)[:, 0].cpu().numpy())
+        labels.append(batch.labels.numpy())
+    return (np.concatenate(scores), np.concatenate(labels)) if scores else (np.zeros(0), np.zeros(0, int))
+
+
+def _write_metrics(out: Path, history: list[dict]) -> None:
+    temporary = out / ".metrics.json.tmp"
+    temporary.write_text(json.dumps(history, indent=1))
+    os.replace(temporary, out / "metrics.json")
+    temporary = out / ".metrics.csv.tmp"
+    with open(temporary, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(history[0]))
+        writer.writeheader()
+        writer.writerows(history)
+    os.replace(temporary, out / "metrics.csv")
+
+
+def run(config: TrainConfig, stop_after_iterations: int | None = None, progress: bool = True) -> dict:
+    """Train (or resume from ``out``/last.pt); returns the final validation metrics.
+
+    ``stop_after_iterations`` stops this process abruptly after that many steps, without any extra checkpoint, as a
+    kill would (tests use it to check resuming).
+    """
+    from tqdm import tqdm
+
+    rank, world, local_rank = _distributed()
+    torch.set_num_threads(max(1, config.threads))
+    device = _device(config, local_rank)
+    if world > 1 and not torch.distributed.is_initialized():
+        torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    dataset = MergedCloudDataset(config.data)
+    labels = dataset.labels.astype(np.int64)
+    train_indices, validation_indices = split_indices(dataset, config.validation_fraction, config.seed)
+
+    last_path = out / "last.pt"
+    state = read_checkpoint(last_path)["extra"] if last_path.is_file() else None
+    if state is not None:
+        model_config = DecisionModelConfig.from_dict(read_checkpoint(last_path)["config"])
+    else:
+        network = KPCNNConfig.from_dict({k: v for k, v in config.model.items() if k != "scale"} |
+                                        {"neighbour_caps": [40] * len(config.model["widths"])})
+        scale = float(config.model.get("scale", 1.0))
+        network = KPCNNConfig.from_dict({**network.to_dict(), "neighbour_caps": list(
+            calibrate_caps(dataset, train_indices, network, scale, config))})
+        model_config = DecisionModelConfig(network=network, scale=scale)
+    torch.manual_seed(config.seed)
+    model = DecisionModel(model_config).to(device)
+    optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
+    steps_per_epoch = len(epoch_batches(train_indices, labels, config, 0, rank, world))
+    total_steps = steps_per_epoch * config.epochs
+    if config.max_iterations > 0:
+        total_steps = min(total_steps, config.max_iterations)
+    decay = config.final_learning_rate_fraction ** (1.0 / max(1, total_steps))
+    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimiser, gamma=decay)
+    epoch, step_in_epoch, iteration, history, best = 0, 0, 0, [], -math.inf
+    if state is not None:
+        stored = read_checkpoint(last_path)
+        model.load_state_dict(stored["state_dict"])
+        optimiser.load_state_dict(state["optimiser"])
+        scheduler.load_state_dict(state["scheduler"])
+        epoch, step_in_epoch, iteration = state["epoch"], state["step_in_epoch"], state["iteration"]
+        history, best = list(state["history"]), float(state["best"])
+        torch.set_rng_state(state["torch_rng"])
+    # running figures of the current epoch (kept in checkpoints so a resumed epoch reports the same loss)
+    losses, hits, seen = (list(state["losses"]), int(state["hits"]), int(state["seen"])) if state else ([], 0, 0)
+    ddp = (torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda"
+                                                     else None) if world > 1 else model)
+
+    train_labels = labels[train_indices]
+    counts = np.array([(train_labels == 1).sum(), (train_labels == 0).sum()], np.float64)  # classes (correct, wrong)
+    class_weights = (torch.tensor(counts.sum() / (2.0 * np.maximum(counts, 1)), dtype=torch.float32, device=device)
+                     if config.balance == "weighted_loss" else None)
+    training_set = PreparedDataset(dataset, model_config.network, model_config.scale, config, training=True)
+    validation_set = PreparedDataset(dataset, model_config.network, model_config.scale, config, training=False)
+    validation_batches = [validation_indices[s:s + config.batch_size].tolist()
+                          for s in range(0, len(validation_indices), config.batch_size)][rank::world]
+    loader_options = {"collate_fn": collate, "num_workers": config.num_workers,
+                      "persistent_workers": False, "pin_memory": device.type == "cuda"}
+    description = {"dataset": str(Path(config.data).resolve()), "manifest": {k: v for k, v in dataset.manifest.items()
+                                                                            if k != "shards" and k != "pairs"},
+                   "train_samples": int(len(train_indices)), "validation_samples": int(len(validation_indices)),
+                   "train_correct": int(counts[0]), "train_wrong": int(counts[1]), "split_seed": config.seed,
+                   "train_config": asdict(config)}
+
+    def checkpoint(path: Path, metrics: dict | None = None) -> None:
+        if rank != 0:
+            return
+        extra = {"optimiser": optimiser.state_dict(), "scheduler": scheduler.state_dict(), "epoch": epoch,
+                 "step_in_epoch": step_in_epoch, "iteration": iteration, "history": history, "best": best,
+                 "torch_rng": torch.get_rng_state(), "losses": list(losses), "hits": hits, "seen": seen}
+        save_checkpoint(path, model, training_data=description, validation_metrics=metrics or
+                        (history[-1] if history else {}), extra=extra)
+
+    finished = iteration >= total_steps
+    while epoch < config.epochs and not finished:
+        training_set.epoch = epoch
+        batches = epoch_batches(train_indices, labels, config, epoch, rank, world)[step_in_epoch:]
+        loader = torch.utils.data.DataLoader(training_set, batch_sampler=batches, **loader_options)
+        bar = tqdm(loader, total=len(batches), desc=f"epoch {epoch}", disable=not progress or rank != 0,
+                   dynamic_ncols=True)
+        ddp.train()
+        for batch in bar:
+            batch = batch.to(device)
+            targets = class_targets(batch.labels)
+            logits = ddp(batch)
+            loss = torch.nn.functional.cross_entropy(logits, targets, weight=class_weights)
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            if config.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+            optimiser.step()
+            scheduler.step()
+            iteration += 1
+            step_in_epoch += 1
+            losses.append(loss.item())
+            hits += int((logits.argmax(1) == targets).sum())
+            seen += len(targets)
+            bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}", acc=f"{hits / seen:.3f}")
+            if stop_after_iterations is not None and iteration >= stop_after_iterations:
+                return {"stopped_at_iteration": iteration}
+            if iteration % config.checkpoint_every == 0:
+                checkpoint(last_path)
+            if iteration >= total_steps:
+                finished = True
+                break
+        # end of epoch (or of the run): Table 1 metrics on the validation split
+        loader = torch.utils.data.DataLoader(validation_set, batch_sampler=validation_batches, **loader_options)
+        scores, val_labels = predict(model, loader, device)
+        if world > 1:
+            gathered = [None] * world
+            torch.distributed.all_gather_object(gathered, (scores, val_labels))
+            scores = np.concatenate([g[0] for g in gathered])
+            val_labels = np.concatenate([g[1] for g in gathered])
+        metrics = {"epoch": epoch, "iteration": iteration, "train_loss": float(np.mean(losses)) if losses else
+                   float("nan"), **table1_metrics(scores, val_labels)}
+        history.append(metrics)
+        epoch, step_in_epoch = epoch + 1, 0
+        losses, hits, seen = [], 0, 0
+        if rank == 0:
+            _write_metrics(out, history)
+            print(format_table(history), flush=True)
+            if metrics[config.best_metric] > best:
+                best = metrics[config.best_metric]
+                checkpoint(out / "best.pt", metrics)
+        checkpoint(last_path)
+    if world > 1:
+        torch.distributed.barrier()
+    return history[-1] if history else {}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="train", description="Train the Decision PCR decision model (KPCNN).")
+    parser.add_argument("--data", help="dataset directory (manifest.json + shard_*.npz)")
+    parser.add_argument("--out", help="run directory: last.pt (resumable), best.pt, metrics.csv / .json")
+    parser.add_argument("--config", default=str(DEFAULT_CONFIG) if DEFAULT_CONFIG.is_file() else None,
+                        help="YAML training config (default: config/train_default.yaml)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a setting, e.g. --set epochs=2 --set model.widths=[32,64,128]")
+    parser.add_argument("--epochs", type=int)
+    parser.add_argument("--batch-size", type=int)
+    parser.add_argument("--device")
+    parser.add_argument("--num-workers", type=int)
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    overrides = list(args.set)
+    for key, value in (("data", args.data), ("out", args.out), ("epochs", args.epochs),
+                       ("batch_size", args.batch_size), ("device", args.device), ("num_workers", args.num_workers)):
+        if value is not None:
+            overrides.append(f"{key}={value}")
+    try:
+        config = load_config(args.config, overrides)
+        if not config.data:
+            raise ValueError("no dataset: pass --data DATASET_DIR")
+        started = time.time()
+        metrics = run(config, progress=not args.no_progress)
+    except (ValueError, CheckpointError, DatasetError) as error:
+        print(f"train: error: {error}", file=sys.stderr)
+        return 2
+    if _distributed()[0] == 0:
+        print(f"finished in {time.time() - started:.0f} s; final validation metrics: {json.dumps(metrics)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

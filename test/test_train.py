@@ -1,0 +1,142 @@
+"""The `train` entry point: config and overrides, split by pair, Table 1 metrics, exact resume, DDP, CLI files."""
+
+import json
+import os
+import socket
+
+import numpy as np
+import pytest
+import torch
+
+from dpcr_ros.data.shards import MergedCloud, MergedCloudDataset, write_manifest, write_shard
+from dpcr_ros.model import load_checkpoint, read_checkpoint
+from dpcr_ros.train import DEFAULT_CONFIG, load_config, main, run, split_indices, table1_metrics
+
+torch.set_num_threads(1)
+
+TINY_MODEL = {"first_cell_m": 0.15, "widths": [8, 16], "head_width": 16, "blocks_per_level": 1, "scale": 1.0}
+
+
+def corner(rng, count=120, size_m=1.2):
+    planes = []
+    for axis in range(3):
+        plane = rng.uniform(0.0, size_m, size=(count, 3))
+        plane[:, axis] = rng.normal(0.0, 0.003, count)
+        planes.append(plane)
+    return np.concatenate(planes)
+
+
+def write_tiny_dataset(root, rng, pairs=8, per_pair=2):
+    """pairs x per_pair merged clouds: correct = aligned views of a corner, wrong = source shifted 0.6-1.2 m."""
+    root.mkdir(parents=True, exist_ok=True)
+    samples = []
+    for pair_id in range(pairs):
+        for k in range(per_pair):
+            label = int(k % 2 == 0)
+            source = corner(rng) + (0.0 if label else rng.uniform(0.6, 1.2)) * np.array([1.0, 0.0, 0.0])
+            target = corner(rng)
+            points = np.concatenate([source, target]).astype(np.float32)
+            tags = np.concatenate([np.ones(len(source), np.uint8), np.zeros(len(target), np.uint8)])
+            samples.append(MergedCloud(points, tags, label, kind=0 if label else 1, pair_id=pair_id))
+    write_shard(root / "shard_00000.npz", samples[: len(samples) // 2])
+    write_shard(root / "shard_00001.npz", samples[len(samples) // 2:])
+    write_manifest(root, {"voxel_m": 0.05, "shards": ["shard_00000.npz", "shard_00001.npz"],
+                          "pairs": [{"name": f"corner_{i}"} for i in range(pairs)]})
+    return root
+
+
+def tiny_config(data, out, **changes):
+    settings = [f"data={data}", f"out={out}", "epochs=2", "batch_size=4", "checkpoint_every=2", "num_workers=0",
+                "threads=1", "calibration_samples=6", "device=cpu", f"model={json.dumps(TINY_MODEL)}"]
+    settings += [f"{key}={value}" for key, value in changes.items()]
+    return load_config(None, settings)
+
+
+def test_default_yaml_config_loads_and_overrides_apply():
+    config = load_config(DEFAULT_CONFIG, ["epochs=7", "model.widths=[16,32]", "rotation=so3"])
+    assert config.epochs == 7 and config.rotation == "so3"
+    assert config.model["widths"] == [16, 32] and config.model["first_cell_m"] == 0.06
+    with pytest.raises(ValueError, match="unknown training settings"):
+        load_config(None, ["learning_rat=0.1"])
+    with pytest.raises(ValueError, match="balance"):
+        load_config(None, ["balance=oversample"])
+
+
+def test_split_keeps_every_validation_pair_unseen_in_training(tmp_path, rng):
+    dataset = MergedCloudDataset(write_tiny_dataset(tmp_path / "data", rng, pairs=10))
+    train, validation = split_indices(dataset, 0.2, seed=3)
+    train_pairs = {dataset[i].pair_id for i in train}
+    validation_pairs = {dataset[i].pair_id for i in validation}
+    assert not train_pairs & validation_pairs
+    assert len(validation_pairs) == 2 and len(train) + len(validation) == len(dataset)
+    again, _ = split_indices(dataset, 0.2, seed=3)
+    assert np.array_equal(train, again)
+
+
+def test_table1_metrics_are_class_accuracies_and_overall_accuracy():
+    scores = np.array([0.9, 0.8, 0.4, 0.1, 0.2, 0.7, 0.3, 0.05, 0.45, 0.6])
+    labels = np.array([1, 1, 1, 0, 0, 0, 0, 0, 0, 0])
+    metrics = table1_metrics(scores, labels)
+    assert metrics["correct_accuracy"] == pytest.approx(2 / 3)
+    assert metrics["wrong_accuracy"] == pytest.approx(5 / 7)
+    assert metrics["average_accuracy"] == pytest.approx(7 / 10)  # the paper's "average" (96.8 at 91.7 / 98.2)
+
+
+def test_training_resumes_after_a_kill_to_the_same_final_state(tmp_path, rng):
+    data = write_tiny_dataset(tmp_path / "data", rng)
+    run(tiny_config(data, tmp_path / "whole"), progress=False)
+    interrupted = tiny_config(data, tmp_path / "resumed")
+    assert run(interrupted, stop_after_iterations=3, progress=False) == {"stopped_at_iteration": 3}
+    assert read_checkpoint(tmp_path / "resumed" / "last.pt")["extra"]["iteration"] == 2  # last periodic save
+    run(interrupted, progress=False)
+    whole = read_checkpoint(tmp_path / "whole" / "last.pt")
+    resumed = read_checkpoint(tmp_path / "resumed" / "last.pt")
+    assert whole["extra"]["iteration"] == resumed["extra"]["iteration"] > 3
+    for key, value in whole["state_dict"].items():
+        assert torch.equal(value, resumed["state_dict"][key]), key
+    assert whole["extra"]["history"] == resumed["extra"]["history"]
+
+
+def test_train_cli_writes_checkpoints_and_table1_metrics(tmp_path, rng, capsys):
+    data = write_tiny_dataset(tmp_path / "data", rng)
+    out = tmp_path / "run"
+    code = main(["--data", str(data), "--out", str(out), "--no-progress", "--epochs", "2", "--batch-size", "4",
+                 "--num-workers", "1", "--set", "threads=1", "--set", "calibration_samples=6",
+                 "--set", f"model={json.dumps(TINY_MODEL)}"])
+    assert code == 0
+    history = json.loads((out / "metrics.json").read_text())
+    assert len(history) == 2 and {"correct_accuracy", "wrong_accuracy", "average_accuracy"} <= set(history[0])
+    assert (out / "metrics.csv").read_text().startswith("epoch,iteration,train_loss")
+    model, payload = load_checkpoint(out / "best.pt")
+    assert payload["training_data"]["train_samples"] + payload["training_data"]["validation_samples"] == 16
+    assert payload["validation_metrics"]["samples"] == payload["training_data"]["validation_samples"]
+    assert len(payload["neighbour_caps"]) == 2 and all(cap >= 8 for cap in payload["neighbour_caps"])
+    assert "| epoch | iteration |" in capsys.readouterr().out
+
+
+def test_train_cli_reports_a_missing_dataset_clearly(tmp_path, capsys):
+    assert main(["--data", str(tmp_path / "nothing"), "--out", str(tmp_path / "run"), "--no-progress"]) == 2
+    assert "nothing" in capsys.readouterr().err
+
+
+def _ddp_worker(rank: int, world: int, port: int, data: str, out: str) -> None:
+    os.environ.update({"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port), "RANK": str(rank),
+                       "WORLD_SIZE": str(world), "LOCAL_RANK": str(rank)})
+    torch.set_num_threads(1)
+    try:
+        run(tiny_config(data, out, epochs=1, batch_size=2), progress=False)
+    finally:
+        if torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+
+
+def test_distributed_training_with_gloo_on_two_processes(tmp_path, rng):
+    data = write_tiny_dataset(tmp_path / "data", rng)
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    torch.multiprocessing.spawn(_ddp_worker, args=(2, port, str(data), str(tmp_path / "ddp")), nprocs=2)
+    payload = read_checkpoint(tmp_path / "ddp" / "last.pt")
+    # 12-13 training samples, 2 processes x batch 2 per step -> 3 steps; validation gathered from both ranks
+    assert payload["extra"]["iteration"] == 3
+    assert payload["validation_metrics"]["samples"] == payload["training_data"]["validation_samples"]
