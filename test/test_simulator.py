@@ -1,5 +1,9 @@
 """The scan simulator: fragments agree with their scene and poses, overlaps are as requested, sensors behave."""
 
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # open3d's TSDF integration crawls when OpenMP threads contend
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -10,7 +14,7 @@ from dpcr_ros.errors import DpcrError
 from dpcr_ros.geometry import perturb_transform, transform_points
 
 # small, fast scans: one ray per 8 pixels, few frames
-_FAST = simulator.FragmentConfig(frames=4, camera=simulator.PinholeCamera(stride=8), resolution_m=0.01)
+_FAST = simulator.FragmentConfig(frames=4, camera=simulator.PinholeCamera(stride=8), resolution_m=0.015)
 
 
 @pytest.fixture(scope="module")
@@ -100,7 +104,8 @@ def test_depth_noise_grows_with_depth_like_a_kinect():
         scene = _plane_scene(depth)
         fragment = simulator.scan_rgbd(scene, _camera_looking_along_y()[None], np.random.default_rng(0),
                                        simulator.PinholeCamera(stride=4),
-                                       simulator.SensorEffects(disparity_step=0.0), resolution_m=None)
+                                       simulator.SensorEffects(disparity_step=0.0), resolution_m=None,
+                                       fusion="points")
         spreads[depth] = np.std(fragment.points[:, 2] - depth)
     for depth, spread in spreads.items():
         expected = 0.0012 + 0.0019 * (depth - 0.4) ** 2
@@ -109,7 +114,7 @@ def test_depth_noise_grows_with_depth_like_a_kinect():
 
 def test_disparity_quantisation_puts_depths_on_discrete_levels():
     fragment = simulator.scan_rgbd(_plane_scene(2.5), _camera_looking_along_y()[None], np.random.default_rng(0),
-                                   simulator.PinholeCamera(stride=8), resolution_m=None)
+                                   simulator.PinholeCamera(stride=8), resolution_m=None, fusion="points")
     levels = np.unique(np.round(fragment.points[:, 2], 6))
     assert len(levels) < 15  # sigma ~1 cm over steps of 2.85e-3 * 2.5^2 = 1.8 cm
     assert np.min(np.diff(levels)) > 0.01
@@ -119,7 +124,7 @@ def test_range_limits_and_random_dropout_remove_returns():
     camera = simulator.PinholeCamera(stride=8, max_range_m=2.0)
     effects = simulator.SensorEffects(dropout=0.3, disparity_step=0.0)
     far = simulator.scan_rgbd(_plane_scene(2.0), _camera_looking_along_y()[None], np.random.default_rng(0),
-                              simulator.PinholeCamera(stride=8), effects, resolution_m=None)
+                              simulator.PinholeCamera(stride=8), effects, resolution_m=None, fusion="points")
     rays = (640 // 8) * (480 // 8)
     assert len(far.points) == pytest.approx(0.7 * rays, rel=0.05)
     with pytest.raises(DpcrError, match="saw nothing"):
@@ -136,6 +141,18 @@ def test_lidar_scan_is_in_the_sensor_frame_and_matches_the_scene():
     assert fragment.sensor.as_dict()["model"] == "spherical"
     distances = _distance_to_mesh(scene, transform_points(fragment.pose, fragment.points))
     assert np.median(distances) < 0.03  # 2 cm range noise
+
+
+def test_tsdf_fusion_thins_the_noise_of_many_frames():
+    camera = simulator.PinholeCamera(stride=8)
+    poses = np.repeat(_camera_looking_along_y()[None], 10, axis=0)
+    poses[:, 0, 3] = np.linspace(0.0, 0.2, 10)  # a short sideways sweep
+    raw = simulator.scan_rgbd(_plane_scene(2.5), poses, np.random.default_rng(0), camera, fusion="points",
+                              resolution_m=None)
+    fused = simulator.scan_rgbd(_plane_scene(2.5), poses, np.random.default_rng(0), camera, fusion="tsdf",
+                                resolution_m=0.015)
+    # the plane is z = 2.5 in the first camera frame
+    assert np.std(fused.points[:, 2] - 2.5) < 0.5 * np.std(raw.points[:, 2] - 2.5)
 
 
 def test_sample_pairs_carry_viewpoints_and_span_overlaps():

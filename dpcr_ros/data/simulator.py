@@ -291,7 +291,9 @@ def make_indoor_scene(seed: int) -> Scene:
     _ceiling_fixtures(mesh, rng, width, depth, height)
 
     tops: list = []  # surfaces (center xy, z, half extents, yaw) where clutter can stand
-    wanted = int(rng.integers(10, 26))
+    for _ in range(int(rng.integers(0, 3))):  # kitchen / office counters: runs of cabinets along a wall
+        _counter(mesh, rng, width, depth, height, footprints, doors, tops)
+    wanted = int(rng.integers(12, 32))
     for _ in range(wanted * 4):
         if wanted == 0:
             break
@@ -300,7 +302,7 @@ def make_indoor_scene(seed: int) -> Scene:
         if _place_furniture(mesh, rng, kind, width, depth, height, footprints, doors, tops):
             wanted -= 1
     for center, z, half, yaw in tops:  # clutter on tables, desks and shelf boards
-        for _ in range(int(rng.integers(0, 5))):
+        for _ in range(int(rng.integers(0, 7))):
             local = rng.uniform(-1, 1, 2) * np.maximum(np.asarray(half) - 0.08, 0.0)
             xy = np.asarray(center) + _yaw_matrix(yaw)[:2, :2] @ local
             _clutter_item(mesh, rng, [xy[0], xy[1], z])
@@ -493,6 +495,47 @@ def _place_furniture(mesh: _MeshBuilder, rng, kind: str, width, depth, height, f
         mesh.blob(rng, [x, y, pot + radius], [radius, radius, radius * rng.uniform(0.8, 2.0)], 0.5,
                   dropout=rng.uniform(0.0, 0.3))
     return True
+
+
+def _counter(mesh: _MeshBuilder, rng, width, depth, height, footprints, doors, tops) -> None:
+    """A run of base cabinets with a worktop (and often wall cabinets above) along one wall."""
+    wall = int(rng.integers(4))
+    wall_length = width if wall % 2 == 0 else depth
+    run = rng.uniform(1.2, min(4.0, wall_length - 0.4))
+    along = rng.uniform(run / 2 + 0.1, wall_length - run / 2 - 0.1)
+    counter_depth, counter_height = rng.uniform(0.55, 0.65), rng.uniform(0.85, 0.95)
+    offset = counter_depth / 2 + 0.01
+    center, yaw = [(along, offset), (width - offset, along), (width - along, depth - offset),
+                   (offset, depth - along)][wall], [0.0, np.pi / 2, np.pi, -np.pi / 2][wall]
+    # the run is a chain of discs along the wall for the free-space check
+    direction = np.array([math.cos(yaw), math.sin(yaw)])
+    discs = [np.asarray(center) + direction * d for d in np.arange(-run / 2, run / 2 + 1e-6, counter_depth)]
+    if not all(footprints.free(d, counter_depth / 2) for d in discs) or any(
+            np.hypot(*(d - door)) < 0.9 for d in discs for door in doors):
+        return
+    for d in discs:
+        footprints.take(d, counter_depth / 2)
+    rot = _yaw_matrix(yaw)
+    mesh.box([center[0], center[1], (counter_height - 0.04) / 2], [run, counter_depth - 0.04, counter_height - 0.04],
+             yaw)
+    front = -counter_depth / 2 - 0.005
+    units = max(1, int(run / rng.uniform(0.4, 0.8)))
+    for unit in range(units):  # doors with gaps between them, handles
+        x_local = -run / 2 + (unit + 0.5) * run / units
+        door = np.asarray(center) + (rot[:2, :2] @ np.array([x_local, front]))
+        mesh.box([door[0], door[1], counter_height / 2], [run / units - 0.01, 0.02, counter_height - 0.15], yaw)
+        handle = np.asarray(center) + (rot[:2, :2] @ np.array([x_local, front - 0.02]))
+        mesh.box([handle[0], handle[1], counter_height - 0.15], [0.12, 0.02, 0.02], yaw)
+    top = np.asarray(center) + rot[:2, :2] @ np.array([0.0, -0.02])
+    mesh.box([top[0], top[1], counter_height - 0.02], [run + 0.02, counter_depth + 0.04, 0.04], yaw)
+    tops.append((tuple(center), counter_height, [run / 2, counter_depth / 2], yaw))
+    if rng.random() < 0.7:
+        upper = np.asarray(center) + rot[:2, :2] @ np.array([0.0, 0.15])
+        mesh.box([upper[0], upper[1], counter_height + 0.95], [run * rng.uniform(0.6, 1.0), 0.33, 0.7], yaw)
+    if rng.random() < 0.5:  # a sink or a hob: a recess is not possible with boxes, so a raised block / tap
+        spot = np.asarray(center) + rot[:2, :2] @ np.array([rng.uniform(-run / 3, run / 3), 0.1])
+        mesh.cylinder([spot[0], spot[1], counter_height], 0.015, 0.3, segments=8)
+        mesh.box([spot[0], spot[1], counter_height + 0.3], [0.03, 0.2, 0.03], yaw)
 
 
 def _clutter_item(mesh: _MeshBuilder, rng, base, scale: float = 1.0) -> None:
@@ -717,17 +760,39 @@ class Fragment:
 
 def scan_rgbd(scene: Scene, camera_poses: np.ndarray, rng: np.random.Generator,
               camera: PinholeCamera = PinholeCamera(), effects: SensorEffects = SensorEffects.kinect(),
-              resolution_m: float | None = 0.01) -> Fragment:
+              resolution_m: float | None = 0.01, fusion: str = "tsdf") -> Fragment:
     """Fuse the depth frames taken at ``camera_poses`` (F, 4, 4; camera -> scene, optical frame) into one fragment
-    in the frame of the first camera; ``resolution_m`` voxelises the fused points (3DMatch's TSDF keeps ~6 mm)."""
+    in the frame of the first camera.
+
+    ``fusion="tsdf"`` integrates the noisy depth images into a TSDF volume of ``resolution_m`` voxels and extracts
+    its surface points, as 3DMatch built its fragments (50 Kinect frames, TSDF, ~6 mm): averaging over frames
+    thins the noise and removes the disparity banding. ``fusion="points"`` keeps every back-projected depth pixel
+    (voxelised at ``resolution_m`` when given): the raw per-frame sensor model.
+    """
+    if fusion not in ("tsdf", "points"):
+        raise DpcrError(f"fusion must be 'tsdf' or 'points', got {fusion!r}")
+    if fusion == "tsdf" and not resolution_m:
+        raise DpcrError("TSDF fusion needs a voxel size (resolution_m > 0)")
     camera_poses = np.asarray(camera_poses, float).reshape(-1, 4, 4)
     us, vs = np.meshgrid(np.arange(camera.stride / 2, camera.width, camera.stride),
                          np.arange(camera.stride / 2, camera.height, camera.stride))
     rays_camera = np.stack([(us.ravel() - camera.cx) / camera.fx, (vs.ravel() - camera.cy) / camera.fy,
                             np.ones(us.size)], axis=1)  # z component 1: the hit distance is the depth
     first_inverse = invert_transform(camera_poses[0])
-    fused = []
-    for pose in camera_poses:
+    trajectory = np.einsum("ij,kjl->kil", first_inverse, camera_poses)  # camera poses in the fragment frame
+    fused, volume = [], None
+    if fusion == "tsdf":
+        import open3d as o3d
+
+        volume = o3d.pipelines.integration.ScalableTSDFVolume(
+            voxel_length=resolution_m, sdf_trunc=max(0.04, 4 * resolution_m),
+            color_type=o3d.pipelines.integration.TSDFVolumeColorType.NoColor)
+        intrinsic = o3d.camera.PinholeCameraIntrinsic(us.shape[1], us.shape[0], camera.fx / camera.stride,
+                                                      camera.fy / camera.stride,
+                                                      (camera.cx - camera.stride / 2) / camera.stride,
+                                                      (camera.cy - camera.stride / 2) / camera.stride)
+        blank = o3d.geometry.Image(np.zeros((*us.shape, 3), np.uint8))
+    for pose, pose_in_fragment in zip(camera_poses, trajectory):
         directions = rays_camera @ pose[:3, :3].T
         depth, normals, dropout = scene.cast(pose[:3, 3], directions)
         keep = np.isfinite(depth) & (depth >= camera.min_range_m) & (depth <= camera.max_range_m)
@@ -736,15 +801,25 @@ def scan_rgbd(scene: Scene, camera_poses: np.ndarray, rng: np.random.Generator,
         z = z + rng.normal(size=z.size) * (effects.noise_a_m + effects.noise_b_per_m * (z - effects.noise_z0_m) ** 2)
         if effects.disparity_step > 0:  # Kinect depth comes from quantised disparity: steps grow with z^2
             z = _quantise_disparity(z, effects.disparity_step)
-        points_camera = rays_camera[keep] * z[:, None]
-        fused.append(transform_points(first_inverse @ pose, points_camera))
-    points = np.concatenate(fused) if fused else np.zeros((0, 3))
+        if volume is not None:
+            image = np.zeros(us.size, np.float32)  # 0 = no return
+            image[keep] = z
+            rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
+                blank, o3d.geometry.Image(image.reshape(us.shape)), depth_scale=1.0,
+                depth_trunc=camera.max_range_m + 0.5, convert_rgb_to_intensity=False)
+            volume.integrate(rgbd, intrinsic, invert_transform(pose_in_fragment))
+        else:
+            fused.append(transform_points(pose_in_fragment, rays_camera[keep] * z[:, None]))
+    if volume is not None:
+        points = np.asarray(volume.extract_point_cloud().points, dtype=np.float64)
+    else:
+        points = np.concatenate(fused) if fused else np.zeros((0, 3))
+        if len(points) and resolution_m:
+            points = voxel_downsample(points, resolution_m)
     if len(points) == 0:
         raise DpcrError("the simulated camera saw nothing (empty fragment): check the scene and poses")
-    if resolution_m:
-        points = voxel_downsample(points, resolution_m)
     return Fragment(points=points, pose=camera_poses[0].copy(), sensor=camera, sensor_pose=np.eye(4),
-                    sensor_trajectory=np.einsum("ij,kjl->kil", first_inverse, camera_poses))
+                    sensor_trajectory=trajectory)
 
 
 def _quantise_disparity(z: np.ndarray, step: float) -> np.ndarray:
@@ -796,14 +871,15 @@ class FragmentConfig:
     50 frames over ~0.3 m and ~5 deg); outdoor: one scan per fragment.
     """
 
-    frames: int = 12
-    stretch_min: float = 0.02
-    stretch_max: float = 0.07
+    frames: int = 16
+    stretch_min: float = 0.01
+    stretch_max: float = 0.04
     camera: PinholeCamera = PinholeCamera()
     camera_effects: SensorEffects = SensorEffects.kinect()
     lidar: SpinningLidar = SpinningLidar()
     lidar_effects: SensorEffects = SensorEffects.lidar()
     resolution_m: float = 0.01
+    fusion: str = "tsdf"
 
 
 def make_scene(kind: str, seed: int) -> Scene:
@@ -825,7 +901,7 @@ def scan_fragment(scene: Scene, u: float, rng: np.random.Generator, config: Frag
         # hand-held jitter on top of the smooth path (a few mm, a fraction of a degree per frame)
         for pose in poses[1:]:
             pose[:3, 3] += rng.normal(scale=0.003, size=3)
-        return scan_rgbd(scene, poses, rng, config.camera, config.camera_effects, config.resolution_m)
+        return scan_rgbd(scene, poses, rng, config.camera, config.camera_effects, config.resolution_m, config.fusion)
     return scan_lidar(scene, _outdoor_sensor_pose(scene, u), rng, config.lidar, config.lidar_effects)
 
 
