@@ -168,3 +168,28 @@ def _peek(process: subprocess.Popen) -> str:
         chunk = None
     _seen[process.pid] = _seen.get(process.pid, "") + (chunk or "")
     return _seen[process.pid]
+
+
+def test_demo_prints_the_table_with_errors_against_the_bag_ground_truth(tmp_path, pairs, capsys):
+    from dpcr_ros.ros import demo
+
+    bag = _write(tmp_path, pairs, "mcap")
+    rows_file = tmp_path / "rows.json"
+    assert demo.main(["--bag", str(bag), "--scorer", "chamfer", "--accept-threshold", "-0.03", "--rate", "0",
+                      "--timeout", "60", "--json", str(rows_file)]) == 0
+    printed = capsys.readouterr().out
+    assert "| pair | overlap | hypotheses |" in printed and "2 of 2 pairs answered; 2 accepted" in printed
+    import json
+
+    rows = json.loads(rows_file.read_text())
+    assert [row["selected"] for row in rows] == ["2", "2"]
+    assert all(row["correct"] and row["re_deg"] < 0.5 and row["te_m"] < 0.005 for row in rows)
+
+
+def test_demo_reports_a_missing_model_and_fails(tmp_path, pairs, capsys):
+    from dpcr_ros.ros import demo
+
+    bag = _write(tmp_path, pairs[:1], "mcap")
+    missing = tmp_path / "missing.pt"
+    assert demo.main(["--bag", str(bag), "--model-path", str(missing), "--rate", "0", "--timeout", "20"]) == 1
+    assert str(missing) in capsys.readouterr().err

@@ -100,8 +100,11 @@ def write_sample_bag(path: str | os.PathLike, pairs: Sequence, storage: str = "m
         if not overwrite:
             raise FileExistsError(f"{path} exists (pass overwrite=True to replace it)")
         shutil.rmtree(path)
-    temporary = path.with_name(path.name + ".partial")
-    shutil.rmtree(temporary, ignore_errors=True)
+    # rosbags names the storage file after the bag folder, so the temporary bag gets the final name, one level down.
+    staging = path.with_name(f".{path.name}.partial")
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(parents=True)
+    temporary = staging / path.name
     typestore = _typestore()
     info = {"pairs": [], "voxel_m": voxel_m, "source_frame": source_frame, "target_frame": target_frame}
     with Writer(temporary, version=9, storage_plugin=_storage_plugin(storage)) as writer:
@@ -132,7 +135,19 @@ def write_sample_bag(path: str | os.PathLike, pairs: Sequence, storage: str = "m
             for topic, msg in messages:
                 writer.write(connections[topic], stamp_ns, _rclpy_to_cdr(msg))
     os.replace(temporary, path)
+    staging.rmdir()
     return path
+
+
+def make_sample_bag(path: str | os.PathLike, seed: int = 0, storage: str = "mcap", voxel_m: float = 0.05,
+                    max_hypotheses: int = 200, overwrite: bool = False) -> Path:
+    """The demo's sample bag: data.simulator.make_sample_pairs(seed) (indoor: a 3DMatch-like, two 3DLoMatch-like
+    and one non-overlapping pair, each with its pinhole viewpoints), voxelised at ``voxel_m``, with SC2's
+    hypotheses (at most ``max_hypotheses`` each). A few minutes on 2 CPU cores (SC2 dominates)."""
+    from dpcr_ros.data.simulator import make_sample_pairs
+
+    return write_sample_bag(path, make_sample_pairs(seed), storage=storage, voxel_m=voxel_m,
+                            max_hypotheses=max_hypotheses, overwrite=overwrite)
 
 
 def _sc2_hypotheses(source: np.ndarray, target: np.ndarray, voxel_m: float, max_hypotheses: int) -> np.ndarray:
@@ -269,8 +284,10 @@ class BagPlayer:
             self._clock.publish(Clock(clock=ns_to_stamp(bag_ns)))
 
     def wait_for_subscribers(self) -> bool:
+        """Wait until the input topics of verifier_node (or, in other bags, every topic) have a subscriber."""
         deadline = time.monotonic() + self.wait_for_subscribers_s
-        data = [p for t, p in self._publishers.items() if t != INFO_TOPIC]
+        inputs = [t for t in (SOURCE_TOPIC, TARGET_TOPIC, HYPOTHESES_TOPIC) if t in self._publishers]
+        data = [self._publishers[t] for t in (inputs or self._publishers)]
         while time.monotonic() < deadline:
             if all(p.get_subscription_count() > 0 for p in data):
                 return True
