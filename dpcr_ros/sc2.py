@@ -179,20 +179,18 @@ def generate_hypotheses(correspondences: Correspondences, config: SC2Config | No
 
 
 def _distinct(hypotheses: np.ndarray, inlier_counts: np.ndarray, tolerance: float) -> np.ndarray:
-    """Indices (ascending) of the hypotheses that differ from every earlier one by more than ``tolerance`` in some
-    matrix entry. Only hypotheses with equal inlier counts are compared: duplicates come from refinement
-    converging on the same inlier set, which gives the same count."""
-    keep = np.ones(len(hypotheses), dtype=bool)
+    """Indices (ascending) of the hypotheses that differ from every earlier kept one by more than ``tolerance`` in
+    some matrix entry. Only hypotheses with equal inlier counts are compared: near-copies come from seeds whose
+    consensus sets (or refinements) agree, and those have the same count. Memory O(K), time O(K^2) at worst."""
     flat = hypotheses.reshape(len(hypotheses), 16)
+    keep = np.zeros(len(hypotheses), dtype=bool)
     for count in np.unique(inlier_counts):
-        group = np.flatnonzero(inlier_counts == count)
-        if group.size < 2:
-            continue
-        difference = np.abs(flat[group][:, None, :] - flat[group][None, :, :]).max(axis=2)
-        same_as_earlier = np.triu(difference <= tolerance, k=1)  # [a, b]: b (later) equals a (earlier)
-        for position in range(group.size):
-            if keep[group[position]]:
-                keep[group[same_as_earlier[position] & keep[group]]] = False
+        kept: list[int] = []
+        for index in np.flatnonzero(inlier_counts == count):
+            if kept and np.any(np.abs(flat[kept] - flat[index]).max(axis=1) <= tolerance):
+                continue
+            kept.append(int(index))
+        keep[kept] = True
     return np.flatnonzero(keep)
 
 
@@ -273,16 +271,27 @@ def _select_seeds(scores: torch.Tensor, near: torch.Tensor, seed_count: int) -> 
 
 
 def _second_order_rows(seed_hard: torch.Tensor, tight: torch.Tensor, seeds: torch.Tensor) -> torch.Tensor:
-    """SC2_sj = C_sj * #{k : C'_sk and C'_kj} for the seed rows s (K x M float32), by column chunks."""
+    """SC2_sj = C_sj * #{k : C'_sk and C'_kj} for the seed rows s (K x M float32).
+
+    The count is the K x M x M product C'[seeds] @ C', the most expensive step of SC2. On CPU it runs as an int8
+    matrix product with int32 sums (exact; ~4x faster than float32 where the CPU has int8 matrix units); elsewhere,
+    or if that kernel is unavailable, in float32 by column chunks (exact too: integer sums < 2^24).
+    """
+    if tight.device.type == "cpu" and hasattr(torch, "_int_mm"):
+        try:
+            as_int8 = tight.view(torch.int8)  # bool and int8 share the byte layout: no copy
+            counts = torch._int_mm(as_int8[seeds].contiguous(), as_int8)
+            return counts.float().mul_(seed_hard)
+        except RuntimeError:
+            pass  # this build's int8 kernel refuses these shapes: use the float path
     seed_tight = tight[seeds].float()
     counts = torch.empty(seed_hard.shape, dtype=torch.float32, device=tight.device)
     count = tight.shape[0]
     step = _row_chunk(count, count)
     for start in range(0, count, step):
         stop = min(count, start + step)
-        # Counts are integers <= M < 2^24: exact in float32.
         counts[:, start:stop] = seed_tight @ tight[:, start:stop].float()
-    return counts * seed_hard
+    return counts.mul_(seed_hard)
 
 
 def _pairwise_consistency(source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
