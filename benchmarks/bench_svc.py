@@ -20,6 +20,7 @@ keeps (Algorithm 1's ceiling, ALGORITHMS.md section 6, lowered by SVC).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import sys
@@ -39,6 +40,8 @@ from dpcr_ros.geometry import perturb_transform  # noqa: E402
 from dpcr_ros.metrics import RegistrationCriterion  # noqa: E402
 from dpcr_ros.svc import SightViewConstraint, SVCConfig, Viewpoint  # noqa: E402
 
+# "Precise" correct hypotheses: what SC2's refined hypotheses near the ground truth typically are.
+PRECISE = {"indoor": RegistrationCriterion(3.0, 0.10), "outdoor": RegistrationCriterion(1.0, 0.30)}
 SHARED = Path(os.environ.get("DPCR_SHARED_DATA", ROOT.parent / "shared" / "data"))
 
 
@@ -110,7 +113,10 @@ def sc2_hypotheses(pair: Pair, cache: Path) -> np.ndarray:
     from dpcr_ros.features import FeatureConfig, find_correspondences
     from dpcr_ros.sc2 import SC2Config, generate_hypotheses
 
-    path = cache / (pair.name.replace(" ", "_").replace("(", "").replace(")", "") + ".npz")
+    # The key hashes the clouds and the ground truth: a changed simulator must not reuse stale hypotheses.
+    digest = hashlib.sha1(b"".join(np.ascontiguousarray(a, dtype=np.float64).tobytes()
+                                   for a in (pair.source, pair.target, pair.transform_gt))).hexdigest()[:16]
+    path = cache / f"{pair.name.split(' ')[0]}_{digest}.npz"
     if path.is_file():
         with np.load(path) as stored:
             return stored["hypotheses"]
@@ -146,7 +152,11 @@ def main() -> None:
     parser.add_argument("--cache", type=Path, default=Path("/tmp/dpcr_bench_svc"), help="SC2 hypothesis cache")
     parser.add_argument("--margins-indoor", type=float, nargs="+", default=[0.05, 0.10, 0.20])
     parser.add_argument("--margins-outdoor", type=float, nargs="+", default=[0.30, 0.60, 1.00])
+    parser.add_argument("--per-range-indoor", type=float, nargs="+", default=[None],
+                        help="margin_per_range values to sweep (default: the preset's)")
+    parser.add_argument("--per-range-outdoor", type=float, nargs="+", default=[None])
     parser.add_argument("--rhos", type=float, nargs="+", default=[0.05, 0.10, 0.20])
+    parser.add_argument("--summary", action="store_true", help="print only the 'all <kind>' rows")
     args = parser.parse_args()
 
     pairs = real_pairs() + simulated_pairs(args.sim_seeds) + rendered_pairs(args.rendered)
@@ -160,6 +170,7 @@ def main() -> None:
             criterion = RegistrationCriterion() if pair.kind == "indoor" else RegistrationCriterion.kitti()
             entry["sc2"] = hypotheses
             entry["sc2_correct"] = criterion.labels(hypotheses, pair.transform_gt)
+            entry["sc2_precise"] = PRECISE[pair.kind].labels(hypotheses, pair.transform_gt)
         sets.append(entry)
 
     for kind in ("indoor", "outdoor"):
@@ -168,14 +179,19 @@ def main() -> None:
             continue
         default = SVCConfig.indoor() if kind == "indoor" else SVCConfig.outdoor()
         margins = args.margins_indoor if kind == "indoor" else args.margins_outdoor
+        per_ranges = args.per_range_indoor if kind == "indoor" else args.per_range_outdoor
+        criterion = RegistrationCriterion() if kind == "indoor" else RegistrationCriterion.kitti()
         print(f"\n## {kind}: rejection rates of SVC (mirror on, {default.pinhole_bin_px} px pinhole bins, "
               f"{Viewpoint.spherical().azimuth_resolution_deg:g} deg spherical bins, neighbourhood "
-              f"{default.neighbourhood_bins}); criterion {(RegistrationCriterion() if kind == 'indoor' else RegistrationCriterion.kitti()).describe()}")
-        print("\n| margin m | rho | group | pairs | GT rejected | small correct | gross wrong | SC2 correct | "
-              "SC2 wrong | top-100 lost | SVC s/pair |")
-        print("|---|---|---|---|---|---|---|---|---|---|---|")
-        for margin in margins:
-            config = replace(default, margin_m=margin)
+              f"{default.neighbourhood_bins}); correct: {criterion.describe()}; precise: "
+              f"{PRECISE[kind].describe()}")
+        print("\n| margin m | per range | rho | group | pairs | GT rejected | small correct | gross wrong | "
+              "SC2 correct | SC2 precise | SC2 wrong | top-100 lost | SVC s/pair |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+        grid = [(margin, default.margin_per_range if per_range is None else per_range)
+                for margin in margins for per_range in per_ranges]
+        for margin, per_range in grid:
+            config = replace(default, margin_m=margin, margin_per_range=per_range)
             ratios, seconds = [], []
             for i in chosen:
                 pair = pairs[i]
@@ -186,16 +202,17 @@ def main() -> None:
                                if key in ("gt", "small", "gross", "sc2")})
                 seconds.append(time.perf_counter() - started)
             for rho in args.rhos:
-                groups = sorted({pairs[i].group for i in chosen})
+                groups = [] if args.summary else sorted({pairs[i].group for i in chosen})
                 for group in groups + ["all " + kind]:
                     members = [j for j, i in enumerate(chosen) if group.startswith("all") or pairs[i].group == group]
-                    print(_row(margin, rho, group, members, [ratios[j] for j in members],
-                               [sets[chosen[j]] for j in members], [seconds[j] for j in members],
-                               margin == default.margin_m and rho == default.max_violation_ratio))
+                    is_default = (margin, per_range, rho) == (default.margin_m, default.margin_per_range,
+                                                              default.max_violation_ratio)
+                    print(_row(margin, per_range, rho, group, members, [ratios[j] for j in members],
+                               [sets[chosen[j]] for j in members], [seconds[j] for j in members], is_default))
     print("\n(*) = the SVCConfig preset. Rates are rejected / total over all hypotheses of that sort in the group.")
 
 
-def _row(margin, rho, group, members, ratios, sets, seconds, is_default) -> str:
+def _row(margin, per_range, rho, group, members, ratios, sets, seconds, is_default) -> str:
     def rate(key, select=None):
         rejected = total = 0
         for ratio, entry in zip(ratios, sets):
@@ -217,9 +234,10 @@ def _row(margin, rho, group, members, ratios, sets, seconds, is_default) -> str:
             lost += int(not correct[kept].any())
     top = f"{lost}/{had}" if "sc2" in ratios[0] else "-"
     mark = " (*)" if is_default else ""
-    return (f"| {margin:g}{mark} | {rho:g} | {group} | {len(members)} | {rate('gt')} | {rate('small')} | "
-            f"{rate('gross')} | {rate('sc2', lambda e: e['sc2_correct'])} | "
-            f"{rate('sc2', lambda e: ~e['sc2_correct'])} | {top} | {np.mean(seconds):.3f} |")
+    return (f"| {margin:g}{mark} | {per_range:g} | {rho:g} | {group} | {len(members)} | {rate('gt')} | "
+            f"{rate('small')} | {rate('gross')} | {rate('sc2', lambda e: e['sc2_correct'])} | "
+            f"{rate('sc2', lambda e: e['sc2_precise'])} | {rate('sc2', lambda e: ~e['sc2_correct'])} | {top} | "
+            f"{np.mean(seconds):.3f} |")
 
 
 if __name__ == "__main__":

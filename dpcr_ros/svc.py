@@ -13,8 +13,8 @@ The test, per pair (the depth buffers are built once) and vectorised over hypoth
    surface seen in one bin by one sensor lands in the next bin for the other.
 2. Source points, moved by the hypothesis into the target frame and then into the target sensor frame, are
    projected. A point is *checked* when it lands in a bin the target observed (own bin occupied, range >=
-   ``min_range_m``); it *violates* when its range is shorter than the (filtered) target range there minus
-   ``margin_m``. Mirrored: target points moved by the inverse hypothesis and seen from the source sensor.
+   ``min_range_m``); it *violates* when its range is shorter than the (filtered) target range r there minus the
+   margin delta(r) = ``margin_m`` + ``margin_per_range`` * r. Mirrored: target points moved by the inverse hypothesis and seen from the source sensor.
 3. violation ratio = violating / max(checked, ``min_checked_points``), the larger of the two directions. Points
    behind the target surface (occluded) count as checked: at low overlap and the right pose most checked points are
    occluded, and a denominator of "points near the surface" would let a handful of noisy points reject the ground
@@ -125,7 +125,9 @@ class SVCConfig:
     """Parameters of the sight-view constraint (ALGORITHMS.md section 3).
 
     margin_m: delta, metres a point must be in FRONT of the observed surface to violate free space (noise, GT error,
-        multi-frame fusion). max_violation_ratio: rho, the largest violation ratio a hypothesis may have and pass.
+        multi-frame fusion). margin_per_range: extra margin per metre of the observed range (dimensionless; depth
+        noise and the displacement of a small rotation error grow with range): delta(r) = margin_m +
+        margin_per_range * r. max_violation_ratio: rho, the largest violation ratio a hypothesis may have and pass.
     min_range_m: points nearer to a sensor than this are neither binned nor checked (sensors see nothing there).
     pinhole_bin_px: side of a pinhole depth-buffer bin, pixels (a 5 cm voxel spans ~10-30 px at 1-3 m).
     neighbourhood_bins: radius of the min-filter over the depth buffer, bins (1 = 3 x 3).
@@ -135,6 +137,7 @@ class SVCConfig:
     """
 
     margin_m: float = 0.10
+    margin_per_range: float = 0.0
     max_violation_ratio: float = 0.10
     min_range_m: float = 0.30
     pinhole_bin_px: int = 8
@@ -146,6 +149,8 @@ class SVCConfig:
     def __post_init__(self) -> None:
         if not (np.isfinite(self.margin_m) and self.margin_m >= 0):
             raise DpcrError(f"SVCConfig.margin_m must be a distance >= 0 m, got {self.margin_m}")
+        if not (np.isfinite(self.margin_per_range) and 0 <= self.margin_per_range < 1):
+            raise DpcrError(f"SVCConfig.margin_per_range must be in [0, 1), got {self.margin_per_range}")
         if not 0 <= self.max_violation_ratio <= 1:
             raise DpcrError(f"SVCConfig.max_violation_ratio must be in [0, 1], got {self.max_violation_ratio}")
         if not self.min_range_m >= 0:
@@ -181,15 +186,19 @@ class _DepthBuffer:
         size = 2 * config.neighbourhood_bins + 1
         # Azimuth wraps around on a spherical buffer; beyond a pinhole image there is nothing (inf).
         modes = ("constant", "wrap") if viewpoint.model == SPHERICAL else "constant"
-        self.nearest = minimum_filter(nearest.reshape(self.shape), size=size, mode=modes, cval=np.inf).reshape(-1)
+        nearest = minimum_filter(nearest.reshape(self.shape), size=size, mode=modes, cval=np.inf).reshape(-1)
+        # A point violates free space when nearer than this (metres, inf where unobserved).
+        self.free_until = nearest * (1.0 - config.margin_per_range) - config.margin_m
 
     def count_violations(self, cloud_from_points: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """For (k, 4, 4) transforms that move ``points`` into this buffer's cloud frame: (violating, checked)."""
-        sensor_from_points = self.sensor_from_cloud @ cloud_from_points
-        moved = np.einsum("kij,nj->kni", sensor_from_points[:, :3, :3], points) + sensor_from_points[:, None, :3, 3]
+        sensor_from_points = (self.sensor_from_cloud @ cloud_from_points).astype(np.float32)
+        # float32 batched matmul: ranges up to ~100 m keep sub-millimetre precision, at half the memory traffic.
+        moved = np.matmul(points.astype(np.float32, copy=False), np.swapaxes(sensor_from_points[:, :3, :3], 1, 2))
+        moved += sensor_from_points[:, None, :3, 3]
         bins, ranges, in_view = self.viewpoint.project(moved, self.config.pinhole_bin_px)
         checked = in_view & (ranges >= self.config.min_range_m) & self.occupied[bins]
-        violating = checked & (ranges < self.nearest[bins] - self.config.margin_m)
+        violating = checked & (ranges < self.free_until[bins])
         return violating.sum(axis=1), checked.sum(axis=1)
 
 
