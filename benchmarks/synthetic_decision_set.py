@@ -42,10 +42,10 @@ def room(rng: np.random.Generator, density: int = 400) -> np.ndarray:
     return np.concatenate(surfaces)
 
 
-def partial_view(points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Points within a random half-space-and-radius window of the room, plus noise: a partial scan."""
+def partial_view(points: np.ndarray, rng: np.random.Generator, view_radius_m=(1.1, 1.5)) -> np.ndarray:
+    """Points within a random vertical cylinder of the room (radius in ``view_radius_m``), plus noise: a partial scan."""
     centre = points[rng.integers(len(points))]
-    keep = np.linalg.norm(points[:, :2] - centre[:2], axis=1) < rng.uniform(1.8, 2.6)
+    keep = np.linalg.norm(points[:, :2] - centre[:2], axis=1) < rng.uniform(view_radius_m[0], view_radius_m[1])
     return points[keep] + rng.normal(0.0, 0.004, size=(keep.sum(), 3))
 
 

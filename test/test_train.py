@@ -140,3 +140,48 @@ def test_distributed_training_with_gloo_on_two_processes(tmp_path, rng):
     # 12-13 training samples, 2 processes x batch 2 per step -> 3 steps; validation gathered from both ranks
     assert payload["extra"]["iteration"] == 3
     assert payload["validation_metrics"]["samples"] == payload["training_data"]["validation_samples"]
+
+
+def test_evaluate_writes_table1_report_plots_and_registration_table(tmp_path, rng):
+    from dpcr_ros.evaluate import main as evaluate_main
+    from dpcr_ros.kpconv.kpcnn import KPCNNConfig
+    from dpcr_ros.model import DecisionModel, DecisionModelConfig, save_checkpoint
+
+    data = write_tiny_dataset(tmp_path / "data", rng)
+    network = KPCNNConfig(first_cell_m=0.15, widths=(8, 16), head_width=16, blocks_per_level=1,
+                          neighbour_caps=(20, 20))
+    torch.manual_seed(0)
+    save_checkpoint(tmp_path / "model.pt", DecisionModel(DecisionModelConfig(network=network)))
+    # two registration pairs in the layout of ../shared/data: clouds as .npy, pairs with src / tgt / T_src_to_tgt
+    pairs_dir = tmp_path / "pairs"
+    pairs_dir.mkdir()
+    clouds, pairs = {}, []
+    for k in range(2):
+        scene = corner(rng, count=250, size_m=1.5)
+        angle = np.radians(10.0 + 5 * k)
+        transform = np.eye(4)
+        transform[:3, :3] = [[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]]
+        transform[:3, 3] = [0.2, -0.1, 0.05]
+        source = (scene - transform[:3, 3]) @ transform[:3, :3]
+        np.save(pairs_dir / f"s{k}.npy", source.astype(np.float32))
+        np.save(pairs_dir / f"t{k}.npy", (scene + rng.normal(0, 0.002, scene.shape)).astype(np.float32))
+        clouds[f"s{k}"], clouds[f"t{k}"] = {"file": f"s{k}.npy"}, {"file": f"t{k}.npy"}
+        pairs.append({"name": f"corner_{k}", "src": f"s{k}", "tgt": f"t{k}", "T_src_to_tgt": transform.tolist()})
+    (pairs_dir / "manifest.json").write_text(json.dumps({"clouds": clouds, "pairs": pairs}))
+    out = tmp_path / "report"
+    code = evaluate_main(["--checkpoint", str(tmp_path / "model.pt"), "--data", str(data), "--pairs",
+                          str(pairs_dir / "manifest.json"), "--out", str(out), "--num-workers", "0",
+                          "--threads", "1", "--max-kept", "10"])
+    assert code == 0
+    for name in ("report.md", "report.json", "scores_histogram.png", "precision_recall.png"):
+        assert (out / name).stat().st_size > 0, name
+    report = json.loads((out / "report.json").read_text())
+    table = report["dataset"]["table1"]
+    counts = report["dataset"]["confusion_matrix_at_0.5"]["counts"]
+    assert table["samples"] == 16 and sum(map(sum, counts)) == 16
+    assert table["correct_accuracy"] == pytest.approx(counts[0][0] / (counts[0][0] + counts[0][1]))
+    registration = report["registration"]
+    assert registration["pairs"] == 2
+    assert set(registration["scorers"]) == {"decision_kpcnn", "inlier_count", "icp_fitness", "chamfer"}
+    assert 0.0 <= registration["top_m_rr"] <= 1.0
+    assert "| decision_kpcnn |" in (out / "report.md").read_text()
