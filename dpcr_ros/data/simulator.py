@@ -907,17 +907,28 @@ def scan_fragment(scene: Scene, u: float, rng: np.random.Generator, config: Frag
 
 def scene_fragments(scene: Scene, count: int, rng: np.random.Generator,
                     config: FragmentConfig = FragmentConfig()) -> list[Fragment]:
-    """``count`` fragments spread along the scene's sensor path (jittered), so their pairs span all overlaps."""
+    """``count`` fragments along the scene's sensor path, so that their pairs span all overlaps.
+
+    Like a 3DMatch scan, the sensor moves on by a random step between fragments (indoor 1.5 - 9 % of a lap, so a
+    fragment overlaps its next one to 1 - 3 on either side; outdoor 2 - 15 m) and now and then comes back near an
+    earlier place (a revisit, which makes high-overlap and loop-closure pairs).
+    """
     if count < 1:
         raise DpcrError(f"a scene needs at least one fragment, got {count}")
-    base = np.arange(count) / count
-    if scene.kind == "indoor":
-        starts = (base + rng.uniform(-0.3, 0.3, count) / count) % 1.0
-    else:
-        starts = np.clip(base + rng.uniform(0, 1, count) / count, 0.0, 1.0)
+    starts = [float(rng.uniform(0.0, 1.0)) if scene.kind == "indoor" else float(rng.uniform(0.0, 0.1))]
+    road = scene.params.get("length_m", 1.0)
+    for _ in range(count - 1):
+        if rng.random() < 0.2 and len(starts) > 2:  # revisit an earlier place
+            start = starts[int(rng.integers(len(starts) - 1))] + float(rng.normal(0.0, 0.02 if scene.kind ==
+                                                                                   "indoor" else 3.0 / road))
+        elif scene.kind == "indoor":
+            start = starts[-1] + float(rng.uniform(0.015, 0.09))
+        else:
+            start = starts[-1] + float(rng.uniform(2.0, 15.0)) / road
+        starts.append(start % 1.0 if scene.kind == "indoor" else float(np.clip(start, 0.0, 1.0)))
     fragments = []
     for k, u in enumerate(starts):
-        fragment = scan_fragment(scene, float(u), rng, config)
+        fragment = scan_fragment(scene, u, rng, config)
         fragment.name = f"cloud_bin_{k}"
         fragments.append(fragment)
     return fragments

@@ -1,0 +1,124 @@
+"""``simulate``: write a simulated registration benchmark to disk in the 3DMatch layout.
+
+    simulate --scenes 20 --fragments-per-scene 16 --kind indoor --seed 0 --out sim_3dmatch
+
+Each scene becomes a folder ``scene_NNNN`` with ``cloud_bin_k.npy`` (or .ply), ``gt.log`` (every fragment pair
+i < j: the matrix maps fragment j into fragment i), ``gt_overlap.log``, ``viewpoints.json`` (sensor pose in the
+fragment frame + camera model) and ``scene.json`` (scene parameters, fragment poses in the scene frame). Files are
+written atomically and ``scene.json`` last, so an interrupted run resumes at the first unfinished scene.
+The same loaders read it as real 3DMatch data (``dpcr_ros.data.benchmarks.ThreeDMatchScene``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # before open3d: its TSDF integration crawls with contending threads
+
+
+def write_scene(out: Path, index: int, kind: str, fragments_per_scene: int, seed: int, fmt: str = "npy",
+                config=None, min_overlap: float = 0.0) -> Path:
+    """Simulate scene ``index`` of a benchmark with base ``seed`` and write it under ``out``; returns its folder.
+
+    ``config`` is a simulator.FragmentConfig (default: its defaults)."""
+    import numpy as np
+
+    from dpcr_ros.clouds import save_cloud
+    from dpcr_ros.data import simulator
+    from dpcr_ros.data.benchmarks import write_overlap_log, write_redwood_log
+
+    folder = out / f"scene_{index:04d}"
+    folder.mkdir(parents=True, exist_ok=True)
+    scene_seed = int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
+    scene = simulator.make_scene(kind, scene_seed)
+    config = simulator.FragmentConfig() if config is None else config
+    fragments = simulator.scene_fragments(scene, fragments_per_scene, np.random.default_rng([scene_seed, 7]), config)
+    for fragment in fragments:
+        save_cloud(folder / f"{fragment.name}.{fmt}", fragment.points)
+    distance = simulator.overlap_distance_m(kind)
+    log, overlaps = [], {}
+    for i in range(len(fragments)):
+        for j in range(i + 1, len(fragments)):
+            overlap = simulator.fragment_overlap(fragments[j], fragments[i], distance)  # source j, target i
+            if overlap < min_overlap:
+                continue
+            log.append((i, j, len(fragments), simulator.relative_transform(fragments[j], fragments[i])))
+            overlaps[(i, j)] = overlap
+    write_redwood_log(folder / "gt.log", log)
+    write_overlap_log(folder / "gt_overlap.log", overlaps)
+    viewpoints = {f.name: f.viewpoint_dict() for f in fragments}
+    _write_json(folder / "viewpoints.json", viewpoints)
+    _write_json(folder / "scene.json", {
+        "kind": kind, "seed": scene_seed, "benchmark_seed": seed, "index": index, "params": _plain(scene.params),
+        "overlap_distance_m": distance, "fragments": {f.name: {"pose": f.pose.tolist(), "points": len(f.points),
+                                                                "sensor_trajectory": f.sensor_trajectory.tolist()}
+                                                       for f in fragments}})
+    return folder
+
+
+def _plain(value):
+    """JSON-friendly copy of numpy-laden scene parameters."""
+    import numpy as np
+
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return value
+
+
+def _write_json(path: Path, value) -> None:
+    temporary = path.with_name(f".{path.name}.tmp")
+    temporary.write_text(json.dumps(value, indent=1))
+    os.replace(temporary, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="simulate", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--scenes", type=int, default=10, help="number of scenes (default 10)")
+    parser.add_argument("--fragments-per-scene", type=int, default=16, help="fragments per scene (default 16)")
+    parser.add_argument("--kind", choices=("indoor", "outdoor"), default="indoor")
+    parser.add_argument("--seed", type=int, default=0, help="benchmark seed: same seed, same benchmark")
+    parser.add_argument("--out", type=Path, required=True, help="output folder (created)")
+    parser.add_argument("--format", choices=("npy", "ply"), default="npy", help="fragment file format")
+    parser.add_argument("--resolution", type=float, default=0.01,
+                        help="indoor TSDF voxel in metres (default 0.01; 3DMatch uses ~0.006)")
+    parser.add_argument("--frames", type=int, default=16, help="depth frames fused per indoor fragment (default 16)")
+    parser.add_argument("--stride", type=int, default=4,
+                        help="indoor: one ray per STRIDE pixels of the 640 x 480 camera (default 4)")
+    parser.add_argument("--beams", type=int, default=64, help="outdoor LiDAR beams (default 64)")
+    parser.add_argument("--min-overlap", type=float, default=0.0,
+                        help="list only pairs with at least this overlap in gt.log (default 0: all pairs, so that "
+                             "non-overlapping pairs are available as false loop closures)")
+    args = parser.parse_args(argv)
+    if args.scenes < 1 or args.fragments_per_scene < 2:
+        parser.error("need at least 1 scene and 2 fragments per scene")
+    from tqdm import tqdm
+
+    from dpcr_ros.data import simulator
+
+    config = simulator.FragmentConfig(frames=args.frames, camera=simulator.PinholeCamera(stride=args.stride),
+                                      resolution_m=args.resolution, lidar=simulator.SpinningLidar(beams=args.beams))
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    done = 0
+    for index in tqdm(range(args.scenes), desc="scenes", unit="scene"):
+        if (args.out / f"scene_{index:04d}" / "scene.json").is_file():
+            done += 1
+            continue  # resumable: a scene is finished once its scene.json exists
+        write_scene(args.out, index, args.kind, args.fragments_per_scene, args.seed, args.format, config,
+                    args.min_overlap)
+    print(f"{args.scenes} scenes in {args.out} ({done} already there)", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
