@@ -13,7 +13,8 @@ deg and TE < 30 cm indoors; RE < 5 deg and TE < 60 cm on LiDAR pairs (ALGORITHMS
 SC2 runs twice: as configured (the preset: refinement of the best 100, near-duplicates merged) and "raw" (no
 refinement, no merging), which is the list the public SC2-PCR implementation ranks; the raw counts are the ones to
 compare with the reference table of ../shared/data/README.md, which this script prints beside ours.
-Timings depend on the machine's load: run it on an otherwise idle machine for numbers worth quoting.
+Timings depend on the machine's load: run it on an otherwise idle machine for numbers worth quoting; SC2's process
+CPU seconds (all threads) are printed beside its wall time because they depend less on other processes.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import os
 import re
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -63,7 +65,8 @@ class PairResult:
     points: tuple[int, int]
     correspondences: int
     inlier_ratio: float
-    seconds: dict[str, float]
+    seconds: dict[str, float]  # wall clock per stage
+    cpu_seconds: dict[str, float]  # process CPU time per stage (all threads): less sensitive to other load
     hypotheses: int
     correct_hypotheses: int
     first_correct_rank: int | None
@@ -147,30 +150,34 @@ def _ransac(source, target, source_features, target_features, pairs, threshold_m
             (np.asarray(by_correspondences.transformation), correspondences_s))
 
 
+@contextmanager
+def _timed(stage: str, seconds: dict, cpu_seconds: dict):
+    wall, cpu = time.perf_counter(), time.process_time()
+    yield
+    seconds[stage] = time.perf_counter() - wall
+    cpu_seconds[stage] = time.process_time() - cpu
+
+
 def run_pair(pair: BenchPair, args: argparse.Namespace) -> PairResult:
     features_config = FeatureConfig.outdoor() if pair.kind == "outdoor" else FeatureConfig.indoor()
     sc2_config = SC2Config.outdoor() if pair.kind == "outdoor" else SC2Config.indoor()
-    seconds = {}
-    started = time.perf_counter()
-    source = voxel_downsample(pair.source, features_config.voxel_m)
-    target = voxel_downsample(pair.target, features_config.voxel_m)
-    seconds["voxel"] = time.perf_counter() - started
-    started = time.perf_counter()
-    source_features = compute_fpfh(source, features_config)
-    target_features = compute_fpfh(target, features_config)
-    seconds["fpfh"] = time.perf_counter() - started
-    started = time.perf_counter()
-    pairs = match_features(source_features, target_features, features_config.max_correspondences,
-                           np.random.default_rng(args.seed))
-    seconds["matching"] = time.perf_counter() - started
+    seconds, cpu_seconds = {}, {}
+    with _timed("voxel", seconds, cpu_seconds):
+        source = voxel_downsample(pair.source, features_config.voxel_m)
+        target = voxel_downsample(pair.target, features_config.voxel_m)
+    with _timed("fpfh", seconds, cpu_seconds):
+        source_features = compute_fpfh(source, features_config)
+        target_features = compute_fpfh(target, features_config)
+    with _timed("matching", seconds, cpu_seconds):
+        pairs = match_features(source_features, target_features, features_config.max_correspondences,
+                               np.random.default_rng(args.seed))
     correspondences = Correspondences(source[pairs[:, 0]], target[pairs[:, 1]], pairs[:, 0], pairs[:, 1])
     residuals = np.linalg.norm(transform_points(pair.transform_gt, correspondences.source_points)
                                - correspondences.target_points, axis=1)
     inlier_ratio = float(np.mean(residuals < sc2_config.inlier_threshold))
 
-    started = time.perf_counter()
-    hypotheses = generate_hypotheses(correspondences, sc2_config, args.device)
-    seconds["sc2"] = time.perf_counter() - started
+    with _timed("sc2", seconds, cpu_seconds):
+        hypotheses = generate_hypotheses(correspondences, sc2_config, args.device)
     re_all, te_all = transform_errors(hypotheses.hypotheses, pair.transform_gt)
     max_re, max_te = CRITERIA[pair.kind]
     correct = (re_all < max_re) & (te_all < max_te)
@@ -188,7 +195,7 @@ def run_pair(pair: BenchPair, args: argparse.Namespace) -> PairResult:
         args.ransac_iterations, args.ransac_confidence)
     return PairResult(
         pair=pair, points=(len(source), len(target)), correspondences=len(correspondences),
-        inlier_ratio=inlier_ratio, seconds=seconds, hypotheses=len(hypotheses),
+        inlier_ratio=inlier_ratio, seconds=seconds, cpu_seconds=cpu_seconds, hypotheses=len(hypotheses),
         correct_hypotheses=int(correct.sum()),
         first_correct_rank=int(np.argmax(correct)) if correct.any() else None,
         raw_hypotheses=raw_count, raw_correct=raw_correct, raw_seconds=raw_seconds,
@@ -207,7 +214,7 @@ def _method(result: MethodResult) -> str:
 
 def pair_table(results: list[PairResult]) -> str:
     lines = [
-        "| pair | kind | overlap | pts src / tgt | corr | inlier ratio | voxel s | FPFH s | match s | SC2 s | "
+        "| pair | kind | overlap | pts src / tgt | corr | inlier ratio | voxel s | FPFH s | match s | SC2 s (cpu s) | "
         "SC2 hyps (correct) | raw SC2 hyps (correct) / s | first correct rank | SC2 RE / TE cm / s | "
         "RANSAC-feat RE / TE cm / s | RANSAC-corr RE / TE cm / s |",
         "|" + "---|" * 16,
@@ -218,14 +225,15 @@ def pair_table(results: list[PairResult]) -> str:
         lines.append(
             f"| {r.pair.name} | {r.pair.kind} | {overlap} | {r.points[0]} / {r.points[1]} | {r.correspondences} | "
             f"{r.inlier_ratio:.3f} | {r.seconds['voxel']:.2f} | {r.seconds['fpfh']:.2f} | "
-            f"{r.seconds['matching']:.2f} | {r.seconds['sc2']:.2f} | {r.hypotheses} ({r.correct_hypotheses}) | "
+            f"{r.seconds['matching']:.2f} | {r.seconds['sc2']:.2f} ({r.cpu_seconds['sc2']:.2f}) | "
+            f"{r.hypotheses} ({r.correct_hypotheses}) | "
             f"{raw} | {'-' if r.first_correct_rank is None else r.first_correct_rank} | {_method(r.sc2)} | "
             f"{_method(r.ransac_features)} | {_method(r.ransac_correspondences)} |")
     return "\n".join(lines)
 
 
 def total_table(results: list[PairResult]) -> str:
-    lines = ["| group | pairs | RR SC2 | RR RANSAC-feat | RR RANSAC-corr | mean s: FPFH / match / SC2 | "
+    lines = ["| group | pairs | RR SC2 | RR RANSAC-feat | RR RANSAC-corr | mean s: FPFH / match / SC2 (SC2 cpu s) | "
              "mean s: RANSAC-feat / RANSAC-corr | mean RE / TE cm of successes (SC2) |", "|" + "---|" * 8]
     groups = {"real": [r for r in results if not r.pair.name.startswith("sim_")],
               "generated": [r for r in results if r.pair.name.startswith("sim_")], "all": results}
@@ -242,7 +250,8 @@ def total_table(results: list[PairResult]) -> str:
             f"{rr['ransac_correspondences']:.1f} % | "
             f"{np.mean([r.seconds['fpfh'] for r in members]):.2f} / "
             f"{np.mean([r.seconds['matching'] for r in members]):.2f} / "
-            f"{np.mean([r.seconds['sc2'] for r in members]):.2f} | "
+            f"{np.mean([r.seconds['sc2'] for r in members]):.2f} "
+            f"({np.mean([r.cpu_seconds['sc2'] for r in members]):.2f}) | "
             f"{np.mean([r.ransac_features.seconds for r in members]):.2f} / "
             f"{np.mean([r.ransac_correspondences.seconds for r in members]):.2f} | {mean_errors} |")
     return "\n".join(lines)

@@ -127,8 +127,8 @@ def generate_hypotheses(correspondences: Correspondences, config: SC2Config | No
     source_points, target_points = _validated_points(correspondences)
     count = source_points.shape[0]
     seed_count = max(1, int(count * config.seed_ratio))
-    # S (float32) + two boolean masks, plus the K x M second-order rows (float32).
-    needed = count * count * (4 + 1 + 1) + seed_count * count * 4
+    # S (float32) + two boolean masks, plus the K x M second-order rows (int8 copy, int32 counts, float32).
+    needed = count * count * (4 + 1 + 1) + seed_count * count * (1 + 4 + 4)
     if needed > config.max_matrix_bytes:
         raise DpcrError(f"{count} correspondences need about {needed / 1024 ** 3:.1f} GiB for SC2's matrices, more "
                         f"than SC2Config.max_matrix_bytes = {config.max_matrix_bytes / 1024 ** 3:.1f} GiB; "
@@ -156,14 +156,13 @@ def generate_hypotheses(correspondences: Correspondences, config: SC2Config | No
         if transforms.shape[0] == 0:
             raise DegenerateCorrespondencesError(
                 "every SC2 seed's consensus set is collinear: the correspondences do not fix a rigid transform")
-        inlier_counts = _inlier_counts(transforms, source64.float(), target64.float(), config.inlier_threshold)
+        inlier_counts = _inlier_counts(transforms, source, target, config.inlier_threshold)
         if config.refine and config.max_refine_iterations > 0 and config.max_refined > 0:
             # Refine the best max_refined only: Algorithm 1 looks at the first m (100) anyway, and refining all
             # K = M / 5 hypotheses would cost more than the rest of SC2 together.
             best = torch.argsort(inlier_counts, descending=True, stable=True)[:config.max_refined]
             transforms[best] = _refine(transforms[best], source64, target64, config)
-            inlier_counts[best] = _inlier_counts(transforms[best], source64.float(), target64.float(),
-                                                 config.inlier_threshold)
+            inlier_counts[best] = _inlier_counts(transforms[best], source, target, config.inlier_threshold)
 
     # A transform of the centred clouds, q - mu_q = R (p - mu_p) + t_c, is q = R p + (t_c + mu_q - R mu_p).
     hypotheses = transforms.cpu().numpy()
