@@ -30,17 +30,20 @@ SCORERS = ("inlier_count", "icp_fitness", "chamfer", "decision")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="register", description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="register", description="Register two cloud files with FPFH + SC2 (+ SVC + a scorer) and print the "
+        "selected transform (source -> target), its score and the seconds spent in each stage. SVC assumes each "
+        "cloud is in its own sensor frame; pass --no-svc when it is not.")
     parser.add_argument("source", type=Path, help="source cloud file (.ply, .pcd, .npy, .npz), metres")
     parser.add_argument("target", type=Path, help="target cloud file")
     parser.add_argument("--preset", choices=("indoor", "outdoor"), default="indoor",
-                        help="indoor: 3DMatch-like RGB-D fragments (5 cm voxel); outdoor: KITTI-like scans (30 cm)")
+                        help="indoor (default): 3DMatch-like RGB-D fragments, 5 cm voxel; outdoor: KITTI-like "
+                             "LiDAR scans, 30 cm voxel")
     parser.add_argument("--voxel", type=float, default=None, metavar="M",
                         help="voxel size in metres (FPFH radii scale with it); default: the preset's")
     parser.add_argument("--scorer", choices=SCORERS, default="inlier_count",
-                        help="how Algorithm 1 scores hypotheses: SC2 inlier count, ICP fitness, truncated chamfer, "
-                             "or the decision model")
+                        help="how Algorithm 1 scores hypotheses: SC2 inlier count (default), ICP fitness, "
+                             "truncated chamfer, or the decision model")
     parser.add_argument("--model", type=Path, default=None,
                         help="decision model checkpoint for --scorer decision (default: the shipped model)")
     parser.add_argument("--no-svc", action="store_true", help="switch the sight-view constraint off")
@@ -49,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--transform-gt", type=Path, default=None, metavar="FILE",
                         help="optional 4 x 4 ground truth (.npy or text) to print RE / TE against")
     parser.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the verdict as JSON")
-    parser.add_argument("--device", default="cpu", help="torch device for SC2 and the decision model (cpu, cuda)")
+    parser.add_argument("--device", default="cpu", help="torch device for SC2 and the decision model: cpu (default), cuda")
     return parser
 
 
