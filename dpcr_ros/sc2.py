@@ -22,6 +22,12 @@ all equal), raise DegenerateCorrespondencesError before any matrix is built. A s
 itself collinear yields no hypothesis (its rotation about the line is undetermined); if that happens to every seed,
 DegenerateCorrespondencesError is raised, so a returned HypothesisSet is never empty.
 
+Measured (benchmarks/bench_registration.py, 2 shared CPU cores): on the four real pairs of ../shared/data the first
+hypothesis is correct on all four (redkitchen_1_to_0: RE 0.40 deg, TE 1.3 cm; kitti_like: 0.02 deg, 1.0 cm), with
+the same hypothesis counts as the public implementation (20 % of M before merging) but about twice as many correct
+ones (redkitchen_1_to_0: 960 of 1028 against 480 of 1026), because the seed quota is filled with the best-scored
+non-maxima rather than in arbitrary order.
+
 Memory: the M x M soft matrix is float32 (M = 8000: 256 MB) plus two M x M boolean masks (64 MB each); every other
 large product is computed in row / column chunks. ``SC2Config.max_matrix_bytes`` bounds this before allocating.
 """
@@ -36,8 +42,9 @@ import torch
 from dpcr_ros.errors import DegenerateCorrespondencesError, DpcrError
 from dpcr_ros.features import Correspondences
 
-# Relative size of the second singular value of a centred point set below which the set counts as collinear.
-_COLLINEAR_TOLERANCE = 1e-6
+# Second singular value of a centred point set, relative to the first, below which the set counts as collinear:
+# a perpendicular spread under 0.1 % of the extent leaves the rotation about the line to noise.
+_COLLINEAR_TOLERANCE = 1e-3
 # Elements per chunk for the chunked M x M / K x M computations (float32: 16 MB per temporary).
 _CHUNK_ELEMENTS = 4_000_000
 

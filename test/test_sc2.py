@@ -180,3 +180,17 @@ def test_fpfh_and_sc2_register_the_real_redkitchen_pair(shared_data, shared_mani
     hypotheses = generate_hypotheses(correspondences, SC2Config.indoor())
     re_deg, te_m = transform_errors(hypotheses.hypotheses[0], np.array(pair["T_src_to_tgt"]))
     assert re_deg < 15.0 and te_m < 0.30
+
+
+def test_nearly_collinear_correspondences_with_sensor_noise_raise():
+    rng = np.random.default_rng(4)
+    points = np.outer(np.linspace(0, 10, 200), [1.0, 0.0, 0.0]) + rng.normal(scale=1e-4, size=(200, 3))
+    with pytest.raises(DegenerateCorrespondencesError, match="collinear"):
+        generate_hypotheses(Correspondences.from_points(points, points))
+
+
+def test_planar_correspondences_are_not_degenerate():
+    rng = np.random.default_rng(5)
+    points = np.column_stack([rng.uniform(0, 2, 300), rng.uniform(0, 2, 300), np.zeros(300)])
+    hypotheses = generate_hypotheses(Correspondences.from_points(points, points + [0.5, 0.0, 0.0]))
+    assert np.allclose(hypotheses.hypotheses[0][:3, 3], [0.5, 0.0, 0.0], atol=1e-6)
