@@ -97,6 +97,7 @@ def main() -> int:
         print(f"shared data not found at {SHARED}", file=sys.stderr)
         return 1
     torch.set_num_threads(args.threads)
+    load_before = f"{os.getloadavg()[0]:.1f}"
     source, target, transform_gt = load_pair()
     hypotheses = make_hypotheses(transform_gt, args.hypotheses)
     model, origin = build_model(args, source, target, transform_gt)
@@ -110,17 +111,20 @@ def main() -> int:
     # warm-up (allocator, thread pool)
     scorer.for_pair(source, target).score(hypotheses[:2])
 
+    cpu_began = time.process_time()
     began = time.perf_counter()
     pair_scorer = scorer.for_pair(source, target)
     per_pair_s = time.perf_counter() - began
     began = time.perf_counter()
     fast_scores = pair_scorer.score(hypotheses)
     fast_total_s = per_pair_s + time.perf_counter() - began
+    cpu = [time.process_time() - cpu_began]
     timings = pair_scorer.timings
     sizes = pair_scorer.prepare(transform_gt).sizes
 
     rows = [("fast (per-pair reuse)", fast_total_s, per_pair_s + timings["neighbours_s"], timings["network_s"])]
     if not args.skip_naive:
+        cpu_began = time.process_time()
         naive_prepare_s = naive_network_s = 0.0
         naive_scores = []
         for start in range(0, len(hypotheses), args.batch_size):
@@ -136,16 +140,20 @@ def main() -> int:
             naive_prepare_s += searched - began
             naive_network_s += time.perf_counter() - searched
         naive_scores = np.concatenate(naive_scores)
+        cpu.append(time.process_time() - cpu_began)
         rows.append(("naive (merge, subsample, search)", naive_prepare_s + naive_network_s, naive_prepare_s,
                      naive_network_s))
 
     count = len(hypotheses)
     print(f"\nmerged-cloud points per level (ground truth): {sizes}\n")
-    print("| path | total s | per hypothesis ms | neighbour search + subsampling s (share) | network s (share) |")
-    print("|---|---|---|---|---|")
-    for name, total, search, net in rows:
+    print(f"load average before / after: {load_before} / {os.getloadavg()[0]:.1f} (the machine is shared: wall "
+          "times grow with it; CPU seconds much less)\n")
+    print("| path | total s | per hypothesis ms | neighbour search + subsampling s (share) | network s (share) | "
+          "CPU s (all threads) |")
+    print("|---|---|---|---|---|---|")
+    for (name, total, search, net), cpu_s in zip(rows, cpu):
         print(f"| {name} | {total:.2f} | {1000 * total / count:.1f} | {search:.2f} ({100 * search / total:.0f} %) "
-              f"| {net:.2f} ({100 * net / total:.0f} %) |")
+              f"| {net:.2f} ({100 * net / total:.0f} %) | {cpu_s:.2f} |")
     if len(rows) == 2:
         print(f"\nnaive / fast: total {rows[1][1] / rows[0][1]:.2f}x, neighbour search {rows[1][2] / rows[0][2]:.2f}x")
         print(f"mean |score fast - score naive| = {np.abs(fast_scores - naive_scores).mean():.4f} (the naive path "

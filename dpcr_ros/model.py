@@ -204,30 +204,32 @@ class DecisionPairScorer:
         self.target_levels = cloud_pyramid(validate_cloud(target, "target") * scale, config)
         self.source_trees = [cKDTree(points) for points in self.source_levels]
         self.target_trees = [cKDTree(points) for points in self.target_levels]
-        self.source_own, self.target_own = [], []   # per level: (conv lists, pooling lists into the level or None)
+        # per level, per cloud: own conv lists and own pooling lists (queries of the next level), as
+        # (distances, indices in the merged cloud's numbering, valid counts); target rows come after source rows
+        self.source_own, self.target_own = [], []
         for level in range(config.num_levels):
             cap, radius = config.neighbour_caps[level], config.radius_m(level)
-            for levels, trees, own in ((self.source_levels, self.source_trees, self.source_own),
-                                       (self.target_levels, self.target_trees, self.target_own)):
-                conv = ops.knn_within(trees[level], levels[level], radius, cap, workers)
-                pool = (ops.knn_within(trees[level], levels[level + 1], radius, cap, workers)
-                        if level + 1 < config.num_levels else None)
-                own.append((conv, pool))
+            for levels, trees, own, offset in ((self.source_levels, self.source_trees, self.source_own, 0),
+                                               (self.target_levels, self.target_trees, self.target_own,
+                                                len(self.source_levels[level]))):
+                lists = [ops.knn_within(trees[level], levels[query], radius, cap, workers)
+                         for query in (level, level + 1) if query < config.num_levels]
+                own.append([(d, _shift(i, offset), (i != ops.MISSING).sum(axis=1)) for d, i in lists])
         # time spent per stage of score(), seconds (benchmarks read it)
         self.timings = {"neighbours_s": 0.0, "network_s": 0.0}
 
-    def _merged_lists(self, level: int, moved_source: np.ndarray, target_in_source: np.ndarray,
-                      source_own, target_own) -> np.ndarray:
+    def _merged_lists(self, level: int, moved_source: np.ndarray, target_in_source: np.ndarray, source_own,
+                      target_own) -> np.ndarray:
         """Neighbour lists of merged query points (moved source rows, then target rows; ``*_own`` their own-cloud
-        lists) into level ``level``'s merged points."""
+        lists) into level ``level``'s merged points: own lists + cross lists searched for this hypothesis."""
         cap, radius = self.config.neighbour_caps[level], self.config.radius_m(level)
         offset = len(self.source_levels[level])  # target rows come after source rows in the union
-        cross_source = ops.knn_within(self.target_trees[level], moved_source, radius, cap, self.workers)
-        cross_target = ops.knn_within(self.source_trees[level], target_in_source, radius, cap, self.workers)
-        _, source_rows = ops.merge_neighbour_lists(source_own[0], source_own[1], cross_source[0],
-                                                   _shift(cross_source[1], offset), cap)
-        _, target_rows = ops.merge_neighbour_lists(target_own[0], _shift(target_own[1], offset), cross_target[0],
-                                                   cross_target[1], cap)
+        rows, distances, indices = ops.knn_within_near(self.target_trees[level], moved_source, radius, cap,
+                                                       self.workers)
+        source_rows = ops.merge_neighbour_lists(*source_own, rows, distances, _shift(indices, offset), cap)
+        rows, distances, indices = ops.knn_within_near(self.source_trees[level], target_in_source, radius, cap,
+                                                       self.workers)
+        target_rows = ops.merge_neighbour_lists(*target_own, rows, distances, indices, cap)
         return ops.trim_missing_columns(np.concatenate([source_rows, target_rows]))
 
     def prepare(self, transform: np.ndarray) -> PreparedCloud:
@@ -238,13 +240,12 @@ class DecisionPairScorer:
         target_in_source = [(points - translation) @ rotation for points in self.target_levels]
         neighbours, pools = [], []
         for level in range(self.config.num_levels):
-            source_conv, source_pool = self.source_own[level]
-            target_conv, target_pool = self.target_own[level]
-            neighbours.append(self._merged_lists(level, moved[level], target_in_source[level],
-                                                 source_conv, target_conv))
-            if source_pool is not None:
+            source_lists, target_lists = self.source_own[level], self.target_own[level]
+            neighbours.append(self._merged_lists(level, moved[level], target_in_source[level], source_lists[0],
+                                                 target_lists[0]))
+            if level + 1 < self.config.num_levels:
                 pools.append(self._merged_lists(level, moved[level + 1], target_in_source[level + 1],
-                                                source_pool, target_pool))
+                                                source_lists[1], target_lists[1]))
         points = [np.concatenate([m, t]).astype(np.float32) for m, t in zip(moved, self.target_levels)]
         tags = np.concatenate([np.ones(len(moved[0]), np.uint8), np.zeros(len(self.target_levels[0]), np.uint8)])
         return PreparedCloud(points, neighbours, pools, tags)

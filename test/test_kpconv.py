@@ -69,15 +69,17 @@ def test_knn_within_returns_nearest_first_within_radius_with_missing_padding(rng
 
 def test_merging_own_and_cross_lists_equals_searching_the_union(rng):
     a = rng.uniform(0.0, 1.0, size=(300, 3))
-    b = rng.uniform(0.0, 1.0, size=(300, 3))
-    queries = a[:40]
+    b = rng.uniform(0.0, 1.0, size=(300, 3)) + np.array([0.6, 0.0, 0.0])  # overlaps a only in part
+    queries = a[:80]
     union = np.concatenate([a, b])
-    _, direct = ops.knn_within(cKDTree(union), queries, 0.2, 12)
-    own = ops.knn_within(cKDTree(a), queries, 0.2, 12)
-    cross_d, cross_i = ops.knn_within(cKDTree(b), queries, 0.2, 12)
-    _, merged = ops.merge_neighbour_lists(*own, cross_d, np.where(cross_i == ops.MISSING, ops.MISSING, cross_i + 300),
-                                          12)
-    assert np.array_equal(np.sort(direct, axis=1), np.sort(merged, axis=1))
+    for cap in (12, 40):  # lists that overflow the cap, and lists that fit under it
+        _, direct = ops.knn_within(cKDTree(union), queries, 0.2, cap)
+        own_d, own_i = ops.knn_within(cKDTree(a), queries, 0.2, cap)
+        rows, cross_d, cross_i = ops.knn_within_near(cKDTree(b), queries, 0.2, cap)
+        assert 0 < len(rows) < len(queries)
+        merged = ops.merge_neighbour_lists(own_d, own_i, (own_i != ops.MISSING).sum(1), rows, cross_d,
+                                           np.where(cross_i == ops.MISSING, ops.MISSING, cross_i + 300), cap)
+        assert np.array_equal(np.sort(direct, axis=1), np.sort(merged, axis=1))
 
 
 def test_kpconv_output_is_invariant_to_point_and_neighbour_order(rng):
@@ -89,13 +91,13 @@ def test_kpconv_output_is_invariant_to_point_and_neighbour_order(rng):
     neighbours = torch.from_numpy(np.where(lists == ops.MISSING, 400, lists))
     queries = torch.from_numpy(supports[:30]).float()
     points = torch.from_numpy(supports).float()
-    reference = conv(conv.influence(queries, points, neighbours), neighbours, features)
+    reference = conv(conv.influence(queries, points, neighbours), features)
     permutation = rng.permutation(400)
     inverse = np.argsort(permutation)  # new row of every old point
     renamed = torch.from_numpy(np.where(lists == ops.MISSING, 400, inverse[np.maximum(lists, 0)]))
     renamed = renamed[:, torch.randperm(renamed.shape[1])]  # neighbour order shuffled as well
     moved_points, moved_features = points[permutation], features[permutation]
-    result = conv(conv.influence(queries, moved_points, renamed), renamed, moved_features)
+    result = conv(conv.influence(queries, moved_points, renamed), moved_features)
     assert torch.allclose(result, reference, atol=1e-5)
     assert reference.abs().max() > 0  # the convolution actually saw its neighbours
 
@@ -107,8 +109,8 @@ def test_shadow_neighbours_contribute_nothing(rng):
     features = torch.randn(10, 3)
     neighbours = torch.arange(10).repeat(10, 1)
     padded = torch.cat([neighbours, torch.full((10, 7), 10)], dim=1)  # seven shadow columns
-    assert torch.allclose(conv(conv.influence(points, points, neighbours), neighbours, features),
-                          conv(conv.influence(points, points, padded), padded, features), atol=1e-6)
+    assert torch.allclose(conv(conv.influence(points, points, neighbours), features),
+                          conv(conv.influence(points, points, padded), features), atol=1e-6)
     assert torch.equal(max_pool(features, padded), features.max(dim=0).values.expand(10, 3))
 
 

@@ -219,7 +219,7 @@ class KPCNN(nn.Module):
         points, neighbours, pools = batch.points, batch.neighbours, batch.pools
         # one influence tensor per neighbour structure, shared by every convolution that uses it
         influence = self.first.conv.influence(points[0], points[0], neighbours[0])
-        features = self.simple(influence, neighbours[0], batch.features)
+        features = self.simple(influence, batch.features)
         features = self.first(influence, neighbours[0], features)
         for level, blocks in enumerate(self.levels, start=1):
             influence = blocks[0].conv.influence(points[level], points[level - 1], pools[level - 1])

@@ -10,6 +10,7 @@ its neighbours or of the points.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -38,22 +39,41 @@ def kernel_points(radius: float) -> np.ndarray:
     return np.concatenate([np.zeros((1, 3)), shell]).astype(np.float32)
 
 
-def kernel_influence(queries: torch.Tensor, supports: torch.Tensor, neighbours: torch.Tensor,
-                     kernel: torch.Tensor, sigma: float) -> torch.Tensor:
-    """Linear influence max(0, 1 - ||y_h - x - k_k|| / sigma) of every neighbour h on every kernel point k of every
-    query x: (M, H, K), zero for shadow neighbours. Pure geometry (no gradient), so one level's convs share it.
+@dataclass
+class Neighbourhood:
+    """One level's neighbour structure as the convolutions use it, computed once and shared by the level's convs.
 
-    Dense on purpose: only ~7 % of the entries are nonzero, but on a CPU a gather + index_add over the nonzero
-    entries measured 1.3-2.7x slower (forward + backward) than the dense batched matmul.
+    ``influence`` (M, K, H): linear influence max(0, 1 - ||y_h - x - k_k|| / sigma) of neighbour h on kernel point
+    k of query m, zero for shadow neighbours. ``rows`` (M * H,): the support row of every neighbour, with the shadow
+    replaced by row 0: its influence is zero, so the features need no padding row (no copy per convolution).
+    """
+
+    influence: torch.Tensor
+    rows: torch.Tensor
+
+    @property
+    def queries(self) -> int:
+        return self.influence.shape[0]
+
+
+def kernel_influence(queries: torch.Tensor, supports: torch.Tensor, neighbours: torch.Tensor,
+                     kernel: torch.Tensor, sigma: float) -> Neighbourhood:
+    """The Neighbourhood of queries (M, 3) with neighbour lists (M, H) into supports (N, 3) (shadow index N), for
+    a kernel (K, 3) of influence distance sigma. Pure geometry (no gradient).
+
+    Dense on purpose: only ~7 % of the influence entries are nonzero, but on a CPU a gather + index_add over the
+    nonzero entries measured 1.3-2.7x slower (forward + backward) than the dense batched matmul.
     """
     with torch.no_grad():
         shadow = torch.full((1, 3), _SHADOW_COORDINATE, dtype=supports.dtype, device=supports.device)
         offsets = torch.cat([supports, shadow]).index_select(0, neighbours.reshape(-1))
         offsets = offsets.reshape(*neighbours.shape, 3) - queries[:, None, :]           # (M, H, 3)
         # squared distances via |o|^2 - 2 o.k + |k|^2, in place, without an (M, H, K, 3) temporary
-        influence = (offsets @ (-2.0 * kernel.T)).add_((kernel * kernel).sum(-1))
-        influence.add_((offsets * offsets).sum(-1, keepdim=True))
-        return influence.clamp_(min=0.0).sqrt_().mul_(-1.0 / sigma).add_(1.0).clamp_(min=0.0)
+        influence = (kernel @ (-2.0 * offsets.transpose(1, 2))).add_((kernel * kernel).sum(-1)[:, None])
+        influence.add_((offsets * offsets).sum(-1)[:, None, :])                          # (M, K, H)
+        influence = influence.clamp_(min=0.0).sqrt_().mul_(-1.0 / sigma).add_(1.0).clamp_(min=0.0)
+        rows = torch.where(neighbours < len(supports), neighbours, 0).reshape(-1)
+        return Neighbourhood(influence.contiguous(), rows)
 
 
 class KPConv(nn.Module):
@@ -72,16 +92,16 @@ class KPConv(nn.Module):
         # Kaiming-uniform over the fan-in of all kernel points, as for an ordinary convolution
         nn.init.kaiming_uniform_(self.weights.view(NUM_KERNEL_POINTS * in_channels, out_channels).T, a=math.sqrt(5))
 
-    def influence(self, queries: torch.Tensor, supports: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
+    def influence(self, queries: torch.Tensor, supports: torch.Tensor, neighbours: torch.Tensor) -> Neighbourhood:
         return kernel_influence(queries, supports, neighbours, self.kernel, self.sigma)
 
-    def forward(self, influence: torch.Tensor, neighbours: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-        """influence (M, H, K), neighbours (M, H) with shadow N, features (N, C_in) -> (M, C_out)."""
-        padded = torch.cat([features, features.new_zeros((1, features.shape[1]))])  # shadow feature 0
-        # index_select rather than fancy indexing: its backward is a fast index_add, not an index_put
-        gathered = padded.index_select(0, neighbours.reshape(-1)).reshape(*neighbours.shape, -1)   # (M, H, C_in)
-        weighted = influence.transpose(1, 2) @ gathered                                             # (M, K, C_in)
-        return weighted.reshape(len(neighbours), -1) @ self.weights.reshape(-1, self.out_channels)
+    def forward(self, neighbourhood: Neighbourhood, features: torch.Tensor) -> torch.Tensor:
+        """features (N, C_in) of the supports -> (M, C_out) at the queries."""
+        influence = neighbourhood.influence
+        # index_select rather than fancy indexing: its backward is an index_add, not a (slower) index_put
+        gathered = features.index_select(0, neighbourhood.rows).reshape(influence.shape[0], influence.shape[2], -1)
+        weighted = influence @ gathered                                                    # (M, K, C_in)
+        return weighted.reshape(influence.shape[0], -1) @ self.weights.reshape(-1, self.out_channels)
 
 
 def max_pool(features: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
@@ -123,8 +143,8 @@ class SimpleBlock(nn.Module):
         self.norm = nn.BatchNorm1d(out_channels // 2, momentum=bn_momentum)
         self.relu = nn.LeakyReLU(_LEAKY_SLOPE)
 
-    def forward(self, influence: torch.Tensor, neighbours: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-        return self.relu(self.norm(self.conv(influence, neighbours, features)))
+    def forward(self, neighbourhood: Neighbourhood, features: torch.Tensor) -> torch.Tensor:
+        return self.relu(self.norm(self.conv(neighbourhood, features)))
 
 
 class ResnetBottleneckBlock(nn.Module):
@@ -145,10 +165,11 @@ class ResnetBottleneckBlock(nn.Module):
         self.shortcut = (UnaryBlock(in_channels, out_channels, relu=False, bn_momentum=bn_momentum)
                          if in_channels != out_channels else nn.Identity())
 
-    def forward(self, influence: torch.Tensor, neighbours: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-        """Non-strided: the level's own neighbour lists and influence; strided: the coarser level's pooling lists
-        into this level and their influence."""
-        hidden = self.relu(self.norm(self.conv(influence, neighbours, self.down(features))))
+    def forward(self, neighbourhood: Neighbourhood, neighbours: torch.Tensor, features: torch.Tensor
+                ) -> torch.Tensor:
+        """Non-strided: the level's own neighbourhood; strided: the coarser level's pooling neighbourhood into this
+        level (``neighbours``, the raw lists with the shadow, serve the max-pooled shortcut)."""
+        hidden = self.relu(self.norm(self.conv(neighbourhood, self.down(features))))
         hidden = self.up(hidden)
         shortcut = max_pool(features, neighbours) if self.strided else features
         return self.relu(hidden + self.shortcut(shortcut))
