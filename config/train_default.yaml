@@ -8,6 +8,7 @@ validation_fraction: 0.2
 # schedule: epochs over the training split, optionally capped by a number of optimiser steps (0 = no cap)
 epochs: 4
 max_iterations: 0
+max_minutes: 0               # end the run (validate + checkpoint) after this long; 0 = no limit
 batch_size: 8
 learning_rate: 0.002         # AdamW, decayed exponentially to final_learning_rate_fraction over the run
 final_learning_rate_fraction: 0.05
@@ -36,9 +37,10 @@ calibration_samples: 100
 cap_percentile: 90.0
 
 # network (KPCNN): the paper's is first_cell_m 0.05, widths [64, 128, 256, 512, 1024], head_width 1024;
-# this smaller default trains on 2 CPU cores. scale multiplies the merged cloud first (paper: 0.4 on ETH).
+# this smaller default trains on 2 CPU cores (8 cm: ~3k points per 3DMatch-like merged cloud instead of ~5k at
+# 6 cm, about half the time per step). scale multiplies the merged cloud first (paper: 0.4 on ETH).
 model:
-  first_cell_m: 0.06
+  first_cell_m: 0.08
   widths: [32, 64, 128, 256]
   head_width: 256
   blocks_per_level: 2

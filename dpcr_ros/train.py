@@ -46,6 +46,7 @@ class TrainConfig:
     validation_fraction: float = 0.2
     epochs: int = 4
     max_iterations: int = 0              # stop after this many optimiser steps in all (0: no limit)
+    max_minutes: float = 0.0             # end this process's run (validate + checkpoint) after so long (0: no limit)
     batch_size: int = 8
     learning_rate: float = 2e-3
     final_learning_rate_fraction: float = 0.05  # exponential decay to this fraction over the whole run
@@ -61,7 +62,7 @@ class TrainConfig:
     device: str = "auto"                 # auto | cpu | cuda | cuda:N
     calibration_samples: int = 100       # merged clouds measured to calibrate the neighbour caps
     cap_percentile: float = 90.0         # KPConv keeps ~90 % of neighbourhoods untouched
-    model: dict = field(default_factory=lambda: {"first_cell_m": 0.06, "widths": [32, 64, 128, 256],
+    model: dict = field(default_factory=lambda: {"first_cell_m": 0.08, "widths": [32, 64, 128, 256],
                                                  "head_width": 256, "blocks_per_level": 2, "scale": 1.0})
     best_metric: str = "average_accuracy"
 
@@ -336,6 +337,7 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
                         (history[-1] if history else {}), extra=extra)
 
     finished = iteration >= total_steps
+    started = time.time()
     while epoch < config.epochs and not finished:
         training_set.epoch = epoch
         batches = epoch_batches(train_indices, labels, config, epoch, rank, world)[step_in_epoch:]
@@ -364,7 +366,8 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
                 return {"stopped_at_iteration": iteration}
             if iteration % config.checkpoint_every == 0:
                 checkpoint(last_path)
-            if iteration >= total_steps:
+            if iteration >= total_steps or (config.max_minutes > 0
+                                            and time.time() - started > 60.0 * config.max_minutes):
                 finished = True
                 break
         # end of epoch (or of the run): Table 1 metrics on the validation split
@@ -378,8 +381,9 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
         metrics = {"epoch": epoch, "iteration": iteration, "train_loss": float(np.mean(losses)) if losses else
                    float("nan"), **table1_metrics(scores, val_labels)}
         history.append(metrics)
-        epoch, step_in_epoch = epoch + 1, 0
-        losses, hits, seen = [], 0, 0
+        if step_in_epoch >= steps_per_epoch:  # a run ended early (step cap, time budget) resumes mid-epoch
+            epoch, step_in_epoch = epoch + 1, 0
+            losses, hits, seen = [], 0, 0
         if rank == 0:
             _write_metrics(out, history)
             print(format_table(history), flush=True)

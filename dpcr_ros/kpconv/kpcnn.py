@@ -37,7 +37,7 @@ from dpcr_ros.kpconv.layers import ResnetBottleneckBlock, SimpleBlock, UnaryBloc
 class KPCNNConfig:
     """KPCNN architecture and input geometry; lengths in metres of the (scaled) merged cloud."""
 
-    first_cell_m: float = 0.06
+    first_cell_m: float = 0.08
     widths: tuple[int, ...] = (32, 64, 128, 256)
     blocks_per_level: int = 2            # resnetb blocks after each strided block (paper: 2)
     head_width: int = 256                # paper: 1024
