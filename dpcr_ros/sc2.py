@@ -12,15 +12,17 @@ Implements ALGORITHMS.md section 2 in PyTorch (CPU by default, ``device="cuda"``
 5. per seed, its k1 most SC2-compatible correspondences, pruned to k2 by the same SC2 measure computed inside that
    set; weights: leading eigenvector of the local soft matrix with a zero diagonal, normalised to sum 1;
 6. weighted Kabsch (SVD, reflection fixed) -> one hypothesis per seed;
-7. optional refinement of the best ``max_refined`` hypotheses: inliers -> weighted Kabsch with weights 1 / (1 + (d / tau)^2), tau =
-   inlier_threshold, until the inlier set stops changing (at most ``max_refine_iterations``);
+7. optional refinement of the best ``max_refined`` hypotheses: inliers -> weighted Kabsch with weights
+   1 / (1 + (d / tau)^2), tau = inlier_threshold, until the inlier set stops changing (at most
+   ``max_refine_iterations``);
 8. inlier count (residual < inlier_threshold) of every hypothesis; the whole list is returned sorted by it, because
    Decision PCR verifies hypotheses further down the list too (paper Sec. 3, Alg. 1).
 
 Degenerate input: fewer than 3 correspondences, or correspondences whose source or target points are collinear (or
-all equal), raise DegenerateCorrespondencesError before any matrix is built. A seed whose local consensus set is
-itself collinear yields no hypothesis (its rotation about the line is undetermined); if that happens to every seed,
-DegenerateCorrespondencesError is raised, so a returned HypothesisSet is never empty.
+all equal), raise DegenerateCorrespondencesError before any matrix is built. A seed whose weighted local consensus
+set is itself collinear yields no hypothesis (its rotation about the line is undetermined); if that happens to every
+seed (a handful of mutually incompatible correspondences), DegenerateCorrespondencesError is raised, so a returned
+HypothesisSet is never empty.
 
 Measured (benchmarks/bench_registration.py, 2 shared CPU cores): on the four real pairs of ../shared/data the first
 hypothesis is correct on all four (redkitchen_1_to_0: RE 0.40 deg, TE 1.3 cm; kitti_like: 0.02 deg, 1.0 cm), with
@@ -162,7 +164,9 @@ def generate_hypotheses(correspondences: Correspondences, config: SC2Config | No
         transforms, seeds = transforms[valid], seeds[valid]
         if transforms.shape[0] == 0:
             raise DegenerateCorrespondencesError(
-                "every SC2 seed's consensus set is collinear: the correspondences do not fix a rigid transform")
+                f"none of the {len(valid)} SC2 seeds has a consensus set that fixes a rigid transform (its weight "
+                f"sits on collinear correspondences, or on fewer than 3): the {count} correspondences hold no "
+                f"consistent rigid motion")
         inlier_counts = _inlier_counts(transforms, source, target, config.inlier_threshold)
         if config.refine and config.max_refine_iterations > 0 and config.max_refined > 0:
             # Refine the best max_refined only: Algorithm 1 looks at the first m (100) anyway, and refining all

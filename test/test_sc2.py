@@ -194,3 +194,9 @@ def test_planar_correspondences_are_not_degenerate():
     points = np.column_stack([rng.uniform(0, 2, 300), rng.uniform(0, 2, 300), np.zeros(300)])
     hypotheses = generate_hypotheses(Correspondences.from_points(points, points + [0.5, 0.0, 0.0]))
     assert np.allclose(hypotheses.hypotheses[0][:3, 3], [0.5, 0.0, 0.0], atol=1e-6)
+
+
+def test_a_few_mutually_incompatible_correspondences_raise_instead_of_returning_nothing():
+    rng = np.random.default_rng(6)  # 10 random pairs: no 3 of them agree on a rigid motion
+    with pytest.raises(DegenerateCorrespondencesError, match="no consistent rigid motion"):
+        generate_hypotheses(Correspondences.from_points(rng.normal(size=(10, 3)), rng.normal(size=(10, 3))))

@@ -52,7 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--transform-gt", type=Path, default=None, metavar="FILE",
                         help="optional 4 x 4 ground truth (.npy or text) to print RE / TE against")
     parser.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the verdict as JSON")
-    parser.add_argument("--device", default="cpu", help="torch device for SC2 and the decision model: cpu (default), cuda")
+    parser.add_argument("--device", default="cpu",
+                        help="torch device for SC2 and the decision model: cpu (default), cuda")
     return parser
 
 
