@@ -1,6 +1,7 @@
 """A small procedural scene (a room corner with boxes) and two partial views of it with a known pose, for tests.
 
-Kept deliberately small (a few thousand points at 5 cm) so FPFH + SC2 run in about a second on two cores.
+Kept small: about 9k points per view at a 5 cm voxel, 3-4k at the 8 cm the tests use, so FPFH + SC2 run in a
+second or two on two cores.
 """
 
 from __future__ import annotations
