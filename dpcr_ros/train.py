@@ -269,6 +269,8 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
     rank, world, local_rank = _distributed()
     torch.set_num_threads(max(1, config.threads))
     device = _device(config, local_rank)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
     if world > 1 and not torch.distributed.is_initialized():
         torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
     out = Path(config.out)
@@ -278,9 +280,10 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
     train_indices, validation_indices = split_indices(dataset, config.validation_fraction, config.seed)
 
     last_path = out / "last.pt"
-    state = read_checkpoint(last_path)["extra"] if last_path.is_file() else None
-    if state is not None:
-        model_config = DecisionModelConfig.from_dict(read_checkpoint(last_path)["config"])
+    stored = read_checkpoint(last_path) if last_path.is_file() else None  # resume where a killed run stopped
+    state = stored["extra"] if stored is not None else None
+    if stored is not None:
+        model_config = DecisionModelConfig.from_dict(stored["config"])
     else:
         network = KPCNNConfig.from_dict({k: v for k, v in config.model.items() if k != "scale"} |
                                         {"neighbour_caps": [40] * len(config.model["widths"])})
@@ -298,8 +301,7 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
     decay = config.final_learning_rate_fraction ** (1.0 / max(1, total_steps))
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimiser, gamma=decay)
     epoch, step_in_epoch, iteration, history, best = 0, 0, 0, [], -math.inf
-    if state is not None:
-        stored = read_checkpoint(last_path)
+    if stored is not None:
         model.load_state_dict(stored["state_dict"])
         optimiser.load_state_dict(state["optimiser"])
         scheduler.load_state_dict(state["scheduler"])
