@@ -88,6 +88,18 @@ class _PairLoader:
         raise NotImplementedError
 
 
+class PairList(_PairLoader):
+    """Pairs already in memory (e.g. simulator.make_sample_pairs) behind the same interface."""
+
+    def __init__(self, pairs: list[RegistrationPair]):
+        self.pairs = list(pairs)
+        self.entries = [PairEntry(p.name, f"{p.name}/source", f"{p.name}/target", np.asarray(p.transform_gt),
+                                  float(p.overlap)) for p in self.pairs]
+
+    def __getitem__(self, index: int) -> RegistrationPair:
+        return self.pairs[index]
+
+
 # -------------------------------------------------------------------------------------------------- viewpoints
 def viewpoint_from_dict(entry: dict):
     """An svc.Viewpoint from a viewpoints.json entry (``model`` pinhole / spherical, ``pose`` 4 x 4, intrinsics)."""

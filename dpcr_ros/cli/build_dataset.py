@@ -1,0 +1,115 @@
+"""``build_dataset``: build the Decision PCR dataset (labelled merged clouds) from registration pairs on disk.
+
+    simulate --scenes 60 --out sim_3dmatch                          # or real 3DMatch scene folders
+    build_dataset --format 3dmatch --data sim_3dmatch --out dpcr_dataset --workers 2
+    build_dataset --format kitti --data dataset/sequences/00 --poses dataset/poses/00.txt \\
+        --calib dataset/sequences/00/calib.txt --out dpcr_kitti           # outdoor preset (5 deg / 60 cm)
+    build_dataset ... --shard 3/16                                   # one of 16 array jobs over the same --out
+
+Resumable: rerun the same command and finished pairs are skipped. Definitions of the kinds and thresholds are in
+dpcr_ros/data/builder.py and in the manifest.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # before torch / open3d: one thread per worker process
+
+
+def _loader(args):
+    from dpcr_ros.data import benchmarks
+
+    if args.format == "3dmatch":
+        # every listed pair (min_overlap 0): the builder selects, and may use non-overlapping ones as false loops
+        return benchmarks.ConcatenatedPairs(benchmarks.three_d_match_scenes(args.data, trust_pickle=args.trust_pickle))
+    if args.format == "predator":
+        if args.split is None:
+            raise SystemExit("--format predator needs --split (3DMatch.pkl / 3DLoMatch.pkl)")
+        return benchmarks.PredatorSplit(args.split, args.data, trust_pickle=args.trust_pickle)
+    if args.format == "eth":
+        folders = [args.data] if (args.data / "gt.log").is_file() else sorted(
+            f for f in args.data.iterdir() if (f / "gt.log").is_file())
+        return benchmarks.ConcatenatedPairs([benchmarks.ETHScene(f) for f in folders])
+    if args.format == "kitti":
+        if args.poses is None:
+            raise SystemExit("--format kitti needs --poses (and usually --calib)")
+        return benchmarks.KittiPairs(args.data, args.poses, args.calib, args.pairs)
+    return benchmarks.SharedSamples(args.data)
+
+
+def _shard(text: str) -> tuple[int, int]:
+    try:
+        index, count = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--shard takes k/n (e.g. 0/4), got {text!r}") from None
+    if not 0 <= index < count:
+        raise argparse.ArgumentTypeError(f"--shard k/n needs 0 <= k < n, got {text!r}")
+    return index, count
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="build_dataset", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    parser.add_argument("--format", choices=("3dmatch", "predator", "eth", "kitti", "shared"), default="3dmatch")
+    parser.add_argument("--data", type=Path, required=True, help="scene folder / benchmark root / sequence folder")
+    parser.add_argument("--out", type=Path, required=True, help="dataset folder (created; resumed if present)")
+    parser.add_argument("--split", type=Path, help="PREDATOR split file (a pickle: needs --trust-pickle)")
+    parser.add_argument("--trust-pickle", action="store_true",
+                        help="allow pickle files (PREDATOR .pkl / .pth): ONLY for files from a source you trust")
+    parser.add_argument("--poses", type=Path, help="KITTI pose file of the sequence")
+    parser.add_argument("--calib", type=Path, help="KITTI calib.txt (velodyne -> camera Tr)")
+    parser.add_argument("--pairs", type=Path, help="KITTI pairs file: lines 'source_frame target_frame'")
+    parser.add_argument("--preset", choices=("indoor", "outdoor"),
+                        help="thresholds / voxel preset (default: outdoor for kitti, else indoor)")
+    parser.add_argument("--voxel", type=float, help="voxel in metres (default 0.05 indoor, 0.30 outdoor)")
+    parser.add_argument("--min-overlap", type=float, default=0.10, help="pairs below are skipped (default 0.10)")
+    parser.add_argument("--max-per-pair", type=int, default=12, help="merged clouds per pair at most (default 12)")
+    parser.add_argument("--correct-fraction", type=float, default=0.25,
+                        help="share of each pair's samples that are correct (default 0.25)")
+    parser.add_argument("--non-overlap-share", type=float, default=0.0,
+                        help="share of pairs drawn from non-overlapping pairs, false loop closures (default 0)")
+    parser.add_argument("--no-near-miss-fill", action="store_true",
+                        help="do not top up the small-error kinds with near-miss perturbations of the ground truth")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    parser.add_argument("--shard", type=_shard, default=(0, 1), help="k/n: build only pairs k, k+n, k+2n, ...")
+    parser.add_argument("--max-pairs", type=int, help="use only the first N selected pairs")
+    parser.add_argument("--manifest-only", action="store_true",
+                        help="only (re)assemble manifest.json from the finished pairs (after array jobs)")
+    args = parser.parse_args(argv)
+
+    from dpcr_ros.data import builder
+    from dpcr_ros.errors import DpcrError
+
+    preset = args.preset or ("outdoor" if args.format == "kitti" else "indoor")
+    overrides = dict(min_overlap=args.min_overlap, max_per_pair=args.max_per_pair,
+                     correct_fraction=args.correct_fraction, non_overlap_share=args.non_overlap_share,
+                     near_miss_fill=not args.no_near_miss_fill, seed=args.seed)
+    if args.voxel is not None:
+        overrides.update(voxel_m=args.voxel, overlap_distance_m=1.5 * args.voxel)
+    try:
+        config = builder.BuilderConfig.outdoor(**overrides) if preset == "outdoor" else \
+            builder.BuilderConfig.indoor(**overrides)
+        loader = _loader(args)
+        description = f"{args.format}:{args.data}"
+        if args.manifest_only:
+            selection = builder.select_pairs(loader.entries, config)
+            if args.max_pairs is not None:
+                selection = selection[:args.max_pairs]
+            manifest = builder.write_dataset_manifest(args.out, loader, selection, config, description)
+        else:
+            manifest = builder.build_dataset(loader, args.out, config, workers=args.workers, shard=args.shard,
+                                             max_pairs=args.max_pairs, source_description=description)
+    except DpcrError as error:
+        print(f"build_dataset: {error}", file=sys.stderr)
+        return 2
+    print(builder.summary_table(manifest))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
