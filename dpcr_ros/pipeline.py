@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dpcr_ros.clouds import validate_cloud, voxel_downsample
-from dpcr_ros.errors import DegenerateCorrespondencesError
+from dpcr_ros.errors import DegenerateCorrespondencesError, DpcrError
 from dpcr_ros.features import Correspondences, FeatureConfig, compute_fpfh, match_features
 from dpcr_ros.sc2 import SC2Config, generate_hypotheses
 from dpcr_ros.selection import DROPPED_BY_SVC, INVALID, SCORED, Scorer, Selection, check_hypotheses, select_hypothesis
@@ -45,6 +45,13 @@ class VerifierConfig:
     score_threshold: float = 0.6
     accept_threshold: float = 0.5
     device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        if int(self.max_kept) < 1:
+            raise DpcrError(f"VerifierConfig.max_kept (the paper's m) must be >= 1, got {self.max_kept}")
+        for name in ("score_threshold", "accept_threshold"):
+            if np.isnan(getattr(self, name)):
+                raise DpcrError(f"VerifierConfig.{name} must be a number (inf allowed), got NaN")
 
     @classmethod
     def indoor(cls) -> "VerifierConfig":
@@ -121,6 +128,7 @@ class Verifier:
         are marked "invalid"). SVC runs when both viewpoints are given and ``config.use_svc``."""
         config, timer = self.config, _StageTimer()
         started = time.perf_counter()
+        _check_viewpoints(source_viewpoint, target_viewpoint)
         if hypotheses is not None:
             hypotheses, _ = check_hypotheses(hypotheses)
         with timer("downsample"):
@@ -158,6 +166,12 @@ class Verifier:
         with timer("matching"):
             pairs = match_features(source_features, target_features, self.config.features.max_correspondences)
         return Correspondences(source[pairs[:, 0]], target[pairs[:, 1]], pairs[:, 0].copy(), pairs[:, 1].copy())
+
+
+def _check_viewpoints(*viewpoints) -> None:
+    for viewpoint in viewpoints:
+        if viewpoint is not None and not isinstance(viewpoint, Viewpoint):
+            raise DpcrError(f"a viewpoint must be an svc.Viewpoint or None, got {type(viewpoint).__name__}")
 
 
 def _origin(viewpoint: Viewpoint | None) -> np.ndarray | None:

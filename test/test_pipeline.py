@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from rendered_views import indoor_frame_pair
 
-from dpcr_ros.errors import InvalidCloudError, NoHypothesesError
+from dpcr_ros.errors import DpcrError, InvalidCloudError, NoHypothesesError
 from dpcr_ros.features import FeatureConfig
 from dpcr_ros.geometry import make_transform, perturb_transform, transform_errors
 from dpcr_ros.pipeline import STAGES, Verifier, VerifierConfig
@@ -64,3 +64,11 @@ def test_empty_hypothesis_list_and_empty_cloud_raise(pair):
         verifier.verify(pair.source, pair.target, np.zeros((0, 4, 4)))
     with pytest.raises(InvalidCloudError, match="source"):
         verifier.verify(np.full((10, 3), np.nan), pair.target, np.eye(4)[None])
+
+
+def test_bad_viewpoint_and_config_raise(pair):
+    verifier = Verifier(_config(), ChamferScorer(0.10))
+    with pytest.raises(DpcrError, match="Viewpoint"):
+        verifier.verify(pair.source, pair.target, np.eye(4)[None], {"model": "pinhole"}, Viewpoint.pinhole())
+    with pytest.raises(DpcrError, match="max_kept"):
+        VerifierConfig(max_kept=0)
