@@ -185,9 +185,9 @@ def main() -> None:
               f"{Viewpoint.spherical().azimuth_resolution_deg:g} deg spherical bins, neighbourhood "
               f"{default.neighbourhood_bins}); correct: {criterion.describe()}; precise: "
               f"{PRECISE[kind].describe()}")
-        print("\n| margin m | per range | rho | group | pairs | GT rejected | small correct | gross wrong | "
-              "SC2 correct | SC2 precise | SC2 wrong | top-100 lost | SVC s/pair |")
-        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+        print("\n| margin m | per range | rho | group | pairs | GT rejected | max GT ratio | small correct | "
+              "gross wrong | SC2 correct | SC2 precise | SC2 wrong | top-100 lost | SVC s/pair |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         grid = [(margin, default.margin_per_range if per_range is None else per_range)
                 for margin in margins for per_range in per_ranges]
         for margin, per_range in grid:
@@ -234,8 +234,9 @@ def _row(margin, per_range, rho, group, members, ratios, sets, seconds, is_defau
             lost += int(not correct[kept].any())
     top = f"{lost}/{had}" if "sc2" in ratios[0] else "-"
     mark = " (*)" if is_default else ""
+    worst_gt = max(float(ratio["gt"][0]) for ratio in ratios)
     return (f"| {margin:g}{mark} | {per_range:g} | {rho:g} | {group} | {len(members)} | {rate('gt')} | "
-            f"{rate('small')} | {rate('gross')} | {rate('sc2', lambda e: e['sc2_correct'])} | "
+            f"{worst_gt:.3f} | {rate('small')} | {rate('gross')} | {rate('sc2', lambda e: e['sc2_correct'])} | "
             f"{rate('sc2', lambda e: e['sc2_precise'])} | {rate('sc2', lambda e: ~e['sc2_correct'])} | {top} | "
             f"{np.mean(seconds):.3f} |")
 

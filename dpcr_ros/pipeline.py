@@ -180,5 +180,5 @@ def _origin(viewpoint: Viewpoint | None) -> np.ndarray | None:
 
 def _counts(selection: Selection) -> dict[str, int]:
     reasons = selection.drop_reasons
-    return {"hypotheses": len(reasons), "invalid": reasons.count(INVALID), "svc_rejected": reasons.count(DROPPED_BY_SVC),
-            "after_svc": len(selection.kept_indices), "scored": reasons.count(SCORED)}
+    return {"hypotheses": len(reasons), "invalid": reasons.count(INVALID),
+            "svc_rejected": reasons.count(DROPPED_BY_SVC), "after_svc": len(selection.kept_indices), "scored": reasons.count(SCORED)}

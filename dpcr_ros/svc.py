@@ -14,7 +14,8 @@ The test, per pair (the depth buffers are built once) and vectorised over hypoth
 2. Source points, moved by the hypothesis into the target frame and then into the target sensor frame, are
    projected. A point is *checked* when it lands in a bin the target observed (own bin occupied, range >=
    ``min_range_m``); it *violates* when its range is shorter than the (filtered) target range r there minus the
-   margin delta(r) = ``margin_m`` + ``margin_per_range`` * r. Mirrored: target points moved by the inverse hypothesis and seen from the source sensor.
+   margin delta(r) = ``margin_m`` + ``margin_per_range`` * r. Mirrored: target points moved by the inverse
+   hypothesis and seen from the source sensor.
 3. violation ratio = violating / max(checked, ``min_checked_points``), the larger of the two directions. Points
    behind the target surface (occluded) count as checked: at low overlap and the right pose most checked points are
    occluded, and a denominator of "points near the surface" would let a handful of noisy points reject the ground
@@ -22,11 +23,30 @@ The test, per pair (the depth buffers are built once) and vectorised over hypoth
    A hypothesis passes when its ratio <= ``max_violation_ratio``.
 
 Fragments fused from a moving camera (3DMatch) are only approximately single-view: a surface seen by a later frame
-may be missing from the first frame's view and appear "in front" of it, hence the margin and a ratio above zero.
+may be missing from the first frame's view and appear "in front" of it; depth noise and the displacement caused by
+a small rotation error grow with range. Hence a margin with a range-proportional part and a ratio above zero.
 If a cloud's viewpoint is unknown, do not guess: leave SVC off (pipeline.Verifier does).
 
-Measured (benchmarks/bench_svc.py, see that script for the table):
-    ground-truth rejection rate and wrong-hypothesis rejection rate are written here by the benchmark run below.
+Measured with ``python benchmarks/bench_svc.py`` (2-core CPU; clouds voxelised at 5 cm / 30 cm; mirror on). Indoor
+preset (delta = 10 cm + 2 % of range, rho = 0.10) on 18 pairs: 3 real (3DMatch redkitchen Kinect frames 10 -> 0 and
+49 -> 0 with their exact pinhole, fused fragments 1 -> 0 with a pinhole at the origin), 9 simulated TSDF fragment
+pairs (dpcr_ros.data.simulator, overlap 0.08-0.6) and 6 ray-cast single-frame pairs (test/rendered_views.py):
+
+    ground truth rejected              0 / 18 pairs (largest ground-truth violation ratio 0.003; real 0.002)
+    SC2 hypotheses, precise            0.3 % rejected (RE < 3 deg and TE < 10 cm; real pairs 0.0 %)
+    SC2 hypotheses, correct            8.1 % rejected (RE < 15 deg, TE < 30 cm; real: 0.7 % frames, 3.7 % fragments;
+                                       the imprecise ones: a 5 deg error moves points 25 cm at 3 m)
+    SC2 hypotheses, wrong              83.3 % rejected (real: 97.8 % frames, 92.6 % fragments)
+    GT perturbed 20-90 deg / 0.5-2 m   49.0 % rejected (the rest mostly leave the other sensor's view: no evidence)
+    pairs losing every correct hypothesis from the 100 that Algorithm 1 keeps: 0 / 16
+
+Outdoor preset (delta = 60 cm + 2 % of range, rho = 0.10, min range 2 m, 1 deg bins) on 10 pairs (the real
+KITTI-format HDL-64E pair with a spherical viewpoint at the origin, 9 simulated LiDAR pairs): ground truth rejected
+0 / 10 (largest ratio 0.016; real 0.000), SC2 precise (RE < 1 deg, TE < 30 cm) 0.0 %, SC2 correct (5 deg / 60 cm)
+8.9 %, SC2 wrong 90.0 % (real 83.1 %), GT perturbed 20-90 deg / 0.5-2 m 94.4 %, top-100 lost 0 / 4.
+Cost: about 1.2 ms per hypothesis (both directions, 5000 points each), so ~0.15 s for Algorithm 1's first ~120.
+The script also prints the sweep over delta and rho behind this choice: e.g. rho 0.2 rejects only 1-2 % of the
+correct SC2 hypotheses but 15-25 percentage points fewer of the wrong ones.
 """
 
 from __future__ import annotations
@@ -137,7 +157,7 @@ class SVCConfig:
     """
 
     margin_m: float = 0.10
-    margin_per_range: float = 0.0
+    margin_per_range: float = 0.02
     max_violation_ratio: float = 0.10
     min_range_m: float = 0.30
     pinhole_bin_px: int = 8
@@ -167,7 +187,7 @@ class SVCConfig:
     @classmethod
     def outdoor(cls) -> "SVCConfig":
         """LiDAR scans voxelised at ~30 cm."""
-        return cls(margin_m=0.60, min_range_m=2.0)
+        return cls(margin_m=0.60, margin_per_range=0.02, min_range_m=2.0)
 
 
 class _DepthBuffer:
