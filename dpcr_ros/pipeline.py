@@ -67,7 +67,8 @@ class Verdict:
     """What ``Verifier.verify`` decided and why: the selection (per-hypothesis scores and drop reasons), the
     hypotheses it chose from, SC2's inlier counts (None when the caller gave the hypotheses), ``accepted``
     (selection.score >= accept_threshold), seconds per stage (STAGES) and counts ("hypotheses", "invalid",
-    "svc_rejected", "after_svc" = kept for scoring, "scored")."""
+    "svc_rejected", "after_svc" = kept for scoring, "scored"). The selected transform is always the hypothesis
+    itself; a scorer that refines (ICP) exposes its refinement as ``refined_transform``."""
 
     selection: Selection
     hypotheses: np.ndarray
@@ -75,6 +76,7 @@ class Verdict:
     accepted: bool
     timings_s: dict[str, float]
     counts: dict[str, int]
+    refined_transform: np.ndarray | None = None  # ICP's refinement of the selection (ICPFitnessScorer only)
 
     @property
     def transform(self) -> np.ndarray | None:
@@ -148,10 +150,12 @@ class Verifier:
         with timer("scoring"):
             pair_scorer = _Timed(self.scorer.for_pair(source, target, correspondences), timer, "scoring")
         selection = select_hypothesis(hypotheses, pair_scorer, svc, config.max_kept, config.score_threshold)
+        refine = getattr(pair_scorer.inner, "refined_transform", None)
+        refined = refine(selection.transform) if refine is not None and selection.transform is not None else None
         timer.seconds["total"] = time.perf_counter() - started
         return Verdict(selection, hypotheses, inlier_counts,
                        accepted=bool(selection.score >= config.accept_threshold),  # NaN (nothing kept) -> False
-                       timings_s=timer.seconds, counts=_counts(selection))
+                       timings_s=timer.seconds, counts=_counts(selection), refined_transform=refined)
 
     def _correspondences(self, source, target, source_viewpoint, target_viewpoint, timer) -> Correspondences:
         """FPFH on both voxelised clouds (normals oriented to the sensors when known), then matching."""

@@ -8,7 +8,7 @@ from dpcr_ros.errors import DpcrError, InvalidCloudError, NoHypothesesError
 from dpcr_ros.features import FeatureConfig
 from dpcr_ros.geometry import make_transform, perturb_transform, transform_errors
 from dpcr_ros.pipeline import STAGES, Verifier, VerifierConfig
-from dpcr_ros.selection import ChamferScorer, InlierCountScorer
+from dpcr_ros.selection import ChamferScorer, ICPFitnessScorer, InlierCountScorer
 from dpcr_ros.svc import Viewpoint
 
 
@@ -72,3 +72,13 @@ def test_bad_viewpoint_and_config_raise(pair):
         verifier.verify(pair.source, pair.target, np.eye(4)[None], {"model": "pinhole"}, Viewpoint.pinhole())
     with pytest.raises(DpcrError, match="max_kept"):
         VerifierConfig(max_kept=0)
+
+
+def test_icp_scorer_verdict_keeps_hypothesis_and_exposes_refinement(pair):
+    near_gt = perturb_transform(pair.transform_gt, 2.0, 0.04, np.random.default_rng(1))
+    verdict = Verifier(_config(), ICPFitnessScorer(0.10, iterations=10)).verify(pair.source, pair.target,
+                                                                                near_gt[None])
+    np.testing.assert_array_equal(verdict.transform, near_gt)
+    assert verdict.refined_transform is not None
+    assert transform_errors(verdict.refined_transform, pair.transform_gt)[0] < transform_errors(
+        near_gt, pair.transform_gt)[0]

@@ -152,3 +152,10 @@ def test_icp_scorer_keeps_the_hypothesis_and_exposes_the_refined_transform(rng):
 def test_inlier_count_scorer_needs_correspondences():
     with pytest.raises(DegenerateCorrespondencesError):
         InlierCountScorer(0.1).for_pair(np.zeros((5, 3)), np.zeros((5, 3)), None)
+
+
+def test_nan_scores_are_skipped_when_picking_the_best():
+    selection = select_hypothesis(_translations(3), _TableScorer([np.nan, 0.2, 0.1]), score_threshold=np.inf)
+    assert selection.index == 1
+    nothing = select_hypothesis(_translations(2), _TableScorer([np.nan, np.nan]), score_threshold=np.inf)
+    assert nothing.index is None and np.isnan(nothing.score)
