@@ -64,7 +64,7 @@ PINHOLE = "pinhole"
 SPHERICAL = "spherical"
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Viewpoint:
     """Where a cloud was seen from and through which sensor model.
 
@@ -76,7 +76,7 @@ class Viewpoint:
     """
 
     model: str = PINHOLE
-    pose: np.ndarray = field(default_factory=lambda: np.eye(4), compare=False)
+    pose: np.ndarray = field(default_factory=lambda: np.eye(4))
     fx: float = 585.0
     fy: float = 585.0
     cx: float = 320.0
@@ -89,13 +89,25 @@ class Viewpoint:
     def __post_init__(self) -> None:
         if self.model not in (PINHOLE, SPHERICAL):
             raise DpcrError(f"Viewpoint.model must be {PINHOLE!r} or {SPHERICAL!r}, got {self.model!r}")
-        object.__setattr__(self, "pose", validate_transform(self.pose, "viewpoint pose"))
+        pose = validate_transform(self.pose, "viewpoint pose").copy()
+        pose.setflags(write=False)  # frozen means frozen: the pose array cannot be edited in place either
+        object.__setattr__(self, "pose", pose)
         if self.model == PINHOLE:
             if not (self.fx > 0 and self.fy > 0 and self.width >= 1 and self.height >= 1):
                 raise DpcrError(f"pinhole intrinsics must be positive, got fx={self.fx} fy={self.fy} "
                                  f"size={self.width}x{self.height}")
         elif not (self.azimuth_resolution_deg > 0 and self.elevation_resolution_deg > 0):
             raise DpcrError("spherical bin sizes must be > 0 deg")
+
+    def _key(self) -> tuple:
+        return (self.model, self.pose.tobytes(), self.fx, self.fy, self.cx, self.cy, self.width, self.height,
+                self.azimuth_resolution_deg, self.elevation_resolution_deg)
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, Viewpoint) and self._key() == other._key()
+
+    def __hash__(self) -> int:
+        return hash(self._key())
 
     @classmethod
     def pinhole(cls, pose: np.ndarray | None = None, fx: float = 585.0, fy: float = 585.0, cx: float = 320.0,

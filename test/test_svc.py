@@ -120,3 +120,13 @@ def test_real_scans_keep_ground_truth_and_reject_gross_errors(shared_data, name)
     passes = svc.passes(np.concatenate([transform_gt[None], wrong]))
     assert passes[0], f"ground truth of {name} rejected (ratio {svc.violation_ratios(transform_gt)[0]:.3f})"
     assert passes[1:].mean() <= 0.1
+
+
+def test_viewpoints_compare_by_value_including_pose():
+    shifted = make_transform(np.eye(3), [1.0, 0.0, 0.0])
+    assert Viewpoint.pinhole() == Viewpoint.pinhole()
+    assert Viewpoint.pinhole() != Viewpoint.pinhole(pose=shifted)
+    assert Viewpoint.pinhole() != Viewpoint.spherical()
+    assert len({Viewpoint.spherical(), Viewpoint.spherical()}) == 1
+    with pytest.raises(ValueError):
+        Viewpoint.pinhole().pose[0, 3] = 5.0  # read-only
