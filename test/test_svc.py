@@ -8,7 +8,7 @@ from rendered_views import indoor_fragment_pair, indoor_frame_pair, outdoor_scan
 
 from dpcr_ros.clouds import voxel_downsample
 from dpcr_ros.errors import DpcrError, InvalidTransformError
-from dpcr_ros.geometry import invert_transform, make_transform, perturb_transform, random_rotation, transform_points
+from dpcr_ros.geometry import make_transform, perturb_transform, random_rotation, transform_points
 from dpcr_ros.svc import SightViewConstraint, SVCConfig, Viewpoint
 
 
