@@ -25,10 +25,10 @@ def corner_scene(rng: np.random.Generator, points_per_plane: int = 300, size_m: 
     return np.concatenate(planes)
 
 
-def merged_sample(rng, shift_m: float = 0.0):
+def merged_sample(rng, shift_m: float = 0.0, points_per_plane: int = 300):
     """A merged cloud of two noisy views of the same corner; the source part moved by ``shift_m`` along x."""
-    source = corner_scene(rng) + np.array([shift_m, 0.0, 0.0])
-    target = corner_scene(rng)
+    source = corner_scene(rng, points_per_plane) + np.array([shift_m, 0.0, 0.0])
+    target = corner_scene(rng, points_per_plane)
     points = np.concatenate([source, target])
     tags = np.concatenate([np.ones(len(source), np.uint8), np.zeros(len(target), np.uint8)])
     return points, tags
@@ -157,7 +157,7 @@ def test_the_merged_levels_are_the_union_of_each_parts_own_subsampling(rng):
 def test_kpcnn_trains_to_near_zero_loss_on_a_tiny_separable_set(rng):
     torch.manual_seed(0)
     network = KPCNN(TINY)
-    samples = [prepare_tagged(*merged_sample(rng, shift), TINY, label=int(shift == 0.0))
+    samples = [prepare_tagged(*merged_sample(rng, shift, points_per_plane=120), TINY, label=int(shift == 0.0))
                for shift in (0.0, 0.0, 0.0, 0.0, 0.6, 0.8, 1.0, 1.2)]
     batch = collate(samples)
     targets = 1 - batch.labels  # class 0 = correct
