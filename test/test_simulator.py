@@ -50,8 +50,9 @@ def test_rgbd_fragment_points_lie_on_the_scene_surfaces_under_their_pose(indoor_
     # noise sigma at 3.5 m is 1.2 + 1.9 * 3.1^2 = 19.5 mm, disparity steps ~3.5 cm there; most points are nearer
     assert np.median(distances) < 0.01
     assert np.quantile(distances, 0.95) < 0.04
-    wrong = perturb_transform(fragment.pose, 5.0, 0.1, np.random.default_rng(1))
-    assert np.median(_distance_to_mesh(indoor_scene, transform_points(wrong, fragment.points))) > 0.03
+    wrong = perturb_transform(fragment.pose, 10.0, 0.2, np.random.default_rng(1))
+    wrong_distances = _distance_to_mesh(indoor_scene, transform_points(wrong, fragment.points))
+    assert np.median(wrong_distances) > max(0.02, 3 * np.median(distances))
 
 
 def test_overlapping_fragments_coincide_under_ground_truth_within_noise(indoor_scene):

@@ -366,7 +366,9 @@ def write_dataset_manifest(out: Path, loader, selection: list, config: BuilderCo
     pairs = []
     for pair_id, (loader_index, false_loop) in enumerate(selection):
         entry = loader.entries[loader_index]
-        pairs.append({"pair_id": pair_id, "name": entry.name, "source": entry.source, "target": entry.target,
+        group = entry.name.split("/")[0] if "/" in entry.name else entry.name  # the scene: split train / val by it
+        pairs.append({"pair_id": pair_id, "name": entry.name, "group": group, "source": entry.source,
+                      "target": entry.target,
                       "overlap": None if not np.isfinite(entry.overlap) else float(entry.overlap),
                       "false_loop": false_loop, "transform_gt": np.asarray(entry.transform_gt).tolist()})
     manifest = {

@@ -24,7 +24,7 @@ over the cores.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -41,7 +41,7 @@ SCENE_KINDS = ("indoor", "outdoor")
 class PinholeCamera:
     """A Kinect-like depth camera. ``stride`` casts one ray per ``stride`` pixels in each direction (speed).
 
-    Ranges are depths along the optical axis in metres; 3DMatch fragments keep depths 0.4 - 3.5 m or so.
+    Ranges are depths along the optical axis in metres.
     """
 
     width: int = 640
@@ -50,7 +50,7 @@ class PinholeCamera:
     fy: float = 585.0
     cx: float = 320.0
     cy: float = 240.0
-    min_range_m: float = 0.4
+    min_range_m: float = 0.8   # Kinect v1's default near limit; 3DMatch fragments keep 0.8 - 3.5 m
     max_range_m: float = 3.5
     stride: int = 4
 
@@ -266,8 +266,9 @@ def make_indoor_scene(seed: int) -> Scene:
     mesh.box([width / 2, depth / 2, height + 0.05], [width + 0.4, depth + 0.4, 0.1])   # ceiling
 
     # camera loop: an ellipse around the room centre; furniture keeps clear of it
-    semi_x = max(0.3, rng.uniform(0.12, 0.3) * width)
-    semi_y = max(0.3, rng.uniform(0.12, 0.3) * depth)
+    # a small loop keeps the camera 1.5 - 4 m from what it looks at, as in 3DMatch (median depth ~2 m)
+    semi_x = max(0.25, rng.uniform(0.05, 0.2) * width)
+    semi_y = max(0.25, rng.uniform(0.05, 0.2) * depth)
     angles = np.linspace(0, 2 * np.pi, 120, endpoint=False)
     wobble = 0.15
     loop = np.stack([width / 2 + semi_x * np.cos(angles), depth / 2 + semi_y * np.sin(angles)], axis=1)
@@ -334,8 +335,8 @@ def _walls(mesh: _MeshBuilder, rng, width, depth, height, footprints) -> list:
         openings = []  # (from, to, bottom, top) along the wall, metres
         position = rng.uniform(0.3, 1.0)
         while position < length - 1.2:
-            kind = rng.choice(["door", "window", "none"], p=[0.25, 0.35, 0.4])
-            span = rng.uniform(0.8, 1.0) if kind == "door" else rng.uniform(0.6, 1.8)
+            kind = rng.choice(["door", "window", "none"], p=[0.2, 0.2, 0.6])
+            span = rng.uniform(0.8, 1.0) if kind == "door" else rng.uniform(0.6, 1.5)
             if kind != "none" and position + span < length - 0.3:
                 bottom, top = (0.0, rng.uniform(2.0, min(2.2, height - 0.1))) if kind == "door" else \
                     (rng.uniform(0.7, 1.0), rng.uniform(1.8, min(2.3, height - 0.15)))
@@ -554,9 +555,28 @@ def _clutter_item(mesh: _MeshBuilder, rng, base, scale: float = 1.0) -> None:
 
 
 def _indoor_path_params(rng, camera_height: float) -> dict:
-    return {"camera_height_m": camera_height, "wave_seeds": rng.integers(0, 2**31, size=4).tolist(),
-            "yaw_wobble_rad": rng.uniform(0.2, 0.7), "pitch_mean_rad": -rng.uniform(0.1, 0.45),
-            "pitch_wobble_rad": rng.uniform(0.05, 0.2), "height_wobble_m": rng.uniform(0.0, 0.2)}
+    return {"camera_height_m": camera_height, "wave_seeds": rng.integers(0, 2**31, size=5).tolist(),
+            "yaw_wobble_rad": rng.uniform(0.2, 0.7), "pitch_mean_rad": -rng.uniform(0.25, 0.6),
+            "pitch_wobble_rad": rng.uniform(0.05, 0.2), "height_wobble_m": rng.uniform(0.0, 0.2),
+            "roll_wobble_rad": rng.uniform(0.0, 0.08), "sensor_variation": _sensor_variation(rng)}
+
+
+def _sensor_variation(rng) -> dict:
+    """Per-scene sensor differences (3DMatch mixes Kinect v1, Structure sensor, RealSense and Xtion scenes)."""
+    return {"noise_scale": float(rng.uniform(0.7, 1.6)), "dropout": float(rng.uniform(0.01, 0.08)),
+            "step_scale": float(rng.uniform(0.8, 1.25)), "grazing_start_deg": float(rng.uniform(60.0, 75.0))}
+
+
+def _scene_effects(scene: Scene, effects: SensorEffects) -> SensorEffects:
+    """``effects`` adjusted by the scene's sensor variation (none for scenes without one)."""
+    variation = scene.params.get("sensor_variation")
+    if not variation:
+        return effects
+    return replace(effects, noise_a_m=effects.noise_a_m * variation["noise_scale"],
+                   noise_b_per_m=effects.noise_b_per_m * variation["noise_scale"], dropout=variation["dropout"],
+                   disparity_step=effects.disparity_step * variation["step_scale"],
+                   range_step_m=effects.range_step_m * variation["step_scale"],
+                   grazing_start_deg=min(variation["grazing_start_deg"], effects.grazing_full_deg - 1.0))
 
 
 def _indoor_camera_poses(scene: Scene, u: np.ndarray) -> np.ndarray:
@@ -569,13 +589,16 @@ def _indoor_camera_poses(scene: Scene, u: np.ndarray) -> np.ndarray:
     x = p["width_m"] / 2 + semi_x * radial * np.cos(angle)
     y = p["depth_m"] / 2 + semi_y * radial * np.sin(angle)
     z = p["camera_height_m"] + p["height_wobble_m"] * waves[2](u)
+    u = np.asarray(u, float)
     yaw = angle + p["yaw_wobble_rad"] * 2 * waves[0](u)  # looking outwards, towards walls and furniture
     pitch = p["pitch_mean_rad"] + p["pitch_wobble_rad"] * 2 * waves[1](u)
     poses = np.tile(np.eye(4), (len(angle), 1, 1))
     for k in range(len(angle)):
         forward = np.array([math.cos(yaw[k]) * math.cos(pitch[k]), math.sin(yaw[k]) * math.cos(pitch[k]),
                             math.sin(pitch[k])])
-        poses[k, :3, :3] = _look_rotation(forward)
+        roll = p.get("roll_wobble_rad", 0.0) * 2 * waves[4](u[k]) if len(waves) > 4 else 0.0
+        c, s_ = math.cos(roll), math.sin(roll)
+        poses[k, :3, :3] = _look_rotation(forward) @ np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
         poses[k, :3, 3] = [x[k], y[k], z[k]]
     return poses
 
@@ -645,7 +668,9 @@ def make_outdoor_scene(seed: int) -> Scene:
             r = rng.uniform(0.3, 1.5)
             mesh.blob(rng, [bx, by, ground(bx, by) + r * 0.5], [r * rng.uniform(1, 2.5), r, r * 0.8], 0.4,
                       dropout=rng.uniform(0.1, 0.4))
-    params = {"kind": "outdoor", "length_m": length, "road_amplitude_m": amplitude, "road_wavelength_m": wavelength,
+    variation = {"noise_scale": float(rng.uniform(0.5, 1.5)), "dropout": float(rng.uniform(0.02, 0.1)),
+                 "step_scale": 1.0, "grazing_start_deg": float(rng.uniform(75.0, 85.0))}
+    params = {"kind": "outdoor", "sensor_variation": variation, "length_m": length, "road_amplitude_m": amplitude, "road_wavelength_m": wavelength,
               "road_phase_rad": phase, "ground_slope": slope, "bumps": bumps, "sensor_height_m": 1.73}
     path_x = np.linspace(-length / 2, length / 2, 100)
     samples = np.stack([path_x, road_y(path_x), ground(path_x, road_y(path_x)) + 1.73], axis=1)
@@ -880,6 +905,7 @@ class FragmentConfig:
     lidar_effects: SensorEffects = SensorEffects.lidar()
     resolution_m: float = 0.01
     fusion: str = "tsdf"
+    vary_sensor: bool = True  # per-scene noise / dropout / quantisation differences (see _sensor_variation)
 
 
 def make_scene(kind: str, seed: int) -> Scene:
@@ -901,8 +927,10 @@ def scan_fragment(scene: Scene, u: float, rng: np.random.Generator, config: Frag
         # hand-held jitter on top of the smooth path (a few mm, a fraction of a degree per frame)
         for pose in poses[1:]:
             pose[:3, 3] += rng.normal(scale=0.003, size=3)
-        return scan_rgbd(scene, poses, rng, config.camera, config.camera_effects, config.resolution_m, config.fusion)
-    return scan_lidar(scene, _outdoor_sensor_pose(scene, u), rng, config.lidar, config.lidar_effects)
+        effects = _scene_effects(scene, config.camera_effects) if config.vary_sensor else config.camera_effects
+        return scan_rgbd(scene, poses, rng, config.camera, effects, config.resolution_m, config.fusion)
+    effects = _scene_effects(scene, config.lidar_effects) if config.vary_sensor else config.lidar_effects
+    return scan_lidar(scene, _outdoor_sensor_pose(scene, u), rng, config.lidar, effects)
 
 
 def scene_fragments(scene: Scene, count: int, rng: np.random.Generator,
