@@ -105,13 +105,20 @@ def load_config(path: str | os.PathLike | None, overrides: list[str]) -> TrainCo
 
 
 def split_indices(dataset: MergedCloudDataset, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """80 / 20 split fixed by ``seed``; by source pair id when known, so validation pairs are unseen."""
+    """80 / 20 split fixed by ``seed``: by scene group when the manifest's pairs name one (the dataset builder's
+    "group"), else by source pair id, so validation scenes / pairs are unseen in training; else by sample."""
     pair_ids = np.array([dataset[i].pair_id for i in range(len(dataset))])
     rng = np.random.default_rng(seed)
-    if np.all(pair_ids >= 0) and len(np.unique(pair_ids)) >= 2:
-        pairs = rng.permutation(np.unique(pair_ids))
-        held_out = pairs[: max(1, int(round(fraction * len(pairs))))]
-        validation = np.isin(pair_ids, held_out)
+    group_of_pair = {entry["pair_id"]: str(entry["group"]) for entry in dataset.manifest.get("pairs", [])
+                     if isinstance(entry, dict) and "pair_id" in entry and "group" in entry}
+    if np.all(pair_ids >= 0) and all(int(p) in group_of_pair for p in np.unique(pair_ids)):
+        keys = np.array([group_of_pair[int(p)] for p in pair_ids])
+    else:
+        keys = pair_ids
+    if np.all(pair_ids >= 0) and len(np.unique(keys)) >= 2:
+        unique_keys = rng.permutation(np.unique(keys))
+        held_out = unique_keys[: max(1, int(round(fraction * len(unique_keys))))]
+        validation = np.isin(keys, held_out)
     else:
         validation = np.zeros(len(dataset), bool)
         validation[rng.permutation(len(dataset))[: max(1, int(round(fraction * len(dataset))))]] = True

@@ -73,6 +73,19 @@ def test_split_keeps_every_validation_pair_unseen_in_training(tmp_path, rng):
     assert np.array_equal(train, again)
 
 
+def test_split_keeps_every_validation_scene_unseen_when_the_manifest_names_scene_groups(tmp_path, rng):
+    root = write_tiny_dataset(tmp_path / "data", rng, pairs=10)
+    manifest = json.loads((root / "manifest.json").read_text())
+    manifest["pairs"] = [{"pair_id": i, "name": f"scene_{i // 2}/pair_{i}", "group": f"scene_{i // 2}"}
+                         for i in range(10)]
+    (root / "manifest.json").write_text(json.dumps(manifest))
+    dataset = MergedCloudDataset(root)
+    train, validation = split_indices(dataset, 0.2, seed=1)
+    scene = lambda i: dataset[i].pair_id // 2  # noqa: E731
+    assert not {scene(i) for i in train} & {scene(i) for i in validation}
+    assert len({scene(i) for i in validation}) == 1  # 20 % of 5 scenes
+
+
 def test_table1_metrics_are_class_accuracies_and_overall_accuracy():
     scores = np.array([0.9, 0.8, 0.4, 0.1, 0.2, 0.7, 0.3, 0.05, 0.45, 0.6])
     labels = np.array([1, 1, 1, 0, 0, 0, 0, 0, 0, 0])
