@@ -178,12 +178,14 @@ def test_demo_prints_the_table_with_errors_against_the_bag_ground_truth(tmp_path
     assert demo.main(["--bag", str(bag), "--scorer", "chamfer", "--accept-threshold", "-0.03", "--rate", "0",
                       "--timeout", "60", "--json", str(rows_file)]) == 0
     printed = capsys.readouterr().out
-    assert "| pair | overlap | hypotheses |" in printed and "2 of 2 pairs answered; 2 accepted" in printed
+    assert "| pair | overlap | hypotheses (correct) |" in printed and "2 of 2 pairs answered; 2 accepted" in printed
+    assert "2 of 2 accept / reject decisions right" in printed
     import json
 
     rows = json.loads(rows_file.read_text())
     assert [row["selected"] for row in rows] == ["2", "2"]
     assert all(row["correct"] and row["re_deg"] < 0.5 and row["te_m"] < 0.005 for row in rows)
+    assert [row["correct_in_list"] for row in rows] == [1, 1] and {row["decision"] for row in rows} == {"true accept"}
 
 
 def test_demo_reports_a_missing_model_and_fails(tmp_path, pairs, capsys):

@@ -31,6 +31,18 @@ def ns_to_stamp(stamp_ns: int) -> TimeMsg:
     return TimeMsg(sec=sec, nanosec=nanosec)
 
 
+def format_stamp(stamp_ns: int) -> str:
+    """Nanoseconds as exact decimal seconds, '1718000000.000000123' (a float would lose the last digits)."""
+    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    return f"{sec}.{nanosec:09d}"
+
+
+def parse_stamp(text: str) -> int:
+    """Inverse of :func:`format_stamp` (also accepts fewer decimals)."""
+    sec, _, fraction = text.strip().partition(".")
+    return int(sec) * 1_000_000_000 + int((fraction + "000000000")[:9])
+
+
 @dataclass(frozen=True)
 class HypothesesFromMsg:
     """Hypotheses read from a PoseArray, with what had to be repaired or refused."""

@@ -67,7 +67,7 @@ class _Collector:
         from geometry_msgs.msg import TransformStamped
         from rclpy.qos import QoSProfile
 
-        from dpcr_ros.ros.conversions import stamp_to_ns, transform_from_msg
+        from dpcr_ros.ros.conversions import parse_stamp, stamp_to_ns, transform_from_msg
 
         self.statuses: dict[int, tuple[int, str, dict]] = {}
         self.transforms: dict[int, np.ndarray] = {}
@@ -79,7 +79,7 @@ class _Collector:
             for status in msg.status:
                 if status.hardware_id == hardware_id and status.name.endswith(": verification"):
                     values = {kv.key: kv.value for kv in status.values}
-                    stamp = int(round(float(values["stamp"]) * 1e9))
+                    stamp = parse_stamp(values["stamp"])
                     with self._lock:
                         self.statuses[stamp] = (ord(status.level), status.message, values)
 

@@ -47,7 +47,8 @@ from std_msgs.msg import Bool, Float32, Float32MultiArray, MultiArrayDimension
 from dpcr_ros.clouds import merge_clouds, voxel_downsample
 from dpcr_ros.errors import DpcrError
 from dpcr_ros.geometry import make_transform, quaternion_to_rotation, transform_points
-from dpcr_ros.ros.conversions import hypotheses_from_pose_array, ns_to_stamp, stamp_to_ns, transform_to_msg
+from dpcr_ros.ros.conversions import (format_stamp, hypotheses_from_pose_array, ns_to_stamp, stamp_to_ns,
+                                      transform_to_msg)
 from dpcr_ros.ros.pointcloud2 import cloud_from_msg, cloud_to_msg
 from dpcr_ros.ros.sync import Drop, Match, StampSynchronizer
 
@@ -336,7 +337,7 @@ class VerifierNode(Node):
         self._last_sync_drops = [text] + self._last_sync_drops[:4]
         self.get_logger().warning(
             f"synchroniser dropped {text}; stamps within sync.slop={self._sync.slop_ns / 1e9} s are needed "
-            f"(latest dropped stamp {drops[-1].stamp_ns / 1e9:.9f} s)", throttle_duration_sec=2.0)
+            f"(latest dropped stamp {format_stamp(drops[-1].stamp_ns)} s)", throttle_duration_sec=2.0)
 
     # -- worker ------------------------------------------------------------------------------------------------
 
@@ -351,9 +352,16 @@ class VerifierNode(Node):
             try:
                 self._verify(pair)
             except Exception as error:  # noqa: BLE001 - the node outlives any one pair
-                self.get_logger().error(f"internal error on pair {pair.match.stamp_ns / 1e9:.9f} s: "
+                if not self.context.ok():
+                    return  # shutting down (Ctrl-C while a pair was verified): publishers are gone
+                self.get_logger().error(f"internal error on pair {format_stamp(pair.match.stamp_ns)} s: "
                                         f"{type(error).__name__}: {error}\n{traceback.format_exc()}")
-                self._refuse(pair.match, f"internal error: {type(error).__name__}: {error}")
+                try:
+                    self._refuse(pair.match, f"internal error: {type(error).__name__}: {error}")
+                except Exception:  # noqa: BLE001
+                    if not self.context.ok():
+                        return
+                    raise
 
     def _cloud(self, match: Match, stream: str) -> np.ndarray:
         msg = match.items[stream]
@@ -406,7 +414,7 @@ class VerifierNode(Node):
                 hypotheses = read.hypotheses
                 if read.invalid:
                     notes.append(f"{len(read.invalid)} hypotheses refused ({'; '.join(read.problems)})")
-                    self.get_logger().warning(f"pair {match.stamp_ns / 1e9:.9f} s: {notes[-1]}")
+                    self.get_logger().warning(f"pair {format_stamp(match.stamp_ns)} s: {notes[-1]}")
                 if read.normalised:
                     notes.append(f"{len(read.normalised)} non-unit quaternions normalised")
                 if len(match.items[HYPOTHESES].poses) > self._max_poses:
@@ -468,7 +476,7 @@ class VerifierNode(Node):
         if notes:
             message += "; " + "; ".join(notes)
         values = {
-            "stamp": f"{match.stamp_ns / 1e9:.9f}", "source_frame": source_frame, "target_frame": target_frame,
+            "stamp": format_stamp(match.stamp_ns), "source_frame": source_frame, "target_frame": target_frame,
             "scorer": self._scorer_name, "accepted": str(bool(verdict.accepted)),
             "selected_index": str(selection.index), "best_score": f"{selection.score:.6g}",
             "accept_threshold": str(self._param("accept_threshold")), "early_stopped": str(selection.early_stopped),
@@ -480,7 +488,7 @@ class VerifierNode(Node):
         values.update({f"latency_{stage}_s": f"{seconds:.6f}" for stage, seconds in timings_s.items()})
         values["latency_node_s"] = f"{total_s:.6f}"
         self._publish_diagnostic(level, message, values)
-        self.get_logger().info(f"pair {match.stamp_ns / 1e9:.9f} s: {message} "
+        self.get_logger().info(f"pair {format_stamp(match.stamp_ns)} s: {message} "
                                f"({verdict.counts.get('hypotheses', 0)} in, {verdict.counts.get('after_svc', 0)} "
                                f"after SVC, {verdict.counts.get('scored', 0)} scored, {total_s:.3f} s)")
 
@@ -497,13 +505,13 @@ class VerifierNode(Node):
                 rejections = self._consecutive_rejections
         frames = {stream: getattr(getattr(item, "header", None), "frame_id", "") for stream, item in
                   match.items.items()}
-        values = {"stamp": f"{match.stamp_ns / 1e9:.9f}", "accepted": "False", "rejection_reason": reason,
+        values = {"stamp": format_stamp(match.stamp_ns), "accepted": "False", "rejection_reason": reason,
                   "consecutive_rejections": str(rejections), "stamp_skew_s": f"{match.skew_ns / 1e9:.9f}",
                   "scorer": self._scorer_name}
         values.update({f"{stream}_frame": frame for stream, frame in frames.items()})
         self._publish_diagnostic(level, f"pair refused: {reason}", values)
         log = self.get_logger().error if level == _ERROR else self.get_logger().warning
-        log(f"pair {match.stamp_ns / 1e9:.9f} s refused: {reason}")
+        log(f"pair {format_stamp(match.stamp_ns)} s refused: {reason}")
 
     def _publish_diagnostic(self, level: int, message: str, values: dict[str, str], name: str = "verification"):
         status = DiagnosticStatus(level=bytes([level]), name=f"{self.get_name()}: {name}", message=message,
