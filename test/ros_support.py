@@ -47,7 +47,8 @@ def room_pair(seed: int = 0, points_per_face: int = 400, correct: int = 2) -> Pa
     faces.append(np.c_[1 + uv[4, :, 0] * 0.8, np.full(points_per_face, 1.0), uv[4, :, 1] * 0.9])  # box side
     target = np.concatenate(faces) + rng.normal(scale=0.003, size=(5 * points_per_face, 3))
     transform_gt = make_transform(random_rotation(rng, 20.0), rng.uniform(-0.3, 0.3, size=3))
-    source = transform_points(invert_transform(transform_gt), target[rng.permutation(len(target))[: int(0.8 * len(target))]])
+    kept = rng.permutation(len(target))[: int(0.8 * len(target))]
+    source = transform_points(invert_transform(transform_gt), target[kept])
     wrong = [perturb_transform(transform_gt, rng.uniform(30, 60), rng.uniform(0.5, 1.0), rng) for _ in range(4)]
     hypotheses = np.stack(wrong[:correct] + [transform_gt] + wrong[correct:])
     return Pair(source, target, transform_gt, hypotheses, correct)

@@ -264,8 +264,9 @@ class VerifierNode(Node):
                 raise ValueError(f"svc.{side}.pose must be [x, y, z, qx, qy, qz, qw], got {pose.tolist()}")
             pose = make_transform(quaternion_to_rotation(pose[3:]), pose[:3])
             if model == "pinhole":
-                return Viewpoint.pinhole(pose, *(float(self._param(f"svc.{side}.{k}")) for k in ("fx", "fy", "cx", "cy")),
-                                         int(self._param(f"svc.{side}.width")), int(self._param(f"svc.{side}.height")))
+                fx, fy, cx, cy = (float(self._param(f"svc.{side}.{key}")) for key in ("fx", "fy", "cx", "cy"))
+                return Viewpoint.pinhole(pose, fx, fy, cx, cy, int(self._param(f"svc.{side}.width")),
+                                         int(self._param(f"svc.{side}.height")))
             return Viewpoint.spherical(pose, float(self._param(f"svc.{side}.azimuth_resolution_deg")),
                                        float(self._param(f"svc.{side}.elevation_resolution_deg")))
         except (ValueError, DpcrError) as error:
