@@ -128,6 +128,18 @@ def test_samples_per_pair_are_capped_and_pairs_below_min_overlap_skipped(pairs, 
     assert len(shard["labels"]) == 5
 
 
+def test_high_overlap_pairs_are_thinned_to_the_requested_ratio():
+    from dpcr_ros.data.benchmarks import PairEntry
+
+    overlaps = [0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.25, 0.15, 0.05, 0.0]
+    entries = [PairEntry(f"p{k}", "a", "b", np.eye(4), o) for k, o in enumerate(overlaps)]
+    selection = builder.select_pairs(entries, _config(high_overlap_ratio=1.0, non_overlap_share=0.2))
+    chosen = [overlaps[k] for k, false_loop in selection if not false_loop]
+    assert sorted(o for o in chosen if o < 0.3) == [0.15, 0.25] and sum(o >= 0.3 for o in chosen) == 2
+    assert [overlaps[k] for k, false_loop in selection if false_loop] == [0.0]  # round(0.2 / 0.8 * 4) = 1
+    assert len(builder.select_pairs(entries, _config())) == 8  # default: every pair >= 0.1, as the paper
+
+
 def test_bad_builder_settings_are_refused(pairs, tmp_path):
     with pytest.raises(DpcrError):
         builder.BuilderConfig(max_per_pair=0)

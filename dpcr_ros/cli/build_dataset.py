@@ -72,6 +72,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="share of each pair's samples that are correct (default 0.25)")
     parser.add_argument("--non-overlap-share", type=float, default=0.0,
                         help="share of pairs drawn from non-overlapping pairs, false loop closures (default 0)")
+    parser.add_argument("--high-overlap-ratio", type=float, default=1.0,
+                        help="keep at most R pairs of overlap >= 0.3 per pair of 0.1 - 0.3, drawn at random "
+                             "(default 1.0, as 3DMatch / 3DLoMatch; a negative value keeps all pairs, as the paper)")
     parser.add_argument("--no-near-miss-fill", action="store_true",
                         help="do not top up the small-error kinds with near-miss perturbations of the ground truth")
     parser.add_argument("--seed", type=int, default=0)
@@ -88,7 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     preset = args.preset or ("outdoor" if args.format == "kitti" else "indoor")
     overrides = dict(min_overlap=args.min_overlap, max_per_pair=args.max_per_pair,
                      correct_fraction=args.correct_fraction, non_overlap_share=args.non_overlap_share,
-                     near_miss_fill=not args.no_near_miss_fill, seed=args.seed)
+                     near_miss_fill=not args.no_near_miss_fill, seed=args.seed,
+                     high_overlap_ratio=None if args.high_overlap_ratio < 0 else args.high_overlap_ratio)
     if args.voxel is not None:
         overrides.update(voxel_m=args.voxel, overlap_distance_m=1.5 * args.voxel)
     try:

@@ -22,6 +22,8 @@ Within a kind, hypotheses are drawn favouring high inlier counts (those are what
 reject), skipping near duplicates; a kind SC2 did not produce passes its quota on to the others, and small-error
 kinds may be topped up with near-miss perturbations of the ground truth (``near_miss_fill``). Optionally a share
 of pairs that do not overlap at all (false loop closures, ALGORITHMS.md section 1) contribute wrong samples only.
+``high_overlap_ratio`` optionally thins out pairs of overlap >= 0.3 to that many per pair of 0.1 - 0.3 (3DMatch /
+3DLoMatch are about 1 : 1; a simulated scene yields mostly high-overlap pairs).
 
 One shard per pair (``shard_PPPPPP.npz``, shards.write_shard, atomic) with a JSON sidecar of per-sample details;
 a pair is done when its sidecar exists, so a build resumes where it stopped, and every pair draws from its own
@@ -75,6 +77,7 @@ class BuilderConfig:
     jitter_fraction: float = 0.6       # GT jitter for correct samples: up to this share of each threshold
     near_miss_fill: bool = True
     non_overlap_share: float = 0.0     # share of pairs drawn from non-overlapping pairs (false loop closures)
+    high_overlap_ratio: float | None = None  # at most this many pairs >= 0.3 per pair of 0.1 - 0.3 (None: all)
     max_false_overlap: float = 0.02    # a pair below this overlap counts as non-overlapping
     duplicate_re_deg: float = 1.0      # two hypotheses closer than this and duplicate_te_m are one
     duplicate_te_m: float = 0.02
@@ -278,8 +281,17 @@ def select_pairs(entries: list, config: BuilderConfig) -> list[tuple[int, bool]]
     Pairs with unknown overlap (NaN) are kept as overlapping ones; the builder measures their overlap itself.
     """
     overlapping = [k for k, e in enumerate(entries) if not (e.overlap < config.min_overlap)]
-    selected = [(k, False) for k in overlapping]
     rng = np.random.default_rng([config.seed, 991])
+    if config.high_overlap_ratio is not None:
+        # 3DMatch's test pairs are half 3DMatch (> 0.3), half 3DLoMatch (0.1 - 0.3); a simulated scene makes far
+        # more high-overlap pairs, so thin those out to keep the hard, low-overlap regime well represented
+        high = [k for k in overlapping if entries[k].overlap >= 0.3]
+        low = [k for k in overlapping if not entries[k].overlap >= 0.3]
+        keep = int(round(config.high_overlap_ratio * len(low)))
+        if len(high) > keep:
+            high = sorted(rng.permutation(high)[:keep].tolist())
+        overlapping = sorted(low + high)
+    selected = [(k, False) for k in overlapping]
     if config.non_overlap_share > 0:
         disjoint = [k for k, e in enumerate(entries) if e.overlap < config.max_false_overlap]
         wanted = int(round(config.non_overlap_share / (1 - config.non_overlap_share) * len(overlapping)))

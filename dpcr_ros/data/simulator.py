@@ -105,8 +105,9 @@ class SensorEffects:
 class Scene:
     """A triangle-mesh scene (z up, metres) with per-part dropout rates and the sensor path through it.
 
-    ``parts`` is a list of (vertices (V, 3) float32, triangles (F, 3) uint32, dropout in [0, 1]).
-    ``path`` is a callable u -> (F, 4, 4) sensor poses (sensor -> scene) for path parameters u in [0, 1).
+    ``parts`` is a list of (vertices (V, 3) float32, triangles (F, 3) uint32, dropout in [0, 1]). The sensor path
+    is defined by ``params`` (indoor: a loop, one lap = path parameter 0 to 1; outdoor: the road, start 0 to end 1);
+    ``path_samples`` are positions along it (metres, scene frame).
     """
 
     kind: str
@@ -294,7 +295,9 @@ def make_indoor_scene(seed: int) -> Scene:
     tops: list = []  # surfaces (center xy, z, half extents, yaw) where clutter can stand
     for _ in range(int(rng.integers(0, 3))):  # kitchen / office counters: runs of cabinets along a wall
         _counter(mesh, rng, width, depth, height, footprints, doors, tops)
-    wanted = int(rng.integers(12, 32))
+    # clutter density varies per scene: sparse, planar rooms are where FPFH fails most (hard negatives)
+    density = float(rng.uniform(0.2, 1.0))
+    wanted = int(round(density * rng.integers(12, 32)))
     for _ in range(wanted * 4):
         if wanted == 0:
             break
@@ -303,17 +306,17 @@ def make_indoor_scene(seed: int) -> Scene:
         if _place_furniture(mesh, rng, kind, width, depth, height, footprints, doors, tops):
             wanted -= 1
     for center, z, half, yaw in tops:  # clutter on tables, desks and shelf boards
-        for _ in range(int(rng.integers(0, 7))):
+        for _ in range(int(rng.integers(0, 1 + round(6 * density)))):
             local = rng.uniform(-1, 1, 2) * np.maximum(np.asarray(half) - 0.08, 0.0)
             xy = np.asarray(center) + _yaw_matrix(yaw)[:2, :2] @ local
             _clutter_item(mesh, rng, [xy[0], xy[1], z])
-    for _ in range(int(rng.integers(0, 8))):  # clutter on the floor
+    for _ in range(int(rng.integers(0, 1 + round(7 * density)))):  # clutter on the floor
         xy = [rng.uniform(0.3, width - 0.3), rng.uniform(0.3, depth - 0.3)]
         if footprints.free(xy, 0.15):
             footprints.take(xy, 0.15)
             _clutter_item(mesh, rng, [xy[0], xy[1], 0.0], scale=1.5)
 
-    params = {"kind": "indoor", "width_m": width, "depth_m": depth, "height_m": height,
+    params = {"kind": "indoor", "width_m": width, "depth_m": depth, "height_m": height, "clutter_density": density,
               "loop_semi_axes_m": [semi_x, semi_y]}
     camera_height = rng.uniform(1.2, 1.7)
     params.update(_indoor_path_params(rng, camera_height))
@@ -906,6 +909,9 @@ class FragmentConfig:
     resolution_m: float = 0.01
     fusion: str = "tsdf"
     vary_sensor: bool = True  # per-scene noise / dropout / quantisation differences (see _sensor_variation)
+    step_min: float = 0.015    # indoor: path step between fragments, laps (outdoor: x 100 m)
+    step_max: float = 0.09
+    revisit_probability: float = 0.2
 
 
 def make_scene(kind: str, seed: int) -> Scene:
@@ -937,22 +943,22 @@ def scene_fragments(scene: Scene, count: int, rng: np.random.Generator,
                     config: FragmentConfig = FragmentConfig()) -> list[Fragment]:
     """``count`` fragments along the scene's sensor path, so that their pairs span all overlaps.
 
-    Like a 3DMatch scan, the sensor moves on by a random step between fragments (indoor 1.5 - 9 % of a lap, so a
-    fragment overlaps its next one to 1 - 3 on either side; outdoor 2 - 15 m) and now and then comes back near an
-    earlier place (a revisit, which makes high-overlap and loop-closure pairs).
+    Like a 3DMatch scan, the sensor moves on by a random step between fragments (``config.step_min`` to
+    ``step_max`` of a lap indoor, so a fragment overlaps 1 - 3 others on either side; outdoor that times 100 m) and
+    now and then comes back near an earlier place (a revisit, which makes high-overlap and loop-closure pairs).
     """
     if count < 1:
         raise DpcrError(f"a scene needs at least one fragment, got {count}")
     starts = [float(rng.uniform(0.0, 1.0)) if scene.kind == "indoor" else float(rng.uniform(0.0, 0.1))]
     road = scene.params.get("length_m", 1.0)
     for _ in range(count - 1):
-        if rng.random() < 0.2 and len(starts) > 2:  # revisit an earlier place
+        if rng.random() < config.revisit_probability and len(starts) > 2:  # revisit an earlier place
             start = starts[int(rng.integers(len(starts) - 1))] + float(rng.normal(0.0, 0.02 if scene.kind ==
                                                                                    "indoor" else 3.0 / road))
         elif scene.kind == "indoor":
-            start = starts[-1] + float(rng.uniform(0.015, 0.09))
+            start = starts[-1] + float(rng.uniform(config.step_min, config.step_max))
         else:
-            start = starts[-1] + float(rng.uniform(2.0, 15.0)) / road
+            start = starts[-1] + float(rng.uniform(config.step_min, config.step_max)) * 100.0 / road
         starts.append(start % 1.0 if scene.kind == "indoor" else float(np.clip(start, 0.0, 1.0)))
     fragments = []
     for k, u in enumerate(starts):
