@@ -215,6 +215,7 @@ def test_shared_samples_match_their_manifest(shared_data):
     assert "redkitchen_1_to_0" in names and "kitti_like_1_to_0" in names
     kitti = samples[names.index("kitti_like_1_to_0")]
     assert kitti.source_viewpoint.model == "spherical" and kitti.source.shape[1] == 3
+    assert kitti.overlap == pytest.approx(0.945)  # the 30 cm figure of the manifest for LiDAR
     source, target = voxel_downsample(kitti.source, 0.3), voxel_downsample(kitti.target, 0.3)
     assert overlap_ratio(source, target, kitti.transform_gt, 0.3) > 0.8
     frames = benchmarks.SharedSamples(shared_data, groups=("3dmatch_rgbd",))

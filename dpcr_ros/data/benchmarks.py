@@ -555,7 +555,9 @@ class SharedSamples(_PairLoader):
             transform = np.asarray(pair["T_src_to_tgt"], dtype=np.float64)
             transform[:3, :3] = project_to_rotation(transform[:3, :3])
             overlaps = pair.get("overlap_gt", {})
-            overlap = float(next(iter(overlaps.values()))) if overlaps else float("nan")
+            # the overlap at the benchmark's own distance: 5 cm indoor, 30 cm for LiDAR (KITTI voxel)
+            preferred = "30cm" if pair.get("group", "").startswith("kitti") else "5cm"
+            overlap = float(overlaps.get(preferred, next(iter(overlaps.values())))) if overlaps else float("nan")
             self.entries.append(PairEntry(pair["name"], pair["src"], pair["tgt"],
                                           validate_transform(transform, pair["name"]), overlap))
             self._groups[pair["name"]] = pair.get("group", "")
