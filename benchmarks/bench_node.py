@@ -147,6 +147,10 @@ def _measure(bag_pairs, parameters, repeats: int, in_process: bool, timeout_s: f
     # Queues large enough for the back-to-back burst, so that no pair is dropped.
     burst = len(bag_pairs) * repeats + 2
     parameters = {**parameters, "sync.queue_size": burst, "pending_queue_size": min(burst, 100)}
+    # ... and inputs subscribed reliable and deep enough for it (sensor-data QoS keeps 5 and may drop under a burst).
+    for topic in ("source_cloud", "target_cloud", "hypotheses"):
+        parameters[f"qos_overrides./{NAMESPACE}/{topic}.subscription.reliability"] = "reliable"
+        parameters[f"qos_overrides./{NAMESPACE}/{topic}.subscription.depth"] = burst
     if in_process:
         from dpcr_ros.ros.verifier_node import VerifierNode
 
@@ -181,19 +185,29 @@ def _measure(bag_pairs, parameters, repeats: int, in_process: bool, timeout_s: f
                 latencies[index].append((client.arrivals[stamp] - stamp) / 1e9)
                 client.wait_diagnostics(executor, stamp)
                 inside[index].append(client.pipeline_s.get(stamp, float("nan")))
-        # Back to back: throughput with the worker always busy.
+        # Back to back: throughput with the worker always busy. A burst longer than the sensor-data QoS depth (5)
+        # can lose inputs while the worker holds the GIL, so a pair may go unanswered: stop waiting once no answer
+        # has come for a while, and report how many were answered.
         stamps = []
         started = time.time_ns()
         for index, pair in enumerate(bag_pairs * repeats):
             stamp = time.time_ns()
             stamps.append(stamp)
             client.publish(pair, stamp)
-            time.sleep(0.001)
-        answered = client.wait(executor, stamps, timeout_s * len(stamps))
+            executor.spin_once(timeout_sec=0.001)
+        quiet_s = 5.0 + 3.0 * max(max(v) for v in latencies)
+        answered_count = 0
+        while True:
+            client.wait(executor, stamps, quiet_s)
+            now_answered = sum(s in client.arrivals for s in stamps)
+            if now_answered == len(stamps) or now_answered == answered_count:
+                break
+            answered_count = now_answered
+        answered = sum(s in client.arrivals for s in stamps)
         elapsed_s = (max(client.arrivals.get(s, started) for s in stamps) - started) / 1e9
-        throughput = sum(s in client.arrivals for s in stamps) / elapsed_s if elapsed_s > 0 else float("nan")
+        throughput = answered / elapsed_s if elapsed_s > 0 else float("nan")
         return ([statistics.median(v) for v in library], [statistics.median(v) for v in latencies],
-                [statistics.median(v) for v in inside], throughput, answered)
+                [statistics.median(v) for v in inside], throughput, (answered, len(stamps)))
     finally:
         executor.shutdown()
         if node is not None:
@@ -246,8 +260,8 @@ def main() -> None:
         points = f"{pair.source.width * pair.source.height} / {pair.target.width * pair.target.height}"
         print(f"| {names.get(pair.stamp_ns, pair.stamp_ns)} | {points} | {len(pair.hypotheses.poses)} | "
               f"{lib_s:.3f} | {node_s:.3f} | {inside_s:.3f} | {node_s - inside_s:.3f} |")
-    print(f"\nthroughput, {len(bag_pairs) * args.repeats} pairs back to back: node {throughput:.2f} pairs/s"
-          f"{'' if answered else ' (some pairs unanswered)'}; library alone {1.0 / np.mean(library):.2f} pairs/s")
+    print(f"\nthroughput, {answered[1]} pairs published back to back: node {throughput:.2f} pairs/s "
+          f"({answered[0]} of {answered[1]} answered); library alone {1.0 / np.mean(library):.2f} pairs/s")
 
 
 if __name__ == "__main__":
