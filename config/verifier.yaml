@@ -6,7 +6,8 @@
     # Base configuration of FPFH / SC2 / SVC: indoor (RGB-D fragments, 5 cm voxel) or outdoor (LiDAR, 30 cm).
     preset: indoor
     # decision (the KPConv decision model) | inlier_count | icp_fitness | chamfer.
-    # inlier_count needs correspondences, i.e. hypotheses.generate: true.
+    # inlier_count scores FPFH correspondences; with given hypotheses the node computes them for it (adds the
+    # FPFH time to latency_features_s / latency_matching_s).
     scorer: decision
     # Decision model checkpoint; empty = the model shipped in the package (dpcr_ros/weights/decision_kpcnn.pt).
     model_path: ""

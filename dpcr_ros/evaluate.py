@@ -196,6 +196,7 @@ class _Capturing:
 
     def __init__(self, inner):
         self.inner, self.name, self.clouds = inner, inner.name, None
+        self.needs_correspondences = getattr(inner, "needs_correspondences", False)
 
     def for_pair(self, source, target, correspondences=None):
         self.clouds = (source, target, correspondences)

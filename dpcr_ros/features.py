@@ -11,6 +11,8 @@ SVC and the scorers without being recomputed here.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 
 import numpy as np
@@ -142,23 +144,30 @@ class Correspondences:
 def find_correspondences(source: np.ndarray, target: np.ndarray, config: FeatureConfig,
                          rng: np.random.Generator | None = None,
                          source_viewpoint_origin: np.ndarray | None = None,
-                         target_viewpoint_origin: np.ndarray | None = None) -> Correspondences:
+                         target_viewpoint_origin: np.ndarray | None = None,
+                         timer: Callable[[str], AbstractContextManager] | None = None) -> Correspondences:
     """FPFH + nearest-neighbour matching between two ALREADY voxelised clouds (N x 3, metres).
 
     The caller voxelises with ``clouds.voxel_downsample(cloud, config.voxel_m)``; this function does not, so that
     the indices it returns refer to the clouds it was given. Viewpoint origins (sensor positions, each in its own
     cloud's frame, origin by default) orient the normals. Raises InvalidCloudError for empty / non-finite clouds
     and DegenerateCorrespondencesError when a cloud has fewer than 3 points (no rigid transform can follow).
+    ``timer(stage)``, when given, is a context manager that times the "features" (FPFH) and "matching" stages (the
+    pipeline's per-stage latencies).
     """
+    timer = timer if timer is not None else (lambda stage: nullcontext())
     # Non-finite points are an error here, not silently dropped: dropping them would shift the returned indices.
     source = validate_cloud(source, name="source", drop_non_finite=False)
     target = validate_cloud(target, name="target", drop_non_finite=False)
     for name, cloud in (("source", source), ("target", target)):
         if cloud.shape[0] < 3:
             raise DegenerateCorrespondencesError(
-                f"{name} has {cloud.shape[0]} points after voxelising; at least 3 are needed for a rigid transform")
-    source_features = compute_fpfh(source, config, source_viewpoint_origin)
-    target_features = compute_fpfh(target, config, target_viewpoint_origin)
-    pairs = match_features(source_features, target_features, config.max_correspondences, rng)
+                f"{name} has {cloud.shape[0]} points after voxelising at {config.voxel_m} m; at least 3 are needed "
+                f"for a rigid transform")
+    with timer("features"):
+        source_features = compute_fpfh(source, config, source_viewpoint_origin)
+        target_features = compute_fpfh(target, config, target_viewpoint_origin)
+    with timer("matching"):
+        pairs = match_features(source_features, target_features, config.max_correspondences, rng)
     return Correspondences(source_points=source[pairs[:, 0]], target_points=target[pairs[:, 1]],
                            source_indices=pairs[:, 0].copy(), target_indices=pairs[:, 1].copy())

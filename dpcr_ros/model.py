@@ -269,6 +269,7 @@ class DecisionScorer:
     """The decision model as a selection.Scorer: ``for_pair(source, target)`` -> DecisionPairScorer."""
 
     name = "decision_kpcnn"
+    needs_correspondences = False  # the model looks only at the merged cloud
 
     def __init__(self, model: DecisionModel, device: str | torch.device = "cpu", batch_size: int = 16,
                  workers: int = 1, metadata: dict | None = None):

@@ -13,15 +13,15 @@ being guessed (ALGORITHMS.md section 3).
 from __future__ import annotations
 
 import time
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from dpcr_ros.clouds import validate_cloud, voxel_downsample
-from dpcr_ros.errors import DegenerateCorrespondencesError, DpcrError
-from dpcr_ros.features import Correspondences, FeatureConfig, compute_fpfh, match_features
-from dpcr_ros.sc2 import SC2Config, generate_hypotheses
+from dpcr_ros.errors import DpcrError
+from dpcr_ros.features import Correspondences, FeatureConfig, find_correspondences
+from dpcr_ros.sc2 import HypothesisSet, SC2Config, generate_hypotheses
 from dpcr_ros.selection import DROPPED_BY_SVC, INVALID, SCORED, Scorer, Selection, check_hypotheses, select_hypothesis
 from dpcr_ros.svc import SightViewConstraint, SVCConfig, Viewpoint
 
@@ -127,7 +127,8 @@ class Verifier:
                source_viewpoint: Viewpoint | None = None, target_viewpoint: Viewpoint | None = None) -> Verdict:
         """Verify the pair (source, target: N x 3 metres, any resolution). Without ``hypotheses`` (K, 4, 4), FPFH
         + SC2 generate them; given ones are checked (an empty list raises NoHypothesesError; NaN / non-rigid ones
-        are marked "invalid"). SVC runs when both viewpoints are given and ``config.use_svc``."""
+        are marked "invalid"); a scorer with ``needs_correspondences`` (InlierCountScorer) then still gets the pair's
+        FPFH matches. SVC runs when both viewpoints are given and ``config.use_svc``."""
         config, timer = self.config, _StageTimer()
         started = time.perf_counter()
         _check_viewpoints(source_viewpoint, target_viewpoint)
@@ -138,10 +139,15 @@ class Verifier:
             target = voxel_downsample(validate_cloud(target, "target"), config.features.voxel_m)
         correspondences, inlier_counts = None, None
         if hypotheses is None:
-            correspondences = self._correspondences(source, target, source_viewpoint, target_viewpoint, timer)
-            with timer("sc2"):
-                generated = generate_hypotheses(correspondences, config.sc2, config.device)
+            correspondences, generated = fpfh_sc2_hypotheses(
+                source, target, config.features, config.sc2, config.device, _origin(source_viewpoint),
+                _origin(target_viewpoint), timer)
             hypotheses, inlier_counts = generated.hypotheses, generated.inlier_counts
+        elif getattr(self.scorer, "needs_correspondences", False):
+            # Given hypotheses bring no correspondences, but a correspondence scorer (InlierCountScorer) needs the
+            # pair's own FPFH matches (ALGORITHMS.md section 2), the same ones SC2 would have been given.
+            correspondences = find_correspondences(source, target, config.features, None, _origin(source_viewpoint),
+                                                   _origin(target_viewpoint), timer)
         svc = None
         if config.use_svc and source_viewpoint is not None and target_viewpoint is not None:
             with timer("svc"):
@@ -157,19 +163,19 @@ class Verifier:
                        accepted=bool(selection.score >= config.accept_threshold),  # NaN (nothing kept) -> False
                        timings_s=timer.seconds, counts=_counts(selection), refined_transform=refined)
 
-    def _correspondences(self, source, target, source_viewpoint, target_viewpoint, timer) -> Correspondences:
-        """FPFH on both voxelised clouds (normals oriented to the sensors when known), then matching."""
-        for name, cloud in (("source", source), ("target", target)):
-            if len(cloud) < 3:
-                raise DegenerateCorrespondencesError(
-                    f"{name} has {len(cloud)} points after voxelising at {self.config.features.voxel_m} m; "
-                    f"at least 3 are needed for a rigid transform")
-        with timer("features"):
-            source_features = compute_fpfh(source, self.config.features, _origin(source_viewpoint))
-            target_features = compute_fpfh(target, self.config.features, _origin(target_viewpoint))
-        with timer("matching"):
-            pairs = match_features(source_features, target_features, self.config.features.max_correspondences)
-        return Correspondences(source[pairs[:, 0]], target[pairs[:, 1]], pairs[:, 0].copy(), pairs[:, 1].copy())
+
+def fpfh_sc2_hypotheses(source: np.ndarray, target: np.ndarray, features: FeatureConfig, sc2: SC2Config,
+                        device: str = "cpu", source_origin: np.ndarray | None = None,
+                        target_origin: np.ndarray | None = None,
+                        timer=None) -> tuple[Correspondences, HypothesisSet]:
+    """The front end on two ALREADY voxelised clouds (N x 3, metres): FPFH matches, then SC2's ranked hypotheses
+    (ALGORITHMS.md section 2). Origins: sensor positions (each in its cloud's frame) that orient the normals.
+    ``timer(stage)`` (optional context manager) times "features", "matching" and "sc2"."""
+    timer = timer if timer is not None else (lambda stage: nullcontext())
+    correspondences = find_correspondences(source, target, features, None, source_origin, target_origin, timer)
+    with timer("sc2"):
+        generated = generate_hypotheses(correspondences, sc2, device)
+    return correspondences, generated
 
 
 def _check_viewpoints(*viewpoints) -> None:

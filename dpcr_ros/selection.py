@@ -46,6 +46,8 @@ class Scorer(Protocol):
     """Builds a :class:`PairScorer` for one pair; ``name`` labels it in reports and benchmarks."""
 
     name: str
+    # Optional attribute, read with getattr(scorer, "needs_correspondences", False): True when for_pair needs the
+    # pair's putative correspondences, which pipeline.Verifier then computes even for given hypotheses.
 
     def for_pair(self, source: np.ndarray, target: np.ndarray, correspondences=None) -> PairScorer:
         ...
@@ -172,6 +174,7 @@ class InlierCountScorer:
     """SC2's own criterion: number of correspondences with residual ||T p - q|| < ``inlier_threshold_m``."""
 
     name = "inlier_count"
+    needs_correspondences = True  # counts residuals of the pair's FPFH matches
 
     def __init__(self, inlier_threshold_m: float = 0.10):
         if not inlier_threshold_m > 0:
@@ -201,6 +204,7 @@ class ChamferScorer:
     score = -(mean_p min(d(Tp, Q), tau) + mean_q min(d(T^-1 q, P), tau)) / 2, in metres (0 is perfect)."""
 
     name = "chamfer"
+    needs_correspondences = False
 
     def __init__(self, truncation_m: float = 0.10):
         if not truncation_m > 0:
@@ -242,6 +246,7 @@ class ICPFitnessScorer:
     """
 
     name = "icp_fitness"
+    needs_correspondences = False
 
     def __init__(self, max_correspondence_m: float = 0.10, iterations: int = 3):
         if not max_correspondence_m > 0:

@@ -58,6 +58,21 @@ def test_given_hypotheses_nan_is_invalid_and_svc_drops_the_impossible_one(pair):
     assert np.isnan(blind.selection.violation_ratios).all()
 
 
+def test_given_hypotheses_get_fpfh_correspondences_for_the_inlier_count_scorer(pair):
+    rng = np.random.default_rng(1)
+    wrong = [perturb_transform(pair.transform_gt, 40.0, 0.5, rng) for _ in range(3)]
+    near_gt = perturb_transform(pair.transform_gt, 1.0, 0.02, rng)
+    hypotheses = np.stack(wrong[:2] + [near_gt] + wrong[2:])
+    verdict = Verifier(_config(), InlierCountScorer(0.10)).verify(pair.source, pair.target, hypotheses)
+    assert verdict.selection.index == 2 and verdict.inlier_counts is None
+    assert verdict.score > max(verdict.selection.scores[[0, 1, 3]])
+    # The matches were computed (and timed) for the scorer; SC2 did not run.
+    assert verdict.timings_s["features"] > 0 and verdict.timings_s["matching"] > 0 and verdict.timings_s["sc2"] == 0
+    # A scorer that does not need them does not pay for FPFH.
+    chamfer = Verifier(_config(), ChamferScorer(0.10)).verify(pair.source, pair.target, hypotheses)
+    assert chamfer.timings_s["features"] == 0 and chamfer.selection.index == 2
+
+
 def test_empty_hypothesis_list_and_empty_cloud_raise(pair):
     verifier = Verifier(_config(), ChamferScorer(0.10))
     with pytest.raises(NoHypothesesError):

@@ -155,6 +155,21 @@ def test_rejected_pair_counts_consecutive_rejections(rig, pair):
     assert done and values(rig.probe.verification_statuses()[-1])["consecutive_rejections"] == "0"
 
 
+def test_inlier_count_scorer_verifies_given_hypotheses(context, pair):
+    # The hypotheses topic brings no correspondences: the node computes FPFH matches for inlier_count itself.
+    rig = Rig(context, "inliers", {"scorer": "inlier_count", "accept_threshold": 10.0})
+    try:
+        stamp, done = rig.answer(pair, timeout_s=30.0)
+        assert done
+        _assert_correct(rig, pair, stamp)
+        status = rig.probe.verification_statuses()[-1]
+        kv = values(status)
+        assert status.level == b"\x00" and kv["scorer"] == "inlier_count"
+        assert float(kv["best_score"]) >= 10.0 and float(kv["latency_features_s"]) > 0.0
+    finally:
+        rig.close()
+
+
 # -- bad input: each one refused with a reason, then a good pair is still answered ----------------------------------
 
 def _bad_cloud(kind: str, pair):
