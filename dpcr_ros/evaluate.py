@@ -147,9 +147,10 @@ def dataset_markdown(report: dict, title: str) -> str:
 # Registration pairs
 
 
-def load_pairs(path: str | os.PathLike) -> list:
+def load_pairs(path: str | os.PathLike, min_overlap: float = 0.0) -> list:
     """Registration pairs from a manifest.json in the layout of ../shared/data (clouds as .npy, pairs with src,
-    tgt, T_src_to_tgt), or any other layout dpcr_ros.data.benchmarks can read (``load_pairs(path)`` there)."""
+    tgt, T_src_to_tgt), or any other layout dpcr_ros.data.benchmarks.load_pairs reads (a 3DMatch scene folder, a
+    root of such scenes). ``min_overlap``: keep pairs with at least this overlap (unknown overlap only at 0)."""
     from dpcr_ros.data import benchmarks
 
     path = Path(path)
@@ -160,6 +161,9 @@ def load_pairs(path: str | os.PathLike) -> list:
             root = manifest_path.parent
             pairs = []
             for entry in manifest["pairs"]:
+                overlap = float(entry.get("overlap_gt", {}).get("5cm", np.nan))
+                if (np.isnan(overlap) and min_overlap > 0) or overlap < min_overlap:
+                    continue
                 try:
                     source = np.load(root / manifest["clouds"][entry["src"]]["file"], allow_pickle=False)
                     target = np.load(root / manifest["clouds"][entry["tgt"]]["file"], allow_pickle=False)
@@ -169,14 +173,9 @@ def load_pairs(path: str | os.PathLike) -> list:
                               for key in ("source_viewpoint", "target_viewpoint")]
                 pairs.append(benchmarks.RegistrationPair(entry["name"], source, target,
                                                          np.array(entry["T_src_to_tgt"], dtype=np.float64),
-                                                         float(entry.get("overlap_gt", {}).get("5cm", np.nan)),
-                                                         *viewpoints))
+                                                         overlap, *viewpoints))
             return pairs
-    loader = getattr(benchmarks, "load_pairs", None)
-    if loader is None:
-        raise DatasetError(f"{path}: not a manifest of registration pairs, and dpcr_ros.data.benchmarks has no "
-                           f"load_pairs() for other layouts")
-    return list(loader(path))
+    return list(benchmarks.load_pairs(path, min_overlap=min_overlap))
 
 
 def _algorithm1(selection, threshold: float) -> int | None:
@@ -292,7 +291,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data", help="dataset directory of labelled merged clouds")
     parser.add_argument("--split", choices=("all", "validation"), default="all",
                         help="validation: only the checkpoint's own validation split of --data")
-    parser.add_argument("--pairs", help="registration pairs: a manifest.json like ../shared/data's")
+    parser.add_argument("--pairs", help="registration pairs: a manifest.json like ../shared/data's, a 3DMatch-layout "
+                        "scene folder (gt.log), or a root of such scene folders")
+    parser.add_argument("--min-overlap", type=float, default=0.0,
+                        help="with --pairs: only pairs with at least this overlap (e.g. 0.3 for 3DMatch)")
     parser.add_argument("--out", default="evaluation", help="report directory")
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--num-workers", type=int, default=1)
@@ -324,7 +326,7 @@ def main(argv: list[str] | None = None) -> int:
                                                                 f"{args.data})"))
         if args.pairs:
             scorer = DecisionScorer(model, args.device, args.batch_size, workers=args.threads)
-            report["registration"] = evaluate_pairs(scorer, load_pairs(args.pairs), args.max_kept,
+            report["registration"] = evaluate_pairs(scorer, load_pairs(args.pairs, args.min_overlap), args.max_kept,
                                                     not args.no_svc, args.device)
             markdown.append(pairs_markdown(report["registration"]))
     except (CheckpointError, DatasetError, DpcrError) as error:

@@ -105,6 +105,40 @@ def test_scene_folders_under_a_root_are_found_and_concatenated(tmp_path):
         benchmarks.three_d_match_scenes(tmp_path / "a" / "missing")
 
 
+def test_load_pairs_recognises_scene_benchmark_root_and_shared_samples_layouts(tmp_path):
+    rng = np.random.default_rng(4)
+    (tmp_path / "root").mkdir()
+    _write_scene(tmp_path / "root" / "a", rng)
+    _write_scene(tmp_path / "root" / "b", rng, overlaps=(0.2, 0.6))
+    scene = benchmarks.load_pairs(tmp_path / "root" / "a", min_overlap=0.1)
+    assert isinstance(scene, benchmarks.ThreeDMatchScene) and [e.overlap for e in scene.entries] == [0.5]
+    root = benchmarks.load_pairs(tmp_path / "root")
+    assert isinstance(root, benchmarks.ConcatenatedPairs) and len(root) == 4 and root[3].name.startswith("b/")
+    assert [e.overlap for e in benchmarks.load_pairs(tmp_path / "root", min_overlap=0.3).entries] == [0.5, 0.6]
+    # a shared-samples folder: manifest.json with clouds (.npy) and pairs (T_src_to_tgt)
+    samples = tmp_path / "samples"
+    samples.mkdir()
+    transform = _random_transform(rng)
+    world = _world(rng, 100)
+    np.save(samples / "s.npy", transform_points(invert_transform(transform), world))
+    np.save(samples / "t.npy", world)
+    pairs = [{"name": name, "group": "3dmatch_x", "src": "s", "tgt": "t", "T_src_to_tgt": transform.tolist(),
+              "overlap_gt": {"5cm": overlap}} for name, overlap in (("high", 0.8), ("low", 0.2))]
+    (samples / "manifest.json").write_text(json.dumps({"clouds": {"s": {"file": "s.npy"}, "t": {"file": "t.npy"}},
+                                                       "pairs": pairs}))
+    loaded = benchmarks.load_pairs(samples / "manifest.json", min_overlap=0.5)
+    assert isinstance(loaded, benchmarks.SharedSamples) and [e.name for e in loaded.entries] == ["high"]
+    np.testing.assert_allclose(transform_points(loaded[0].transform_gt, loaded[0].source), loaded[0].target,
+                               atol=1e-6)
+    assert len(benchmarks.load_pairs(samples)) == 2
+    (tmp_path / "empty").mkdir()
+    for bad in (tmp_path / "empty", tmp_path / "missing"):
+        with pytest.raises(DatasetError, match="registration pairs"):
+            benchmarks.load_pairs(bad)
+    with pytest.raises(DatasetError, match="min_overlap"):
+        benchmarks.load_pairs(samples, min_overlap=1.5)
+
+
 def _write_predator(tmp_path, rng):
     world = _world(rng)
     pose_source, pose_target = _random_transform(rng), _random_transform(rng)

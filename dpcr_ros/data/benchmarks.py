@@ -534,9 +534,12 @@ class KittiPairs(_PairLoader):
 
 # ------------------------------------------------------------------------------------------------ shared samples
 class SharedSamples(_PairLoader):
-    """The real pairs of ../shared/data: ``manifest.json`` with clouds (.npy) and pairs (``T_src_to_tgt``)."""
+    """The real pairs of ../shared/data: ``manifest.json`` with clouds (.npy) and pairs (``T_src_to_tgt``).
 
-    def __init__(self, root: str | os.PathLike, groups: tuple[str, ...] | None = None):
+    ``groups``: keep only pairs whose group starts with one of these. ``min_overlap``: keep only pairs with at least
+    this overlap (pairs without one are kept only when it is 0, as in ThreeDMatchScene)."""
+
+    def __init__(self, root: str | os.PathLike, groups: tuple[str, ...] | None = None, min_overlap: float = 0.0):
         self.root = Path(root)
         path = self.root / "manifest.json"
         try:
@@ -558,6 +561,8 @@ class SharedSamples(_PairLoader):
             # the overlap at the benchmark's own distance: 5 cm indoor, 30 cm for LiDAR (KITTI voxel)
             preferred = "30cm" if pair.get("group", "").startswith("kitti") else "5cm"
             overlap = float(overlaps.get(preferred, next(iter(overlaps.values())))) if overlaps else float("nan")
+            if (np.isnan(overlap) and min_overlap > 0) or overlap < min_overlap:
+                continue
             self.entries.append(PairEntry(pair["name"], pair["src"], pair["tgt"],
                                           validate_transform(transform, pair["name"]), overlap))
             self._groups[pair["name"]] = pair.get("group", "")
@@ -577,3 +582,31 @@ class SharedSamples(_PairLoader):
         return RegistrationPair(entry.name, load_cloud(self.root / clouds[entry.source]["file"]),
                                 load_cloud(self.root / clouds[entry.target]["file"]), entry.transform_gt.copy(),
                                 entry.overlap, viewpoint, viewpoint)
+
+
+# ------------------------------------------------------------------------------------------------ any layout
+def load_pairs(path: str | os.PathLike, min_overlap: float = 0.0, trust_pickle: bool = False) -> _PairLoader:
+    """The registration pairs at ``path``, whatever its layout:
+
+    * a shared-samples folder (``manifest.json`` with ``clouds`` and ``pairs``, as ../shared/data), or that
+      manifest.json itself -> :class:`SharedSamples`;
+    * a 3DMatch-layout scene folder (``gt.log``) -> :class:`ThreeDMatchScene`;
+    * a benchmark root whose subfolders are 3DMatch scenes -> :class:`ConcatenatedPairs` of them, by folder name.
+
+    ``min_overlap`` keeps pairs with at least that overlap (those without a known overlap only when it is 0);
+    ``trust_pickle`` lets ThreeDMatchScene read PREDATOR's .pth fragments. Raises DatasetError for anything else.
+    """
+    if not 0.0 <= float(min_overlap) <= 1.0:
+        raise DatasetError(f"min_overlap must be within [0, 1], got {min_overlap}")
+    path = Path(path)
+    if path.name == "manifest.json" and path.is_file():
+        path = path.parent
+    if not path.is_dir():
+        raise DatasetError(f"registration pairs {path}: no such folder (or manifest.json)")
+    if (path / "manifest.json").is_file():
+        return SharedSamples(path, min_overlap=min_overlap)
+    if (path / "gt.log").is_file() or any((folder / "gt.log").is_file() for folder in path.iterdir()):
+        scenes = three_d_match_scenes(path, min_overlap=min_overlap, trust_pickle=trust_pickle)
+        return scenes[0] if (path / "gt.log").is_file() else ConcatenatedPairs(scenes)
+    raise DatasetError(f"registration pairs {path}: not a shared-samples folder (manifest.json), a 3DMatch scene "
+                       f"folder (gt.log) or a benchmark root with 3DMatch scene subfolders")

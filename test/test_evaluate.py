@@ -1,0 +1,49 @@
+"""evaluate --pairs on a 3DMatch-layout scene folder (dpcr_ros.data.benchmarks.load_pairs), end to end."""
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import json
+
+import pytest
+import torch
+
+from dpcr_ros.cli import simulate
+from dpcr_ros.data import simulator
+from dpcr_ros.evaluate import load_pairs, main as evaluate_main
+from dpcr_ros.kpconv.kpcnn import KPCNNConfig
+from dpcr_ros.model import DecisionModel, DecisionModelConfig, save_checkpoint
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    config = simulator.FragmentConfig(frames=3, camera=simulator.PinholeCamera(stride=8), resolution_m=0.02)
+    return simulate.write_scene(tmp_path_factory.mktemp("bench"), 0, "indoor", 2, seed=3, config=config)
+
+
+def test_evaluate_reads_a_three_d_match_scene_folder_end_to_end(scene, tmp_path):
+    network = KPCNNConfig(first_cell_m=0.15, widths=(8, 16), head_width=16, blocks_per_level=1,
+                          neighbour_caps=(20, 20))
+    torch.manual_seed(0)
+    save_checkpoint(tmp_path / "model.pt", DecisionModel(DecisionModelConfig(network=network)))
+    pairs = load_pairs(scene)
+    assert len(pairs) == 1 and pairs[0].source_viewpoint.model == "pinhole"
+    assert load_pairs(scene, min_overlap=min(1.0, pairs[0].overlap + 0.01)) == []
+    out = tmp_path / "report"
+    code = evaluate_main(["--checkpoint", str(tmp_path / "model.pt"), "--pairs", str(scene), "--out", str(out),
+                          "--threads", "1", "--max-kept", "5"])
+    assert code == 0
+    registration = json.loads((out / "report.json").read_text())["registration"]
+    assert registration["pairs"] == 1 and registration["max_kept"] == 5 and registration["svc"] is True
+    assert set(registration["scorers"]) == {"decision_kpcnn", "inlier_count", "icp_fitness", "chamfer"}
+    assert 0.0 <= registration["top_m_rr"] <= 1.0
+    assert "| inlier_count |" in (out / "report.md").read_text()
+
+
+def test_evaluate_reports_an_unknown_pairs_layout(tmp_path, capsys):
+    save_checkpoint(tmp_path / "model.pt", DecisionModel())
+    (tmp_path / "nothing").mkdir()
+    code = evaluate_main(["--checkpoint", str(tmp_path / "model.pt"), "--pairs", str(tmp_path / "nothing"),
+                          "--out", str(tmp_path / "report")])
+    assert code == 2 and "not a shared-samples folder" in capsys.readouterr().err
