@@ -151,15 +151,13 @@ def make_sample_bag(path: str | os.PathLike, seed: int = 0, storage: str = "mcap
 
 
 def _sc2_hypotheses(source: np.ndarray, target: np.ndarray, voxel_m: float, max_hypotheses: int) -> np.ndarray:
-    from dpcr_ros.features import Correspondences, FeatureConfig, compute_fpfh, match_features
-    from dpcr_ros.sc2 import SC2Config, generate_hypotheses
+    """SC2's best ``max_hypotheses`` for two voxelised clouds: the pipeline's own front end at ``voxel_m``."""
+    from dpcr_ros.features import FeatureConfig
+    from dpcr_ros.pipeline import fpfh_sc2_hypotheses
+    from dpcr_ros.sc2 import SC2Config
 
-    features = FeatureConfig.for_voxel(voxel_m)
-    source_features, target_features = compute_fpfh(source, features), compute_fpfh(target, features)
-    matches = match_features(source_features, target_features, features.max_correspondences)
-    correspondences = Correspondences(source[matches[:, 0]], target[matches[:, 1]], matches[:, 0].copy(),
-                                      matches[:, 1].copy())
-    return generate_hypotheses(correspondences, SC2Config.indoor()).hypotheses[:max_hypotheses]
+    _, generated = fpfh_sc2_hypotheses(source, target, FeatureConfig.for_voxel(voxel_m), SC2Config.indoor())
+    return generated.hypotheses[:max_hypotheses]
 
 
 def _viewpoint_dict(viewpoint) -> dict | None:
