@@ -114,7 +114,7 @@ def _save_figure(figure, path: Path) -> None:
 
 
 def dataset_report(scores: np.ndarray, labels: np.ndarray) -> dict:
-    from dpcr_ros.metrics import roc_auc
+    from dpcr_ros.metrics import accepted_at_false_accept_rate, roc_auc
     from dpcr_ros.train import table1_metrics
 
     report = {"table1": table1_metrics(scores, labels, THRESHOLD), "confusion_matrix_at_0.5": {
@@ -122,6 +122,9 @@ def dataset_report(scores: np.ndarray, labels: np.ndarray) -> dict:
         "counts": confusion_matrix(scores, labels)}, "average_precision": precision_recall(scores, labels)[2]}
     if (labels == 1).any() and (labels == 0).any():
         report["roc_auc"] = roc_auc(scores, labels == 1)
+        # the decision version (ALGORITHMS.md section 1): ONE accept threshold; what it keeps at 1 % false accepts
+        rate, threshold = accepted_at_false_accept_rate(scores, labels == 1, 0.01)
+        report["accepted_at_1pct_false_accepts"] = {"correct_accepted": rate, "threshold": threshold}
     return report
 
 
@@ -136,11 +139,20 @@ def dataset_markdown(report: dict, title: str) -> str:
         f"| {100 * table['correct_accuracy']:.1f} | {100 * table['wrong_accuracy']:.1f} | "
         f"{100 * table['average_accuracy']:.1f} | {100 * table['balanced_accuracy']:.1f} | "
         f"{report.get('roc_auc', float('nan')):.4f} | {report['average_precision']:.4f} |", "",
+        _false_accept_line(report),
         "Confusion matrix at 0.5:", "",
         "| | judged correct | judged wrong |", "|---|---|---|",
         f"| true correct | {counts[0][0]} | {counts[0][1]} |",
         f"| true wrong | {counts[1][0]} | {counts[1][1]} |", "",
         "![score histogram](scores_histogram.png) ![precision-recall](precision_recall.png)", ""])
+
+
+def _false_accept_line(report: dict) -> str:
+    figures = report.get("accepted_at_1pct_false_accepts")
+    if figures is None:
+        return ""
+    return (f"At 1 % false accepts (one threshold for all samples): {100 * figures['correct_accepted']:.1f} % of the "
+            f"correct merged clouds accepted, threshold {figures['threshold']:.4f}.\n")
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -6,6 +6,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -47,3 +48,14 @@ def test_evaluate_reports_an_unknown_pairs_layout(tmp_path, capsys):
     code = evaluate_main(["--checkpoint", str(tmp_path / "model.pt"), "--pairs", str(tmp_path / "nothing"),
                           "--out", str(tmp_path / "report")])
     assert code == 2 and "not a shared-samples folder" in capsys.readouterr().err
+
+
+def test_dataset_report_gives_the_one_threshold_at_one_percent_false_accepts():
+    from dpcr_ros.evaluate import dataset_report
+
+    labels = np.array([1] * 20 + [0] * 200)
+    scores = np.concatenate([np.linspace(0.7, 1.0, 20), np.linspace(0.0, 0.8, 200)])
+    figures = dataset_report(scores, labels)["accepted_at_1pct_false_accepts"]
+    # at most 2 of the 200 wrong ones may score >= the threshold: those above ~0.792
+    assert 0.78 < figures["threshold"] <= 0.8
+    assert figures["correct_accepted"] == pytest.approx(np.mean(np.linspace(0.7, 1.0, 20) >= figures["threshold"]))
