@@ -43,7 +43,7 @@ class VerifierConfig:
     use_svc: bool = True
     max_kept: int = 100
     score_threshold: float = 0.6
-    accept_threshold: float = 0.5
+    accept_threshold: float = 0.9  # shipped model: ~1-4 % false accepts (weights/MODEL_CARD.md)
     device: str = "cpu"
 
     def __post_init__(self) -> None:
