@@ -106,7 +106,8 @@ def main() -> int:
           f"{args.hypotheses} hypotheses, batch {args.batch_size}, {args.threads} torch threads, device {args.device}")
     print(f"model: {origin}; first cell {network.first_cell_m} m, widths {list(network.widths)}, head "
           f"{network.head_width}, caps {list(network.neighbour_caps)}, {count_parameters(model) / 1e6:.2f} M params")
-    scorer = DecisionScorer(model, device=args.device, batch_size=args.batch_size, workers=args.threads)
+    scorer = DecisionScorer(model, device=args.device, batch_size=args.batch_size, workers=args.threads,
+                           reuse_per_pair=True)  # the "fast" row times the per-pair reuse path
 
     # warm-up (allocator, thread pool)
     scorer.for_pair(source, target).score(hypotheses[:2])

@@ -29,10 +29,10 @@ from scipy.spatial import cKDTree
 from torch import nn
 
 import dpcr_ros
-from dpcr_ros.clouds import validate_cloud
+from dpcr_ros.clouds import merge_clouds, validate_cloud
 from dpcr_ros.errors import CheckpointError, InvalidTransformError
 from dpcr_ros.kpconv import ops
-from dpcr_ros.kpconv.kpcnn import KPCNN, KPCNNBatch, KPCNNConfig, PreparedCloud, cloud_pyramid, collate
+from dpcr_ros.kpconv.kpcnn import KPCNN, KPCNNBatch, KPCNNConfig, PreparedCloud, cloud_pyramid, collate, prepare_tagged
 
 CHECKPOINT_FORMAT = "dpcr-decision-model"
 CHECKPOINT_VERSION = 1
@@ -265,22 +265,47 @@ class DecisionPairScorer:
         return scores
 
 
+class MergedPairScorer:
+    """Scores the hypotheses of one pair exactly as train.py prepares its samples: per hypothesis, the merged cloud
+    {T P, Q} in the target frame goes through kpcnn.prepare_tagged (each part subsampled on its own grid in the
+    target frame). This is the default: it matches training, and on a 2-core CPU it measured faster than
+    DecisionPairScorer's reuse (benchmarks/bench_scoring.py), whose source grid lies in the source frame."""
+
+    def __init__(self, model: DecisionModel, source: np.ndarray, target: np.ndarray, batch_size: int = 16,
+                 device: str | torch.device = "cpu"):
+        self.model, self.batch_size, self.device = model, max(1, int(batch_size)), device
+        self.source = validate_cloud(source, "source")
+        self.target = validate_cloud(target, "target")
+        self.timings = {"neighbours_s": 0.0, "network_s": 0.0}
+
+    def prepare(self, transform: np.ndarray) -> PreparedCloud:
+        points, tags = merge_clouds(self.source @ transform[:3, :3].T + transform[:3, 3], self.target)
+        return prepare_tagged(np.asarray(points, np.float64) * self.model.config.scale, tags,
+                              self.model.config.network)
+
+    score = DecisionPairScorer.score
+
+
 class DecisionScorer:
-    """The decision model as a selection.Scorer: ``for_pair(source, target)`` -> DecisionPairScorer."""
+    """The decision model as a selection.Scorer: ``for_pair(source, target)`` -> MergedPairScorer (default, the
+    training path) or, with ``reuse_per_pair``, DecisionPairScorer."""
 
     name = "decision_kpcnn"
     needs_correspondences = False  # the model looks only at the merged cloud
 
     def __init__(self, model: DecisionModel, device: str | torch.device = "cpu", batch_size: int = 16,
-                 workers: int = 1, metadata: dict | None = None):
+                 workers: int = 1, metadata: dict | None = None, reuse_per_pair: bool = False):
         self.model = model.to(device).eval()
         self.device, self.batch_size, self.workers = device, batch_size, workers
+        self.reuse_per_pair = reuse_per_pair
         self.metadata = dict(metadata or {})
 
     def for_pair(self, source: np.ndarray, target: np.ndarray, correspondences=None) -> DecisionPairScorer:
         """Per-pair precomputation; correspondences are not used (the model looks only at the merged cloud)."""
         del correspondences
-        return DecisionPairScorer(self.model, source, target, self.batch_size, self.device, self.workers)
+        if self.reuse_per_pair:
+            return DecisionPairScorer(self.model, source, target, self.batch_size, self.device, self.workers)
+        return MergedPairScorer(self.model, source, target, self.batch_size, self.device)
 
     def score_prepared(self, prepared: list[PreparedCloud]) -> np.ndarray:
         """Scores of already prepared merged clouds (e.g. a labelled dataset), in batches."""

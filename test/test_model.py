@@ -56,12 +56,26 @@ def test_fast_pair_scoring_equals_building_every_merged_cloud_from_scratch(rng):
     model = tiny_model(scale=0.8)
     hypotheses = np.stack([transform] + [perturb_transform(transform, angle, shift, rng)
                                          for angle, shift in ((3, 0.05), (20, 0.3), (60, 1.0), (170, 2.0))])
-    fast = DecisionScorer(model, batch_size=2).for_pair(source, target).score(hypotheses)
+    fast = DecisionScorer(model, batch_size=2, reuse_per_pair=True).for_pair(source, target).score(hypotheses)
     direct = np.array([direct_score(model, source, target, h) for h in hypotheses])
     assert fast.shape == (5,)
     assert np.all((fast >= 0) & (fast <= 1))
     assert np.allclose(fast, direct, atol=1e-5)
     assert np.ptp(fast) > 0  # the hypotheses do change the input
+
+
+def test_default_pair_scoring_prepares_merged_clouds_as_training_does(rng):
+    from dpcr_ros.clouds import merge_clouds
+    from dpcr_ros.kpconv.kpcnn import prepare_tagged
+
+    source, target, transform = room_views(rng)
+    model = tiny_model(scale=0.8)
+    hypotheses = np.stack([transform, perturb_transform(transform, 30, 0.5, rng)])
+    scores = DecisionScorer(model, batch_size=2).for_pair(source, target).score(hypotheses)
+    for hypothesis, score in zip(hypotheses, scores):
+        points, tags = merge_clouds(source @ hypothesis[:3, :3].T + hypothesis[:3, 3], target)
+        prepared = prepare_tagged(np.asarray(points, np.float64) * 0.8, tags, model.config.network)
+        assert score == pytest.approx(model.scores(collate([prepared])).item(), abs=1e-6)
 
 
 def test_the_decision_scorer_is_a_selection_scorer():
