@@ -138,6 +138,8 @@ def _measure(bag_pairs, parameters, repeats: int, in_process: bool, timeout_s: f
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
 
+    from dpcr_ros.ros.demo import stop_node_process
+
     context = rclpy.Context()
     rclpy.init(context=context)
     client = _Client(context)
@@ -213,12 +215,7 @@ def _measure(bag_pairs, parameters, repeats: int, in_process: bool, timeout_s: f
         if node is not None:
             node.destroy_node()
         client.node.destroy_node()
-        if process is not None:
-            process.send_signal(2)
-            try:
-                process.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                process.kill()
+        stop_node_process(process)
         rclpy.try_shutdown(context=context)
 
 

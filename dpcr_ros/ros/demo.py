@@ -200,13 +200,19 @@ def run_demo(args) -> tuple[list[dict], str, list[str]]:
         helper.destroy_node()
         return rows, table, problems
     finally:
-        if process is not None:
-            process.send_signal(2)
-            try:
-                process.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                process.kill()
+        stop_node_process(process)
         rclpy.try_shutdown(context=context)
+
+
+def stop_node_process(process: subprocess.Popen | None, timeout_s: float = 10.0) -> None:
+    """Stop a verifier_node subprocess: SIGINT (rclpy shuts down cleanly), then kill after ``timeout_s``."""
+    if process is None:
+        return
+    process.send_signal(2)
+    try:
+        process.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        process.kill()
 
 
 def main(argv: list[str] | None = None) -> int:
