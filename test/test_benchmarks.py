@@ -270,3 +270,16 @@ def test_simulated_benchmark_reads_back_with_its_overlaps_and_viewpoints(tmp_pat
                                                                                                 abs=1e-5)
         assert pair.source_viewpoint.model == "pinhole"
     assert simulate.main(["--scenes", "1", "--fragments-per-scene", "2", "--out", str(tmp_path)]) == 0  # resumes
+
+
+def test_simulate_with_worker_processes_writes_the_same_benchmark(tmp_path):
+    from dpcr_ros.cli import simulate
+
+    coarse = ["--scenes", "2", "--fragments-per-scene", "2", "--frames", "2", "--stride", "8",
+              "--resolution", "0.02", "--seed", "4"]
+    assert simulate.main(coarse + ["--out", str(tmp_path / "one")]) == 0
+    assert simulate.main(coarse + ["--out", str(tmp_path / "two"), "--workers", "2"]) == 0
+    files = sorted(p.relative_to(tmp_path / "one") for p in (tmp_path / "one").rglob("*") if p.is_file())
+    assert len(files) == 2 * 6  # per scene: 2 fragments, gt.log, gt_overlap.log, viewpoints.json, scene.json
+    for name in files:
+        assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "two" / name).read_bytes(), name

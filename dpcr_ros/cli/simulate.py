@@ -98,9 +98,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--min-overlap", type=float, default=0.0,
                         help="list only pairs with at least this overlap in gt.log (default 0: all pairs, so that "
                              "non-overlapping pairs are available as false loop closures)")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="worker processes, one scene each at a time (default 1); the output does not depend on it")
     args = parser.parse_args(argv)
     if args.scenes < 1 or args.fragments_per_scene < 2:
         parser.error("need at least 1 scene and 2 fragments per scene")
+    if args.workers < 1:
+        parser.error("--workers must be at least 1")
     from tqdm import tqdm
 
     from dpcr_ros.data import simulator
@@ -109,13 +113,23 @@ def main(argv: list[str] | None = None) -> int:
                                       resolution_m=args.resolution, lidar=simulator.SpinningLidar(beams=args.beams))
 
     args.out.mkdir(parents=True, exist_ok=True)
-    done = 0
-    for index in tqdm(range(args.scenes), desc="scenes", unit="scene"):
-        if (args.out / f"scene_{index:04d}" / "scene.json").is_file():
-            done += 1
-            continue  # resumable: a scene is finished once its scene.json exists
-        write_scene(args.out, index, args.kind, args.fragments_per_scene, args.seed, args.format, config,
-                    args.min_overlap)
+    # resumable: a scene is finished once its scene.json exists (written last)
+    todo = [i for i in range(args.scenes) if not (args.out / f"scene_{i:04d}" / "scene.json").is_file()]
+    done = args.scenes - len(todo)
+    task = (args.kind, args.fragments_per_scene, args.seed, args.format, config, args.min_overlap)
+    with tqdm(total=args.scenes, initial=done, desc="scenes", unit="scene") as bar:
+        if args.workers == 1:
+            for index in todo:
+                write_scene(args.out, index, *task)
+                bar.update()
+        else:
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+
+            with ProcessPoolExecutor(max_workers=args.workers) as pool:
+                futures = [pool.submit(write_scene, args.out, index, *task) for index in todo]
+                for future in as_completed(futures):
+                    future.result()  # a failed scene stops the run; finished scenes stay and are skipped next time
+                    bar.update()
     print(f"{args.scenes} scenes in {args.out} ({done} already there)", file=sys.stderr)
     return 0
 
