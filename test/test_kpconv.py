@@ -8,7 +8,7 @@ from scipy.spatial import cKDTree
 from dpcr_ros.kpconv import ops
 from dpcr_ros.kpconv.kpcnn import KPCNN, KPCNNConfig, cloud_pyramid, collate, count_parameters, prepare_merged, \
     prepare_tagged
-from dpcr_ros.kpconv.layers import KPConv, global_average, kernel_points, max_pool
+from dpcr_ros.kpconv.layers import KPConv, global_average, kernel_influence, kernel_points, max_pool
 
 torch.set_num_threads(1)
 
@@ -100,6 +100,28 @@ def test_kpconv_output_is_invariant_to_point_and_neighbour_order(rng):
     result = conv(conv.influence(queries, moved_points, renamed), moved_features)
     assert torch.allclose(result, reference, atol=1e-5)
     assert reference.abs().max() > 0  # the convolution actually saw its neighbours
+
+
+def test_chunked_influence_gives_the_same_convolution_and_gradients_as_one_chunk(rng):
+    torch.manual_seed(0)
+    conv = KPConv(4, 6, radius=0.25, sigma=0.12)
+    supports = rng.uniform(0.0, 1.0, size=(300, 3))
+    _, lists = ops.knn_within(cKDTree(supports), supports[:90], 0.25, 24)  # lists of very different lengths
+    neighbours = torch.from_numpy(np.where(lists == ops.MISSING, 300, lists))
+    queries, points = torch.from_numpy(supports[:90]).float(), torch.from_numpy(supports).float()
+    outputs, gradients = [], []
+    for chunk_rows in (0, 7):  # one chunk (as on a GPU) vs 13 chunks of queries sorted by list length
+        features = torch.randn(300, 4, generator=torch.Generator().manual_seed(1), requires_grad=True)
+        neighbourhood = kernel_influence(queries, points, neighbours, conv.kernel, conv.sigma, chunk_rows)
+        assert len(neighbourhood.influence) == (1 if chunk_rows == 0 else 13)
+        output = conv(neighbourhood, features)
+        output.square().sum().backward()
+        outputs.append(output.detach())
+        gradients.append((features.grad, conv.weights.grad.clone()))
+        conv.weights.grad = None
+    assert torch.allclose(outputs[0], outputs[1], atol=1e-5) and outputs[0].abs().max() > 0
+    assert torch.allclose(gradients[0][0], gradients[1][0], atol=1e-4)
+    assert torch.allclose(gradients[0][1], gradients[1][1], atol=1e-4)
 
 
 def test_shadow_neighbours_contribute_nothing(rng):

@@ -39,41 +39,69 @@ def kernel_points(radius: float) -> np.ndarray:
     return np.concatenate([np.zeros((1, 3)), shell]).astype(np.float32)
 
 
+#: queries per chunk of the influence / convolution work. Queries are sorted by how many neighbours they have, so
+#: each chunk is only as wide as its own longest list (padding to the level's cap would compute ~1.5x the entries),
+#: and a chunk's (m, K, H) temporaries stay in cache instead of streaming tens of MB per batch through memory.
+CHUNK_ROWS = 512
+
+
 @dataclass
 class Neighbourhood:
     """One level's neighbour structure as the convolutions use it, computed once and shared by the level's convs.
 
-    ``influence`` (M, K, H): linear influence max(0, 1 - ||y_h - x - k_k|| / sigma) of neighbour h on kernel point
-    k of query m, zero for shadow neighbours. ``rows`` (M * H,): the support row of every neighbour, with the shadow
-    replaced by row 0: its influence is zero, so the features need no padding row (no copy per convolution).
+    The queries are walked in chunks (``order[start:stop]``, sorted by neighbour count); per chunk,
+    ``influence`` (m, K, h): linear influence max(0, 1 - ||y_h - x - k_k|| / sigma) of neighbour h on kernel point
+    k of query m, zero for shadow neighbours, h the chunk's longest list; ``rows`` (m * h,): the support row of
+    every neighbour, with the shadow replaced by row 0 (its influence is zero, so the features need no padding row).
+    ``inverse`` puts the chunks' concatenated outputs back in query order.
     """
 
-    influence: torch.Tensor
-    rows: torch.Tensor
+    influence: list[torch.Tensor]
+    rows: list[torch.Tensor]
+    order: torch.Tensor
+    inverse: torch.Tensor
 
     @property
     def queries(self) -> int:
-        return self.influence.shape[0]
+        return len(self.order)
 
 
 def kernel_influence(queries: torch.Tensor, supports: torch.Tensor, neighbours: torch.Tensor,
-                     kernel: torch.Tensor, sigma: float) -> Neighbourhood:
+                     kernel: torch.Tensor, sigma: float, chunk_rows: int = CHUNK_ROWS) -> Neighbourhood:
     """The Neighbourhood of queries (M, 3) with neighbour lists (M, H) into supports (N, 3) (shadow index N), for
     a kernel (K, 3) of influence distance sigma. Pure geometry (no gradient).
 
-    Dense on purpose: only ~7 % of the influence entries are nonzero, but on a CPU a gather + index_add over the
-    nonzero entries measured 1.3-2.7x slower (forward + backward) than the dense batched matmul.
+    Dense per chunk on purpose: only ~7 % of the influence entries are nonzero, but on a CPU a gather + index_add
+    over the nonzero entries measured 1.3-2.7x slower (forward + backward) than the dense batched matmul.
+    ``chunk_rows`` <= 0 means one chunk (a GPU prefers few large kernels).
     """
     with torch.no_grad():
+        count, width = neighbours.shape
+        valid = neighbours < len(supports)
+        # each list's extent: one past its last real neighbour (lists are filled from the left, shadow after)
+        extent = (valid * torch.arange(1, width + 1, device=neighbours.device)).amax(dim=1) if count else \
+            torch.zeros(0, dtype=torch.int64, device=neighbours.device)
+        order = torch.argsort(extent, descending=True, stable=True)
+        inverse = torch.empty_like(order)
+        inverse[order] = torch.arange(count, device=order.device)
         shadow = torch.full((1, 3), _SHADOW_COORDINATE, dtype=supports.dtype, device=supports.device)
-        offsets = torch.cat([supports, shadow]).index_select(0, neighbours.reshape(-1))
-        offsets = offsets.reshape(*neighbours.shape, 3) - queries[:, None, :]           # (M, H, 3)
-        # squared distances via |o|^2 - 2 o.k + |k|^2, in place, without an (M, H, K, 3) temporary
-        influence = (kernel @ (-2.0 * offsets.transpose(1, 2))).add_((kernel * kernel).sum(-1)[:, None])
-        influence.add_((offsets * offsets).sum(-1)[:, None, :])                          # (M, K, H)
-        influence = influence.clamp_(min=0.0).sqrt_().mul_(-1.0 / sigma).add_(1.0).clamp_(min=0.0)
-        rows = torch.where(neighbours < len(supports), neighbours, 0).reshape(-1)
-        return Neighbourhood(influence.contiguous(), rows)
+        padded = torch.cat([supports, shadow])
+        kernel_norms = (kernel * kernel).sum(-1)[:, None]
+        scaled_kernel = -2.0 * kernel
+        step = count if chunk_rows <= 0 else chunk_rows
+        extents = extent[order].tolist()
+        influences, rows = [], []
+        for start in range(0, count, max(step, 1)):
+            members = order[start:start + step]
+            chunk = neighbours.index_select(0, members)[:, :max(int(extents[start]), 1)]
+            offsets = padded.index_select(0, chunk.reshape(-1)).reshape(*chunk.shape, 3)
+            offsets -= queries.index_select(0, members)[:, None, :]                              # (m, h, 3)
+            # squared distances |o|^2 - 2 o.k + |k|^2, in place, without an (m, h, K, 3) temporary
+            influence = torch.matmul(scaled_kernel, offsets.transpose(1, 2))                    # (m, K, h)
+            influence.add_(kernel_norms).add_((offsets * offsets).sum(-1)[:, None, :])
+            influences.append(influence.clamp_(min=0.0).sqrt_().mul_(-1.0 / sigma).add_(1.0).clamp_(min=0.0))
+            rows.append(torch.where(chunk < len(supports), chunk, 0).reshape(-1))
+        return Neighbourhood(influences, rows, order, inverse)
 
 
 class KPConv(nn.Module):
@@ -93,15 +121,22 @@ class KPConv(nn.Module):
         nn.init.kaiming_uniform_(self.weights.view(NUM_KERNEL_POINTS * in_channels, out_channels).T, a=math.sqrt(5))
 
     def influence(self, queries: torch.Tensor, supports: torch.Tensor, neighbours: torch.Tensor) -> Neighbourhood:
-        return kernel_influence(queries, supports, neighbours, self.kernel, self.sigma)
+        chunk_rows = CHUNK_ROWS if queries.device.type == "cpu" else 0
+        return kernel_influence(queries, supports, neighbours, self.kernel, self.sigma, chunk_rows)
 
     def forward(self, neighbourhood: Neighbourhood, features: torch.Tensor) -> torch.Tensor:
         """features (N, C_in) of the supports -> (M, C_out) at the queries."""
-        influence = neighbourhood.influence
-        # index_select rather than fancy indexing: its backward is an index_add, not a (slower) index_put
-        gathered = features.index_select(0, neighbourhood.rows).reshape(influence.shape[0], influence.shape[2], -1)
-        weighted = influence @ gathered                                                    # (M, K, C_in)
-        return weighted.reshape(influence.shape[0], -1) @ self.weights.reshape(-1, self.out_channels)
+        channels = features.shape[1]
+        weighted = []
+        for influence, rows in zip(neighbourhood.influence, neighbourhood.rows):
+            # index_select rather than fancy indexing: its backward is an index_add, not a (slower) index_put
+            gathered = features.index_select(0, rows).reshape(influence.shape[0], influence.shape[2], channels)
+            weighted.append((influence @ gathered).reshape(influence.shape[0], -1))                # (m, K * C_in)
+        if not weighted:
+            return features.new_zeros((0, self.out_channels))
+        weighted = torch.cat(weighted).index_select(0, neighbourhood.inverse) if len(weighted) > 1 else \
+            weighted[0].index_select(0, neighbourhood.inverse)
+        return weighted @ self.weights.reshape(-1, self.out_channels)
 
 
 def max_pool(features: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
