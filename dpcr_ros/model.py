@@ -191,7 +191,34 @@ def _shift(indices: np.ndarray, offset: int) -> np.ndarray:
     return np.where(indices == ops.MISSING, ops.MISSING, indices + offset)
 
 
-class DecisionPairScorer:
+class _BatchedPairScorer:
+    """Scores hypotheses of one pair in batches through the network; subclasses say how a merged cloud is prepared
+    (``prepare(transform) -> PreparedCloud``). ``timings`` accumulates seconds per stage (benchmarks read it)."""
+
+    model: DecisionModel
+    batch_size: int
+    device: str | torch.device
+    timings: dict
+
+    def prepare(self, transform: np.ndarray) -> PreparedCloud:
+        raise NotImplementedError
+
+    def score(self, hypotheses: np.ndarray) -> np.ndarray:
+        """Score = softmax(v)_t in [0, 1] of each hypothesis ((k, 4, 4), mapping source into target)."""
+        hypotheses = _validate_hypotheses(hypotheses)
+        scores = np.zeros(len(hypotheses))
+        for start in range(0, len(hypotheses), self.batch_size):
+            began = time.perf_counter()
+            prepared = [self.prepare(transform) for transform in hypotheses[start:start + self.batch_size]]
+            batch = collate(prepared).to(self.device)
+            searched = time.perf_counter()
+            scores[start:start + len(prepared)] = self.model.scores(batch).cpu().numpy()
+            self.timings["neighbours_s"] += searched - began
+            self.timings["network_s"] += time.perf_counter() - searched
+        return scores
+
+
+class DecisionPairScorer(_BatchedPairScorer):
     """Scores hypotheses of one (source, target) pair; per-pair work done once at construction."""
 
     def __init__(self, model: DecisionModel, source: np.ndarray, target: np.ndarray, batch_size: int = 16,
@@ -250,22 +277,8 @@ class DecisionPairScorer:
         tags = np.concatenate([np.ones(len(moved[0]), np.uint8), np.zeros(len(self.target_levels[0]), np.uint8)])
         return PreparedCloud(points, neighbours, pools, tags)
 
-    def score(self, hypotheses: np.ndarray) -> np.ndarray:
-        """Score = softmax(v)_t in [0, 1] of each hypothesis ((k, 4, 4), mapping source into target)."""
-        hypotheses = _validate_hypotheses(hypotheses)
-        scores = np.zeros(len(hypotheses))
-        for start in range(0, len(hypotheses), self.batch_size):
-            began = time.perf_counter()
-            prepared = [self.prepare(transform) for transform in hypotheses[start:start + self.batch_size]]
-            batch = collate(prepared).to(self.device)
-            searched = time.perf_counter()
-            scores[start:start + len(prepared)] = self.model.scores(batch).cpu().numpy()
-            self.timings["neighbours_s"] += searched - began
-            self.timings["network_s"] += time.perf_counter() - searched
-        return scores
 
-
-class MergedPairScorer:
+class MergedPairScorer(_BatchedPairScorer):
     """Scores the hypotheses of one pair exactly as train.py prepares its samples: per hypothesis, the merged cloud
     {T P, Q} in the target frame goes through kpcnn.prepare_tagged (each part subsampled on its own grid in the
     target frame). This is the default: it matches training, and on a 2-core CPU it measured faster than
@@ -282,8 +295,6 @@ class MergedPairScorer:
         points, tags = merge_clouds(self.source @ transform[:3, :3].T + transform[:3, 3], self.target)
         return prepare_tagged(np.asarray(points, np.float64) * self.model.config.scale, tags,
                               self.model.config.network)
-
-    score = DecisionPairScorer.score
 
 
 class DecisionScorer:
