@@ -37,10 +37,11 @@ calibration_samples: 100
 cap_percentile: 90.0
 
 # network (KPCNN): the paper's is first_cell_m 0.05, widths [64, 128, 256, 512, 1024], head_width 1024;
-# this smaller default trains on 2 CPU cores (8 cm: ~3k points per 3DMatch-like merged cloud instead of ~5k at
-# 6 cm, about half the time per step). scale multiplies the merged cloud first (paper: 0.4 on ETH).
+# this smaller default is the shipped model's and trains on 2 CPU cores (10 cm: ~2.6k points per 3DMatch-like
+# merged cloud at level 0; the paper's 5 cm gives ~4x as many). scale multiplies the merged cloud first (paper: 0.4
+# on ETH).
 model:
-  first_cell_m: 0.08
+  first_cell_m: 0.10
   widths: [32, 64, 128, 256]
   head_width: 256
   blocks_per_level: 2

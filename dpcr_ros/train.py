@@ -62,7 +62,7 @@ class TrainConfig:
     device: str = "auto"                 # auto | cpu | cuda | cuda:N
     calibration_samples: int = 100       # merged clouds measured to calibrate the neighbour caps
     cap_percentile: float = 90.0         # KPConv keeps ~90 % of neighbourhoods untouched
-    model: dict = field(default_factory=lambda: {"first_cell_m": 0.08, "widths": [32, 64, 128, 256],
+    model: dict = field(default_factory=lambda: {"first_cell_m": 0.10, "widths": [32, 64, 128, 256],
                                                  "head_width": 256, "blocks_per_level": 2, "scale": 1.0})
     best_metric: str = "average_accuracy"
 

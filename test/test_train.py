@@ -55,7 +55,7 @@ def tiny_config(data, out, **changes):
 def test_default_yaml_config_loads_and_overrides_apply():
     config = load_config(DEFAULT_CONFIG, ["epochs=7", "model.widths=[16,32]", "rotation=so3"])
     assert config.epochs == 7 and config.rotation == "so3"
-    assert config.model["widths"] == [16, 32] and config.model["first_cell_m"] == 0.08
+    assert config.model["widths"] == [16, 32] and config.model["first_cell_m"] == 0.10
     with pytest.raises(ValueError, match="unknown training settings"):
         load_config(None, ["learning_rat=0.1"])
     with pytest.raises(ValueError, match="balance"):
