@@ -106,7 +106,7 @@ def main() -> int:
           f"{args.hypotheses} hypotheses, batch {args.batch_size}, {args.threads} torch threads, device {args.device}")
     print(f"model: {origin}; first cell {network.first_cell_m} m, widths {list(network.widths)}, head "
           f"{network.head_width}, caps {list(network.neighbour_caps)}, {count_parameters(model) / 1e6:.2f} M params")
-    scorer = DecisionScorer(model, device=args.device, batch_size=args.batch_size, workers=args.threads,
+    scorer = DecisionScorer(model, device=args.device, batch_size=args.batch_size,
                            reuse_per_pair=True)  # the "fast" row times the per-pair reuse path
 
     # warm-up (allocator, thread pool)
@@ -134,7 +134,7 @@ def main() -> int:
             for transform in hypotheses[start:start + args.batch_size]:
                 moved = source * model.config.scale @ transform[:3, :3].T + transform[:3, 3] * model.config.scale
                 points, tags = merge_clouds(moved, target * model.config.scale)
-                prepared.append(prepare_tagged(points, tags, network, workers=args.threads))
+                prepared.append(prepare_tagged(points, tags, network))
             batch = collate(prepared).to(args.device)
             searched = time.perf_counter()
             naive_scores.append(model.scores(batch).cpu().numpy())

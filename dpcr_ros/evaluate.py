@@ -337,7 +337,7 @@ def main(argv: list[str] | None = None) -> int:
             markdown.append(dataset_markdown(report["dataset"], f"Labelled merged clouds ({args.split} of "
                                                                 f"{args.data})"))
         if args.pairs:
-            scorer = DecisionScorer(model, args.device, args.batch_size, workers=args.threads)
+            scorer = DecisionScorer(model, args.device, args.batch_size)
             report["registration"] = evaluate_pairs(scorer, load_pairs(args.pairs, args.min_overlap), args.max_kept,
                                                     not args.no_svc, args.device)
             markdown.append(pairs_markdown(report["registration"]))

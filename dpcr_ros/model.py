@@ -6,9 +6,9 @@ point: [1, tag] (tag 1 = source, 0 = target). The merged cloud is multiplied by 
 (paper Sec. 4.5: 0.4 for ETH-like outdoor scans), so cell sizes are in the model's units.
 
 Fast path (DecisionPairScorer): per pair, each cloud is scaled, grid-subsampled at every level in its OWN frame and
-its own neighbour lists (conv and pooling) and KD-trees are computed once. Per hypothesis only the moved source
-points and the cross-cloud neighbours are computed (source queries against the target trees in the target frame,
-target queries against the source trees in the source frame), and each query's own and cross lists are merged into
+its own neighbour lists (conv and pooling) and neighbour indices are computed once. Per hypothesis only the moved source
+points and the cross-cloud neighbours are computed (source queries against the target's index in the target frame,
+target queries against the source's index in the source frame), and each query's own and cross lists are merged into
 its nearest ``cap``. This equals building the merged cloud's inputs from scratch with
 :func:`dpcr_ros.kpconv.kpcnn.prepare_merged` (the reference path, test_model.py checks it) because the model defines
 the merged cloud's levels as the union of its parts' own subsamplings (see kpcnn.py).
@@ -25,7 +25,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
 from torch import nn
 
 import dpcr_ros
@@ -222,24 +221,26 @@ class DecisionPairScorer(_BatchedPairScorer):
     """Scores hypotheses of one (source, target) pair; per-pair work done once at construction."""
 
     def __init__(self, model: DecisionModel, source: np.ndarray, target: np.ndarray, batch_size: int = 16,
-                 device: str | torch.device = "cpu", workers: int = 1):
-        self.model, self.batch_size, self.device, self.workers = model, max(1, int(batch_size)), device, workers
+                 device: str | torch.device = "cpu"):
+        self.model, self.batch_size, self.device = model, max(1, int(batch_size)), device
         config = model.config.network
         scale = model.config.scale
         self.config, self.scale = config, scale
         self.source_levels = cloud_pyramid(validate_cloud(source, "source") * scale, config)
         self.target_levels = cloud_pyramid(validate_cloud(target, "target") * scale, config)
-        self.source_trees = [cKDTree(points) for points in self.source_levels]
-        self.target_trees = [cKDTree(points) for points in self.target_levels]
+        self.source_indices = [ops.NeighbourIndex(points, config.radius_m(level))
+                             for level, points in enumerate(self.source_levels)]
+        self.target_indices = [ops.NeighbourIndex(points, config.radius_m(level))
+                             for level, points in enumerate(self.target_levels)]
         # per level, per cloud: own conv lists and own pooling lists (queries of the next level), as
         # (distances, indices in the merged cloud's numbering, valid counts); target rows come after source rows
         self.source_own, self.target_own = [], []
         for level in range(config.num_levels):
-            cap, radius = config.neighbour_caps[level], config.radius_m(level)
-            for levels, trees, own, offset in ((self.source_levels, self.source_trees, self.source_own, 0),
-                                               (self.target_levels, self.target_trees, self.target_own,
+            cap = config.neighbour_caps[level]
+            for levels, indices, own, offset in ((self.source_levels, self.source_indices, self.source_own, 0),
+                                               (self.target_levels, self.target_indices, self.target_own,
                                                 len(self.source_levels[level]))):
-                lists = [ops.knn_within(trees[level], levels[query], radius, cap, workers)
+                lists = [ops.knn_within(indices[level], levels[query], cap)
                          for query in (level, level + 1) if query < config.num_levels]
                 own.append([(d, _shift(i, offset), (i != ops.MISSING).sum(axis=1)) for d, i in lists])
         # time spent per stage of score(), seconds (benchmarks read it)
@@ -249,13 +250,11 @@ class DecisionPairScorer(_BatchedPairScorer):
                       target_own) -> np.ndarray:
         """Neighbour lists of merged query points (moved source rows, then target rows; ``*_own`` their own-cloud
         lists) into level ``level``'s merged points: own lists + cross lists searched for this hypothesis."""
-        cap, radius = self.config.neighbour_caps[level], self.config.radius_m(level)
+        cap = self.config.neighbour_caps[level]
         offset = len(self.source_levels[level])  # target rows come after source rows in the union
-        rows, distances, indices = ops.knn_within_near(self.target_trees[level], moved_source, radius, cap,
-                                                       self.workers)
+        rows, distances, indices = ops.knn_within_near(self.target_indices[level], moved_source, cap)
         source_rows = ops.merge_neighbour_lists(*source_own, rows, distances, _shift(indices, offset), cap)
-        rows, distances, indices = ops.knn_within_near(self.source_trees[level], target_in_source, radius, cap,
-                                                       self.workers)
+        rows, distances, indices = ops.knn_within_near(self.source_indices[level], target_in_source, cap)
         target_rows = ops.merge_neighbour_lists(*target_own, rows, distances, indices, cap)
         return ops.trim_missing_columns(np.concatenate([source_rows, target_rows]))
 
@@ -305,9 +304,9 @@ class DecisionScorer:
     needs_correspondences = False  # the model looks only at the merged cloud
 
     def __init__(self, model: DecisionModel, device: str | torch.device = "cpu", batch_size: int = 16,
-                 workers: int = 1, metadata: dict | None = None, reuse_per_pair: bool = False):
+                 metadata: dict | None = None, reuse_per_pair: bool = False):
         self.model = model.to(device).eval()
-        self.device, self.batch_size, self.workers = device, batch_size, workers
+        self.device, self.batch_size = device, batch_size
         self.reuse_per_pair = reuse_per_pair
         self.metadata = dict(metadata or {})
 
@@ -315,7 +314,7 @@ class DecisionScorer:
         """Per-pair precomputation; correspondences are not used (the model looks only at the merged cloud)."""
         del correspondences
         if self.reuse_per_pair:
-            return DecisionPairScorer(self.model, source, target, self.batch_size, self.device, self.workers)
+            return DecisionPairScorer(self.model, source, target, self.batch_size, self.device)
         return MergedPairScorer(self.model, source, target, self.batch_size, self.device)
 
     def score_prepared(self, prepared: list[PreparedCloud]) -> np.ndarray:
@@ -328,11 +327,11 @@ class DecisionScorer:
 
 
 def load_decision_model(path: str | os.PathLike | None = None, device: str | torch.device = "cpu",
-                        batch_size: int = 16, workers: int = 1) -> DecisionScorer:
+                        batch_size: int = 16) -> DecisionScorer:
     """The decision scorer of a checkpoint (default: the shipped model, default_model_path())."""
     path = Path(path) if path is not None else default_model_path()
     model, payload = load_checkpoint(path, device)
     metadata = {key: payload.get(key) for key in ("package_version", "training_data", "validation_metrics",
                                                    "first_cell_m", "scale", "neighbour_caps")}
     metadata["path"] = str(path)
-    return DecisionScorer(model, device, batch_size, workers, metadata)
+    return DecisionScorer(model, device, batch_size, metadata)

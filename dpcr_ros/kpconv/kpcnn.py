@@ -26,7 +26,6 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
 from torch import nn
 
 from dpcr_ros.kpconv import ops
@@ -116,8 +115,8 @@ class PreparedCloud:
 
 
 def prepare_merged(part_pyramids: list[list[np.ndarray]], part_tags: list[int], config: KPCNNConfig,
-                   label: int = -1, workers: int = 1) -> PreparedCloud:
-    """Inputs of one merged cloud from its parts' pyramids: union per level, one KD-tree search per level.
+                   label: int = -1) -> PreparedCloud:
+    """Inputs of one merged cloud from its parts' pyramids: union per level, one neighbour search per level.
 
     This is the direct path (training, and the reference the fast per-pair path of model.py must equal).
     """
@@ -125,26 +124,24 @@ def prepare_merged(part_pyramids: list[list[np.ndarray]], part_tags: list[int], 
     for level in range(config.num_levels):
         union = np.concatenate([pyramid[level] for pyramid in part_pyramids])
         points.append(union)
-    trees = [cKDTree(level_points) for level_points in points]
     for level in range(config.num_levels):
-        cap, radius = config.neighbour_caps[level], config.radius_m(level)
-        _, indices = ops.knn_within(trees[level], points[level], radius, cap, workers)
+        cap, index = config.neighbour_caps[level], ops.NeighbourIndex(points[level], config.radius_m(level))
+        _, indices = ops.knn_within(index, points[level], cap)
         neighbours.append(ops.trim_missing_columns(indices))
         if level + 1 < config.num_levels:
-            _, indices = ops.knn_within(trees[level], points[level + 1], radius, cap, workers)
+            _, indices = ops.knn_within(index, points[level + 1], cap)
             pools.append(ops.trim_missing_columns(indices))
     tags = np.concatenate([np.full(len(pyramid[0]), tag, np.uint8) for pyramid, tag in zip(part_pyramids, part_tags)])
     return PreparedCloud([p.astype(np.float32) for p in points], neighbours, pools, tags, label)
 
 
-def prepare_tagged(points: np.ndarray, tags: np.ndarray, config: KPCNNConfig, label: int = -1,
-                   workers: int = 1) -> PreparedCloud:
+def prepare_tagged(points: np.ndarray, tags: np.ndarray, config: KPCNNConfig, label: int = -1) -> PreparedCloud:
     """Inputs of a stored merged cloud (points + tags, as in a dataset shard): split by tag, subsample each part."""
     points = np.asarray(points, dtype=np.float64)
     tags = np.asarray(tags)
     part_tags = [1, 0]  # source first, as in model.py's fast path
     pyramids = [cloud_pyramid(points[tags == tag], config) for tag in part_tags]
-    return prepare_merged(pyramids, part_tags, config, label, workers)
+    return prepare_merged(pyramids, part_tags, config, label)
 
 
 @dataclass
