@@ -107,7 +107,7 @@ def load_config(path: str | os.PathLike | None, overrides: list[str]) -> TrainCo
 def split_indices(dataset: MergedCloudDataset, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """80 / 20 split fixed by ``seed``: by scene group when the manifest's pairs name one (the dataset builder's
     "group"), else by source pair id, so validation scenes / pairs are unseen in training; else by sample."""
-    pair_ids = np.array([dataset[i].pair_id for i in range(len(dataset))])
+    pair_ids = dataset.pair_ids
     rng = np.random.default_rng(seed)
     group_of_pair = {entry["pair_id"]: str(entry["group"]) for entry in dataset.manifest.get("pairs", [])
                      if isinstance(entry, dict) and "pair_id" in entry and "group" in entry}

@@ -45,6 +45,28 @@ def write_tiny_dataset(root, rng, pairs=8, per_pair=2):
     return root
 
 
+def test_the_dataset_reads_shards_on_demand_and_keeps_only_a_few_in_memory(tmp_path, rng):
+    from dpcr_ros.data.shards import read_shard
+    from dpcr_ros.errors import DatasetError
+
+    root = write_tiny_dataset(tmp_path / "data", rng, pairs=6)
+    dataset = MergedCloudDataset(root, cached_shards=1)
+    whole = [read_shard(root / name) for name in ("shard_00000.npz", "shard_00001.npz")]
+    assert np.array_equal(dataset.labels, np.concatenate([shard["labels"] for shard in whole]))
+    assert np.array_equal(dataset.pair_ids, np.concatenate([shard["pair_ids"] for shard in whole]))
+    for index in (0, 7, 1, 11, 6):  # back and forth between the two shards
+        shard, row = whole[index // 6], index % 6
+        sample = dataset[index]
+        assert np.array_equal(sample.points, shard["points"][shard["offsets"][row]:shard["offsets"][row + 1]])
+        assert sample.label == shard["labels"][row] and sample.pair_id == shard["pair_ids"][row]
+        assert len(dataset._cache) == 1
+    # a damaged shard is found when the dataset is opened, not in the middle of an epoch
+    data = (root / "shard_00001.npz").read_bytes()
+    (root / "shard_00001.npz").write_bytes(data[: len(data) // 2])
+    with pytest.raises(DatasetError, match="shard_00001.npz"):
+        MergedCloudDataset(root)
+
+
 def tiny_config(data, out, **changes):
     settings = [f"data={data}", f"out={out}", "epochs=2", "batch_size=4", "checkpoint_every=2", "num_workers=0",
                 "threads=1", "calibration_samples=6", "device=cpu", f"model={json.dumps(TINY_MODEL)}"]

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -122,30 +123,76 @@ def read_manifest(root: str | os.PathLike) -> dict:
     return manifest
 
 
-class MergedCloudDataset:
-    """All samples of a dataset directory (every shard_*.npz), indexable; loads shards into memory once."""
+def _shard_layout(path: Path) -> dict[str, np.ndarray]:
+    """A shard's small per-sample arrays (offsets, labels, pair_ids), after checking from the array headers alone
+    (no point data read) that every array is there and that the sizes agree; DatasetError names the file."""
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            missing = [name for name in _ARRAYS if name not in archive.files]
+            if missing:
+                raise DatasetError(f"shard {path} lacks arrays {missing}")
+            shapes = {}
+            for name in ("points", "tags"):
+                with archive.zip.open(f"{name}.npy") as member:
+                    version = np.lib.format.read_magic(member)
+                    read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
+                        np.lib.format.read_array_header_2_0
+                    shapes[name] = read_header(member)[0]
+            small = {name: archive[name] for name in ("offsets", "labels", "pair_ids")}
+    except DatasetError:
+        raise
+    except Exception as error:
+        raise DatasetError(f"shard {path} could not be read: {error}") from error
+    count, offsets = len(small["labels"]), small["offsets"]
+    points = shapes["points"][0] if len(shapes["points"]) == 2 and shapes["points"][1] == 3 else -1
+    if (len(offsets) != count + 1 or len(small["pair_ids"]) != count or (count and offsets[0] != 0)
+            or offsets[-1] != points or shapes["tags"] != (points,) or np.any(np.diff(offsets) < 0)):
+        raise DatasetError(f"shard {path} has inconsistent offsets / sizes")
+    return small
 
-    def __init__(self, root: str | os.PathLike):
+
+class MergedCloudDataset:
+    """All samples of a dataset directory (every shard_*.npz), indexable, in bounded memory.
+
+    Construction reads only each shard's small per-sample arrays and checks every shard's layout (so a damaged
+    dataset fails at once, naming the file); a shard's points are read when one of its samples is asked for, and
+    the ``cached_shards`` most recently used shards stay in memory (each DataLoader worker keeps its own). The
+    paper's 124k-cloud set is ~10 GB of points: held whole, once per worker, it would not fit a 24 GB machine.
+    """
+
+    def __init__(self, root: str | os.PathLike, cached_shards: int = 16):
         self.root = Path(root)
         self.manifest = read_manifest(self.root) if (self.root / "manifest.json").exists() else {}
-        shard_paths = sorted(self.root.glob("shard_*.npz"))
-        if not shard_paths:
+        self._paths = sorted(self.root.glob("shard_*.npz"))
+        if not self._paths:
             raise DatasetError(f"{self.root} holds no shard_*.npz files")
-        self._shards = [read_shard(path) for path in shard_paths]
-        self._index = [(s, i) for s, shard in enumerate(self._shards) for i in range(len(shard["labels"]))]
+        layouts = [_shard_layout(path) for path in self._paths]
+        self._index = np.concatenate([np.stack([np.full(len(layout["labels"]), number, np.int64),
+                                                np.arange(len(layout["labels"]), dtype=np.int64)], axis=1)
+                                      for number, layout in enumerate(layouts)])
+        self.labels = np.concatenate([layout["labels"] for layout in layouts])          # (S,) uint8, 1 = correct
+        self.pair_ids = np.concatenate([layout["pair_ids"] for layout in layouts]).astype(np.int64)
+        self._cached_shards = max(1, int(cached_shards))
+        self._cache: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
 
     def __len__(self) -> int:
         return len(self._index)
 
+    def _shard(self, number: int) -> dict[str, np.ndarray]:
+        if number in self._cache:
+            self._cache.move_to_end(number)
+            return self._cache[number]
+        shard = read_shard(self._paths[number])
+        self._cache[number] = shard
+        while len(self._cache) > self._cached_shards:
+            self._cache.popitem(last=False)
+        return shard
+
     def __getitem__(self, index: int) -> MergedCloud:
-        shard_number, i = self._index[index]
-        shard = self._shards[shard_number]
+        shard_number, i = (int(value) for value in self._index[index])
+        shard = self._shard(shard_number)
         start, stop = shard["offsets"][i], shard["offsets"][i + 1]
         return MergedCloud(points=shard["points"][start:stop], tags=shard["tags"][start:stop],
                            label=int(shard["labels"][i]), kind=int(shard["kinds"][i]),
                            re_deg=float(shard["re_deg"][i]), te_m=float(shard["te_m"][i]),
                            overlap=float(shard["overlap"][i]), pair_id=int(shard["pair_ids"][i]))
-
-    @property
-    def labels(self) -> np.ndarray:
-        return np.concatenate([shard["labels"] for shard in self._shards])
