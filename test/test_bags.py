@@ -137,6 +137,13 @@ def test_sqlite3_bag_through_the_console_scripts_and_a_node_process(tmp_path, pa
                                  "-r", "__ns:=/bagsql", "-p", "use_sim_time:=true"], env=env,
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
+        # replay only once the recorder listens: it once started after the node had answered (0 messages recorded)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and "bag_record: recording" not in _peek(recorder):
+            assert recorder.poll() is None, _peek(recorder)[-2000:]
+            time.sleep(0.2)
+        assert "bag_record: recording" in _peek(recorder), "bag_record did not start"
+        time.sleep(1.0)  # discovery between the recorder's subscriptions and the node's publishers
         played = subprocess.run([replay, str(input_bag), "--rate", "2", "--namespace", "bagsql", "--wait", "20"],
                                 env=env, capture_output=True, text=True, timeout=60)
         assert played.returncode == 0, played.stderr[-2000:]
@@ -146,8 +153,8 @@ def test_sqlite3_bag_through_the_console_scripts_and_a_node_process(tmp_path, pa
             time.sleep(0.2)
         time.sleep(0.5)
     finally:
-        recorder_output = stop_process(recorder)
-        node_output = stop_process(node)
+        recorder_output = _peek(recorder) + (stop_process(recorder) or "")  # what was peeked at, then the rest
+        node_output = _peek(node) + (stop_process(node) or "")
     assert "bagsql/selected_transform 2" in recorder_output, recorder_output[-2000:] + node_output[-2000:]
     _check_recorded(recorded, input_bag, expected=2)
 

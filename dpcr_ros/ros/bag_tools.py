@@ -423,6 +423,8 @@ def record_main(argv: list[str] | None = None) -> int:
     recorder = BagRecorder(node, args.bag, topics, args.storage)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
+    # scripts (and the tests) start a replay only after this line, so no output is published before we listen
+    print(f"bag_record: recording {', '.join(recorder.counts)} to {args.bag}", flush=True)
     deadline = time.monotonic() + args.duration if args.duration > 0 else None
     try:
         while rclpy.ok() and (deadline is None or time.monotonic() < deadline):
