@@ -28,6 +28,7 @@ from dpcr_ros.errors import CheckpointError, DatasetError, DpcrError
 from dpcr_ros.model import DecisionScorer, load_checkpoint
 
 THRESHOLD = 0.5  # the paper's decision threshold for Table 1 and the confusion matrix (Sec. 4.6)
+ACCEPT_THRESHOLDS = (0.5, 0.8, 0.9, 0.95, 0.98)  # rows of the accept-threshold table of a dataset report
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -125,6 +126,11 @@ def dataset_report(scores: np.ndarray, labels: np.ndarray) -> dict:
         # the decision version (ALGORITHMS.md section 1): ONE accept threshold; what it keeps at 1 % false accepts
         rate, threshold = accepted_at_false_accept_rate(scores, labels == 1, 0.01)
         report["accepted_at_1pct_false_accepts"] = {"correct_accepted": rate, "threshold": threshold}
+    # what the node's accept_threshold would let through: shares of correct / wrong clouds scoring at or above it
+    report["accepted_at_thresholds"] = [
+        {"threshold": t, "correct_accepted": float((scores[labels == 1] >= t).mean()) if (labels == 1).any() else None,
+         "wrong_accepted": float((scores[labels == 0] >= t).mean()) if (labels == 0).any() else None}
+        for t in ACCEPT_THRESHOLDS]
     return report
 
 
@@ -140,11 +146,21 @@ def dataset_markdown(report: dict, title: str) -> str:
         f"{100 * table['average_accuracy']:.1f} | {100 * table['balanced_accuracy']:.1f} | "
         f"{report.get('roc_auc', float('nan')):.4f} | {report['average_precision']:.4f} |", "",
         _false_accept_line(report),
+        *_threshold_table(report),
         "Confusion matrix at 0.5:", "",
         "| | judged correct | judged wrong |", "|---|---|---|",
         f"| true correct | {counts[0][0]} | {counts[0][1]} |",
         f"| true wrong | {counts[1][0]} | {counts[1][1]} |", "",
         "![score histogram](scores_histogram.png) ![precision-recall](precision_recall.png)", ""])
+
+
+def _threshold_table(report: dict) -> list[str]:
+    rows = report.get("accepted_at_thresholds", [])
+    percent = lambda value: "-" if value is None else f"{100 * value:.1f} %"  # noqa: E731
+    return (["Accepted at each threshold (the node's `accept_threshold`: a score at or above it is accepted):", "",
+             "| threshold | correct accepted | wrong accepted |", "|---|---|---|"]
+            + [f"| {row['threshold']} | {percent(row['correct_accepted'])} | {percent(row['wrong_accepted'])} |"
+               for row in rows] + [""]) if rows else []
 
 
 def _false_accept_line(report: dict) -> str:

@@ -59,3 +59,16 @@ def test_dataset_report_gives_the_one_threshold_at_one_percent_false_accepts():
     # at most 2 of the 200 wrong ones may score >= the threshold: those above ~0.792
     assert 0.78 < figures["threshold"] <= 0.8
     assert figures["correct_accepted"] == pytest.approx(np.mean(np.linspace(0.7, 1.0, 20) >= figures["threshold"]))
+
+
+def test_dataset_report_tabulates_what_each_accept_threshold_lets_through():
+    from dpcr_ros.evaluate import dataset_markdown, dataset_report
+
+    labels = np.array([1] * 4 + [0] * 10)
+    scores = np.array([0.99, 0.96, 0.85, 0.4] + [0.97] + [0.1] * 9)
+    report = dataset_report(scores, labels)
+    rows = {row["threshold"]: row for row in report["accepted_at_thresholds"]}
+    assert rows[0.5]["correct_accepted"] == 0.75 and rows[0.5]["wrong_accepted"] == pytest.approx(0.1)
+    assert rows[0.95]["correct_accepted"] == 0.5 and rows[0.95]["wrong_accepted"] == pytest.approx(0.1)
+    assert rows[0.98]["correct_accepted"] == 0.25 and rows[0.98]["wrong_accepted"] == 0.0
+    assert "| 0.9 | 50.0 % | 10.0 % |" in dataset_markdown(report, "toy")
