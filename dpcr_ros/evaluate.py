@@ -59,7 +59,7 @@ def score_dataset(model, config_payload: dict, data: str, split: str, batch_size
     """Scores and labels of a dataset's merged clouds (all, or the checkpoint's own validation split)."""
     from dpcr_ros.data.shards import MergedCloudDataset
     from dpcr_ros.kpconv.kpcnn import collate
-    from dpcr_ros.train import PreparedDataset, TrainConfig, split_indices
+    from dpcr_ros.train import PreparedDataset, TrainConfig, split_indices, worker_context
 
     dataset = MergedCloudDataset(data)
     indices = np.arange(len(dataset))
@@ -70,7 +70,7 @@ def score_dataset(model, config_payload: dict, data: str, split: str, batch_size
     prepared = PreparedDataset(dataset, model.config.network, model.config.scale, TrainConfig(), training=False)
     batches = [indices[s:s + batch_size].tolist() for s in range(0, len(indices), batch_size)]
     loader = torch.utils.data.DataLoader(prepared, batch_sampler=batches, collate_fn=collate,
-                                         num_workers=num_workers)
+                                         num_workers=num_workers, multiprocessing_context=worker_context(num_workers))
     scores, labels = [], []
     for batch in loader:
         scores.append(model.scores(batch.to(device)).cpu().numpy())

@@ -165,6 +165,12 @@ class PreparedDataset(torch.utils.data.Dataset):
         return prepare_tagged(points, sample.tags, self.network, label=sample.label)
 
 
+def worker_context(num_workers: int) -> str | None:
+    """DataLoader workers are spawned, not forked: a worker forked after the training steps inherits torch's used
+    OpenMP thread pool, and the first OpenMP region in it (open3d's neighbour search, ops.NeighbourIndex) hangs."""
+    return "spawn" if num_workers > 0 else None
+
+
 def epoch_batches(indices: np.ndarray, labels: np.ndarray, config: TrainConfig, epoch: int, rank: int,
                   world: int) -> list[list[int]]:
     """The batches of one epoch for one rank: shuffled (or class-balanced draws), split across ranks."""
@@ -328,8 +334,9 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
     validation_set = PreparedDataset(dataset, model_config.network, model_config.scale, config, training=False)
     validation_batches = [validation_indices[s:s + config.batch_size].tolist()
                           for s in range(0, len(validation_indices), config.batch_size)][rank::world]
-    loader_options = {"collate_fn": collate, "num_workers": config.num_workers,
-                      "persistent_workers": False, "pin_memory": device.type == "cuda"}
+    loader_options = {"collate_fn": collate, "num_workers": config.num_workers, "persistent_workers": False,
+                      "pin_memory": device.type == "cuda",
+                      "multiprocessing_context": worker_context(config.num_workers)}
     description = {"dataset": str(Path(config.data).resolve()), "manifest": {k: v for k, v in dataset.manifest.items()
                                                                             if k != "shards" and k != "pairs"},
                    "train_samples": int(len(train_indices)), "validation_samples": int(len(validation_indices)),
