@@ -134,9 +134,7 @@ class KPConv(nn.Module):
             weighted.append((influence @ gathered).reshape(influence.shape[0], -1))                # (m, K * C_in)
         if not weighted:
             return features.new_zeros((0, self.out_channels))
-        weighted = torch.cat(weighted).index_select(0, neighbourhood.inverse) if len(weighted) > 1 else \
-            weighted[0].index_select(0, neighbourhood.inverse)
-        return weighted @ self.weights.reshape(-1, self.out_channels)
+        return torch.cat(weighted).index_select(0, neighbourhood.inverse) @ self.weights.reshape(-1, self.out_channels)
 
 
 def max_pool(features: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
