@@ -229,18 +229,18 @@ class DecisionPairScorer(_BatchedPairScorer):
         self.source_levels = cloud_pyramid(validate_cloud(source, "source") * scale, config)
         self.target_levels = cloud_pyramid(validate_cloud(target, "target") * scale, config)
         self.source_indices = [ops.NeighbourIndex(points, config.radius_m(level))
-                             for level, points in enumerate(self.source_levels)]
+                               for level, points in enumerate(self.source_levels)]
         self.target_indices = [ops.NeighbourIndex(points, config.radius_m(level))
-                             for level, points in enumerate(self.target_levels)]
+                               for level, points in enumerate(self.target_levels)]
         # per level, per cloud: own conv lists and own pooling lists (queries of the next level), as
         # (distances, indices in the merged cloud's numbering, valid counts); target rows come after source rows
         self.source_own, self.target_own = [], []
         for level in range(config.num_levels):
             cap = config.neighbour_caps[level]
             for levels, indices, own, offset in ((self.source_levels, self.source_indices, self.source_own, 0),
-                                               (self.target_levels, self.target_indices, self.target_own,
-                                                len(self.source_levels[level]))):
-                lists = [ops.knn_within(indices[level], levels[query], cap)
+                                                 (self.target_levels, self.target_indices, self.target_own,
+                                                  len(self.source_levels[level]))):
+                lists = [indices[level].query(levels[query], cap)
                          for query in (level, level + 1) if query < config.num_levels]
                 own.append([(d, _shift(i, offset), (i != ops.MISSING).sum(axis=1)) for d, i in lists])
         # time spent per stage of score(), seconds (benchmarks read it)

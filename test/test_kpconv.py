@@ -53,10 +53,10 @@ def test_grid_subsample_keeps_one_barycentre_per_occupied_cell(rng):
     assert np.allclose(np.sort(shuffled, axis=0), np.sort(subsampled, axis=0))
 
 
-def test_knn_within_returns_nearest_first_within_radius_with_missing_padding(rng):
+def test_neighbour_index_returns_nearest_first_within_radius_with_missing_padding(rng):
     supports = rng.uniform(0.0, 1.0, size=(500, 3))
     queries = rng.uniform(0.0, 1.0, size=(50, 3))
-    distances, indices = ops.knn_within(ops.NeighbourIndex(supports, 0.15), queries, 10)
+    distances, indices = ops.NeighbourIndex(supports, 0.15).query(queries, 10)
     assert indices.shape == (50, 10)
     for q in range(50):
         true = np.linalg.norm(supports - queries[q], axis=1)
@@ -66,7 +66,7 @@ def test_knn_within_returns_nearest_first_within_radius_with_missing_padding(rng
         assert np.allclose(distances[q][indices[q] != ops.MISSING], true[found])
         assert np.all(np.isinf(distances[q][indices[q] == ops.MISSING]))
         assert np.all(np.diff(distances[q][np.isfinite(distances[q])]) >= 0)
-    empty_distances, empty_indices = ops.knn_within(ops.NeighbourIndex(np.zeros((0, 3)), 0.15), queries, 10)
+    empty_distances, empty_indices = ops.NeighbourIndex(np.zeros((0, 3)), 0.15).query(queries, 10)
     assert np.all(empty_indices == ops.MISSING) and np.all(np.isinf(empty_distances))
 
 
@@ -76,8 +76,8 @@ def test_merging_own_and_cross_lists_equals_searching_the_union(rng):
     queries = a[:80]
     union = np.concatenate([a, b])
     for cap in (12, 40):  # lists that overflow the cap, and lists that fit under it
-        _, direct = ops.knn_within(ops.NeighbourIndex(union, 0.2), queries, cap)
-        own_d, own_i = ops.knn_within(ops.NeighbourIndex(a, 0.2), queries, cap)
+        _, direct = ops.NeighbourIndex(union, 0.2).query(queries, cap)
+        own_d, own_i = ops.NeighbourIndex(a, 0.2).query(queries, cap)
         rows, cross_d, cross_i = ops.knn_within_near(ops.NeighbourIndex(b, 0.2), queries, cap)
         assert 0 < len(rows) < len(queries)
         merged = ops.merge_neighbour_lists(own_d, own_i, (own_i != ops.MISSING).sum(1), rows, cross_d,
@@ -90,7 +90,7 @@ def test_kpconv_output_is_invariant_to_point_and_neighbour_order(rng):
     conv = KPConv(4, 6, radius=0.25, sigma=0.12)
     supports = rng.uniform(0.0, 1.0, size=(400, 3))
     features = torch.randn(400, 4)
-    _, lists = ops.knn_within(ops.NeighbourIndex(supports, 0.25), supports[:30], 20)
+    _, lists = ops.NeighbourIndex(supports, 0.25).query(supports[:30], 20)
     neighbours = torch.from_numpy(np.where(lists == ops.MISSING, 400, lists))
     queries = torch.from_numpy(supports[:30]).float()
     points = torch.from_numpy(supports).float()
@@ -109,7 +109,7 @@ def test_chunked_influence_gives_the_same_convolution_and_gradients_as_one_chunk
     torch.manual_seed(0)
     conv = KPConv(4, 6, radius=0.25, sigma=0.12)
     supports = rng.uniform(0.0, 1.0, size=(300, 3))
-    _, lists = ops.knn_within(ops.NeighbourIndex(supports, 0.25), supports[:90], 24)  # lists of very different lengths
+    _, lists = ops.NeighbourIndex(supports, 0.25).query(supports[:90], 24)  # lists of very different lengths
     neighbours = torch.from_numpy(np.where(lists == ops.MISSING, 300, lists))
     queries, points = torch.from_numpy(supports[:90]).float(), torch.from_numpy(supports).float()
     outputs, gradients = [], []

@@ -82,22 +82,12 @@ def write_shard(path: str | os.PathLike, samples: list[MergedCloud]) -> None:
 def read_shard(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """Read and check one shard; raises DatasetError naming the file on anything malformed."""
     path = Path(path)
+    _shard_layout(path)  # every array there, sizes consistent
     try:
         with np.load(path, allow_pickle=False) as archive:
-            missing = [name for name in _ARRAYS if name not in archive.files]
-            if missing:
-                raise DatasetError(f"shard {path} lacks arrays {missing}")
-            arrays = {name: archive[name] for name in _ARRAYS}
-    except DatasetError:
-        raise
+            return {name: archive[name] for name in _ARRAYS}
     except Exception as error:
         raise DatasetError(f"shard {path} could not be read: {error}") from error
-    count = len(arrays["labels"])
-    offsets = arrays["offsets"]
-    if (len(offsets) != count + 1 or offsets[0] != 0 or offsets[-1] != len(arrays["points"])
-            or np.any(np.diff(offsets) < 0) or len(arrays["tags"]) != len(arrays["points"])):
-        raise DatasetError(f"shard {path} has inconsistent offsets / sizes")
-    return arrays
 
 
 def write_manifest(root: str | os.PathLike, manifest: dict) -> None:

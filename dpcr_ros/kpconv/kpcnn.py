@@ -126,10 +126,10 @@ def prepare_merged(part_pyramids: list[list[np.ndarray]], part_tags: list[int], 
         points.append(union)
     for level in range(config.num_levels):
         cap, index = config.neighbour_caps[level], ops.NeighbourIndex(points[level], config.radius_m(level))
-        _, indices = ops.knn_within(index, points[level], cap)
+        _, indices = index.query(points[level], cap)
         neighbours.append(ops.trim_missing_columns(indices))
         if level + 1 < config.num_levels:
-            _, indices = ops.knn_within(index, points[level + 1], cap)
+            _, indices = index.query(points[level + 1], cap)
             pools.append(ops.trim_missing_columns(indices))
     tags = np.concatenate([np.full(len(pyramid[0]), tag, np.uint8) for pyramid, tag in zip(part_pyramids, part_tags)])
     return PreparedCloud([p.astype(np.float32) for p in points], neighbours, pools, tags, label)

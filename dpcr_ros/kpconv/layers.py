@@ -49,7 +49,7 @@ CHUNK_ROWS = 512
 class Neighbourhood:
     """One level's neighbour structure as the convolutions use it, computed once and shared by the level's convs.
 
-    The queries are walked in chunks (``order[start:stop]``, sorted by neighbour count); per chunk,
+    The queries are walked in chunks, sorted by list length; per chunk,
     ``influence`` (m, K, h): linear influence max(0, 1 - ||y_h - x - k_k|| / sigma) of neighbour h on kernel point
     k of query m, zero for shadow neighbours, h the chunk's longest list; ``rows`` (m * h,): the support row of
     every neighbour, with the shadow replaced by row 0 (its influence is zero, so the features need no padding row).
@@ -58,12 +58,7 @@ class Neighbourhood:
 
     influence: list[torch.Tensor]
     rows: list[torch.Tensor]
-    order: torch.Tensor
     inverse: torch.Tensor
-
-    @property
-    def queries(self) -> int:
-        return len(self.order)
 
 
 def kernel_influence(queries: torch.Tensor, supports: torch.Tensor, neighbours: torch.Tensor,
@@ -101,7 +96,7 @@ def kernel_influence(queries: torch.Tensor, supports: torch.Tensor, neighbours: 
             influence.add_(kernel_norms).add_((offsets * offsets).sum(-1)[:, None, :])
             influences.append(influence.clamp_(min=0.0).sqrt_().mul_(-1.0 / sigma).add_(1.0).clamp_(min=0.0))
             rows.append(torch.where(chunk < len(supports), chunk, 0).reshape(-1))
-        return Neighbourhood(influences, rows, order, inverse)
+        return Neighbourhood(influences, rows, inverse)
 
 
 class KPConv(nn.Module):

@@ -75,17 +75,9 @@ class NeighbourIndex:
         return distances, indices
 
 
-def knn_within(index: NeighbourIndex, queries: np.ndarray, cap: int) -> tuple[np.ndarray, np.ndarray]:
-    """The (at most ``cap``) nearest support points of ``index`` within its radius of each query, nearest first.
-
-    Returns (distances float64 (M, cap), indices int64 (M, cap)); missing entries have distance inf and index
-    MISSING."""
-    return index.query(queries, cap)
-
-
 def knn_within_near(index: NeighbourIndex, queries: np.ndarray, cap: int
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Like knn_within, but only for the queries that have at least one support within the radius: returns
+    """Like ``index.query``, but only for the queries that have at least one support within the radius: returns
     (those query rows, their distances (R, cap), their indices (R, cap)). A cheap nearest-point test finds the rows
     first; most queries of a merged cloud have no point of the OTHER cloud near them, so this is the fast way to
     search cross-cloud neighbours."""
