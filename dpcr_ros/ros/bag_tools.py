@@ -358,7 +358,8 @@ def replay_main(argv: list[str] | None = None) -> int:
 
 class BagRecorder:
     """Subscribes ``topics`` raw and writes every message to a new bag (bag time = the node's clock at receipt,
-    sim time when ``use_sim_time`` is set). Call :meth:`close` to finish the bag."""
+    sim time when ``use_sim_time`` is set; a message that arrives before the first /clock is written with the
+    clock's first time). Call :meth:`close` to finish the bag."""
 
     def __init__(self, node, path: str | os.PathLike, topics: dict[str, str] | None = None, storage: str = "mcap"):
         from rclpy.qos import QoSProfile
@@ -377,18 +378,32 @@ class BagRecorder:
             self.counts[resolved] = 0
             node.create_subscription(_message_class(msgtype), topic,
                                      lambda raw, c=connection: self._write(c, raw), QoSProfile(depth=100), raw=True)
+        self._sim_time = bool(node.get_parameter("use_sim_time").value)
+        self._held: list = []
         self._closed = False
 
     def _write(self, connection, raw: bytes) -> None:
         with self._lock:
             if self._closed:
                 return
-            self._writer.write(connection, self.node.get_clock().now().nanoseconds, raw)
+            now = self.node.get_clock().now().nanoseconds
+            if now == 0 and self._sim_time:
+                # sim time before the first /clock message: hold the message, stamp it once the clock runs
+                self._held.append((connection, raw))
+                return
+            for held_connection, held_raw in self._held:
+                self._writer.write(held_connection, now, held_raw)
+                self.counts[held_connection.topic] += 1
+            self._held.clear()
+            self._writer.write(connection, now, raw)
             self.counts[connection.topic] += 1
 
     def close(self) -> None:
         with self._lock:
             if not self._closed:
+                for connection, raw in self._held:  # the clock never ran: keep them, at time 0
+                    self._writer.write(connection, 0, raw)
+                    self.counts[connection.topic] += 1
                 self._closed = True
                 self._writer.close()
 
