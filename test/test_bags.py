@@ -91,6 +91,46 @@ def test_existing_bag_is_not_overwritten_by_default(tmp_path, pairs):
     assert bag.is_dir()
 
 
+def test_replay_runs_the_clock_at_the_bags_start_through_its_delay(tmp_path, pairs):
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import PointCloud2
+
+    input_bag = _write(tmp_path, pairs[:1], "mcap")
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    events: list[tuple[str, int, float]] = []
+    try:
+        listener = rclpy.create_node("listener", context=context)
+        listener.create_subscription(Clock, "/clock", lambda m: events.append(
+            ("clock", stamp_to_ns(m.clock), time.monotonic())), 100)
+        listener.create_subscription(PointCloud2, "/source_cloud", lambda m: events.append(
+            ("source", stamp_to_ns(m.header.stamp), time.monotonic())), 10)
+        player_node = rclpy.create_node("player", context=context)
+        player = bag_tools.BagPlayer(player_node, input_bag, rate=0.0, wait_for_subscribers_s=10.0, delay_s=0.5)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(listener)
+        spinner = threading.Thread(target=executor.spin, daemon=True)
+        spinner.start()
+        start = time.monotonic()
+        assert player.play() == 5
+        deadline = time.monotonic() + 10
+        while not any(kind == "source" for kind, _, _ in events) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        player.close()
+        executor.shutdown()
+    finally:
+        rclpy.try_shutdown(context=context)
+    first_data = next(i for i, (kind, _, _) in enumerate(events) if kind == "source")
+    before = [(ns, t) for kind, ns, t in events[:first_data] if kind == "clock"]
+    # the clock stood at the bag's first time (sample_info, just before the pair), for most of the delay, before the
+    # first cloud went out
+    first_ns = min(bag_ns for _, bag_ns, _ in bag_tools.read_messages(input_bag))
+    assert START_NS - 1_000_000_000 < first_ns <= START_NS
+    assert before and before[0][0] == first_ns and all(first_ns <= ns <= START_NS for ns, _ in before)
+    assert before[-1][1] - before[0][1] > 0.3
+    assert events[first_data][2] - start >= 0.5
+
+
 def test_mcap_bag_replayed_into_a_sim_time_node_and_recorded(tmp_path, pairs):
     input_bag = _write(tmp_path, pairs, "mcap")
     context = rclpy.Context()
@@ -144,7 +184,10 @@ def test_sqlite3_bag_through_the_console_scripts_and_a_node_process(tmp_path, pa
             time.sleep(0.2)
         assert "bag_record: recording" in _peek(recorder), "bag_record did not start"
         time.sleep(1.0)  # discovery between the recorder's subscriptions and the node's publishers
-        played = subprocess.run([replay, str(input_bag), "--rate", "2", "--namespace", "bagsql", "--wait", "20"],
+        # --delay: /clock runs for 2 s before the first message, so the recorder has a clock even when it matches
+        # the replay later than the node does (it once had none, and wrote the node's answers at bag time 0)
+        played = subprocess.run([replay, str(input_bag), "--rate", "2", "--namespace", "bagsql", "--wait", "20",
+                                 "--delay", "2"],
                                 env=env, capture_output=True, text=True, timeout=60)
         assert played.returncode == 0, played.stderr[-2000:]
         assert "played 9 messages" in played.stderr + played.stdout

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import itertools
 import json
 import os
 import shutil
@@ -246,20 +247,25 @@ class BagPlayer:
 
     ``rate`` scales the bag's timing (2 = twice as fast; 0 = as fast as possible). ``namespace`` is put in front of
     every topic but /clock; ``remaps`` maps bag topics to other names. ``wait_for_subscribers_s`` waits until each
-    data topic has a subscriber (or the time is up) before the first message.
+    data topic has a subscriber (or the time is up) before the first message, and ``delay_s`` waits that much longer
+    (``ros2 bag play --delay``). /clock runs at the bag's first time through both waits, so that every sim-time node
+    (a recorder as much as the node under test) has a clock before the first message, however late it matched.
     """
 
     def __init__(self, node, path: str | os.PathLike, rate: float = 1.0, namespace: str | None = None,
                  remaps: dict[str, str] | None = None, topics: Iterable[str] | None = None, clock: bool = True,
-                 clock_period_s: float = 0.01, wait_for_subscribers_s: float = 5.0):
+                 clock_period_s: float = 0.01, wait_for_subscribers_s: float = 5.0, delay_s: float = 0.0):
         from rclpy.qos import QoSProfile
         from rosbags.rosbag2 import Reader
         from rosgraph_msgs.msg import Clock
 
         if rate < 0:
             raise ValueError(f"rate must be >= 0, got {rate}")
+        if delay_s < 0:
+            raise ValueError(f"delay_s must be >= 0, got {delay_s}")
         self.node, self.path, self.rate = node, Path(path), float(rate)
         self.clock_period_s, self.wait_for_subscribers_s = clock_period_s, wait_for_subscribers_s
+        self.delay_s = float(delay_s)
         self._reader = Reader(self.path)
         self._reader.open()
         wanted = None if topics is None else set(topics)
@@ -281,27 +287,39 @@ class BagPlayer:
 
             self._clock.publish(Clock(clock=ns_to_stamp(bag_ns)))
 
-    def wait_for_subscribers(self) -> bool:
-        """Wait until the input topics of verifier_node (or, in other bags, every topic) have a subscriber."""
+    def wait_for_subscribers(self, clock_ns: int | None = None) -> bool:
+        """Wait until the input topics of verifier_node (or, in other bags, every topic) have a subscriber, with
+        /clock held at ``clock_ns`` meanwhile (when given)."""
         deadline = time.monotonic() + self.wait_for_subscribers_s
         inputs = [t for t in (SOURCE_TOPIC, TARGET_TOPIC, HYPOTHESES_TOPIC) if t in self._publishers]
         data = [self._publishers[t] for t in (inputs or self._publishers)]
         while time.monotonic() < deadline:
             if all(p.get_subscription_count() > 0 for p in data):
                 return True
-            time.sleep(0.05)
+            self._hold_clock(clock_ns, 0.05)
         return False
+
+    def _hold_clock(self, clock_ns: int | None, duration_s: float) -> None:
+        """Sleep ``duration_s`` while publishing /clock at ``clock_ns`` every clock period."""
+        end = time.monotonic() + duration_s
+        while (remaining := end - time.monotonic()) > 0:
+            if clock_ns is not None:
+                self._publish_clock(clock_ns)
+            time.sleep(min(remaining, self.clock_period_s))
 
     def play(self, stop: threading.Event | None = None) -> int:
         """Publish every message (blocking; the node must be spun elsewhere for discovery). Returns the count."""
-        self.wait_for_subscribers()
-        first_bag_ns, start_wall = None, time.monotonic()
-        for connection, bag_ns, raw in self._reader.messages(connections=self._connections):
+        messages = self._reader.messages(connections=self._connections)
+        first = next(messages, None)
+        if first is None:
+            return 0
+        first_bag_ns = first[1]
+        self.wait_for_subscribers(first_bag_ns)
+        self._hold_clock(first_bag_ns, self.delay_s)
+        start_wall = time.monotonic()
+        for connection, bag_ns, raw in itertools.chain([first], messages):
             if stop is not None and stop.is_set():
                 break
-            if first_bag_ns is None:
-                first_bag_ns = bag_ns
-                self._publish_clock(bag_ns)
             if self.rate > 0:
                 due = start_wall + (bag_ns - first_bag_ns) / 1e9 / self.rate
                 # Keep /clock moving while waiting, as `ros2 bag play --clock` does.
@@ -331,7 +349,12 @@ def replay_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--topics", nargs="+", default=None, help="play only these bag topics")
     parser.add_argument("--no-clock", action="store_true", help="do not publish /clock")
     parser.add_argument("--wait", type=float, default=5.0, help="seconds to wait for subscribers first")
+    parser.add_argument("--delay", type=float, default=0.0,
+                        help="seconds to wait after that, /clock running at the bag's start (ros2 bag play --delay)")
     args, ros_args = parser.parse_known_args(argv)
+    for name in ("rate", "wait", "delay"):
+        if getattr(args, name) < 0:
+            parser.error(f"--{name} must be >= 0, got {getattr(args, name)}")
     remaps = dict(item.split(":=", 1) for item in args.remap)
     if not args.bag.exists():
         print(f"bag_replay: {args.bag} does not exist", file=sys.stderr)
@@ -340,7 +363,7 @@ def replay_main(argv: list[str] | None = None) -> int:
     # Publishing and discovery need no spinning (DDS threads do the matching), so there is no executor to stop.
     node = rclpy.create_node("bag_replay")
     player = BagPlayer(node, args.bag, args.rate, args.namespace, remaps, args.topics, not args.no_clock,
-                       wait_for_subscribers_s=args.wait)
+                       wait_for_subscribers_s=args.wait, delay_s=args.delay)
     try:
         count = player.play()
         node.get_logger().info(f"played {count} messages from {args.bag}")
