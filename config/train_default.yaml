@@ -25,7 +25,11 @@ jitter_m: 0.003
 
 # resumable checkpoints (RUN/last.pt) every N optimiser steps; best.pt by best_metric on the validation split
 checkpoint_every: 50
-best_metric: average_accuracy  # the paper's "average": accuracy over all validation samples
+best_metric: roc_auc        # threshold-free; or average_accuracy (the paper's "average"), balanced_accuracy, ...
+
+# fine-tuning: start from this checkpoint's network, caps, scale and weights (fresh optimiser and schedule), e.g.
+# init_from: dpcr_ros/weights/decision_kpcnn.pt
+init_from: ""
 
 # machine
 num_workers: 1               # DataLoader workers computing subsampling + neighbours

@@ -9,6 +9,9 @@ step, a checkpoint every N iterations (model + optimiser + scheduler + position 
 resumes where it stopped, the paper's Table 1 metrics on the validation split after every epoch (metrics.csv /
 metrics.json, printed as a table), and the best checkpoint kept as best.pt. Augmentation and batch order are pure
 functions of (seed, epoch, sample), so a resumed run reaches the same final state as an uninterrupted one.
+
+Fine-tuning: ``--set init_from=CHECKPOINT`` (the shipped model, say) starts from that checkpoint's network, neighbour
+caps, scale and weights, with a fresh optimiser and schedule, on your own dataset.
 """
 
 from __future__ import annotations
@@ -31,9 +34,12 @@ from dpcr_ros.data.shards import MergedCloudDataset
 from dpcr_ros.errors import CheckpointError, DatasetError
 from dpcr_ros.kpconv import ops
 from dpcr_ros.kpconv.kpcnn import KPCNNConfig, PreparedCloud, collate, prepare_tagged
+from dpcr_ros.metrics import roc_auc
 from dpcr_ros.model import DecisionModel, DecisionModelConfig, class_targets, read_checkpoint, save_checkpoint
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "config" / "train_default.yaml"
+# validation figures that can pick best.pt; all are "higher is better"
+BEST_METRICS = ("roc_auc", "average_accuracy", "balanced_accuracy", "correct_accuracy", "wrong_accuracy")
 
 
 @dataclass
@@ -64,7 +70,8 @@ class TrainConfig:
     cap_percentile: float = 90.0         # KPConv keeps ~90 % of neighbourhoods untouched
     model: dict = field(default_factory=lambda: {"first_cell_m": 0.10, "widths": [32, 64, 128, 256],
                                                  "head_width": 256, "blocks_per_level": 2, "scale": 1.0})
-    best_metric: str = "average_accuracy"
+    best_metric: str = "roc_auc"         # validation figure that picks best.pt (one of BEST_METRICS)
+    init_from: str = ""                  # fine-tune: start from this checkpoint's network and weights
 
     def check(self) -> None:
         if self.balance not in ("weighted_loss", "sampler", "none"):
@@ -73,6 +80,8 @@ class TrainConfig:
             raise ValueError(f"rotation must be z, so3 or none, got {self.rotation!r}")
         if not 0.0 < self.validation_fraction < 1.0:
             raise ValueError(f"validation_fraction must be in (0, 1), got {self.validation_fraction}")
+        if self.best_metric not in BEST_METRICS:
+            raise ValueError(f"best_metric must be one of {', '.join(BEST_METRICS)}, got {self.best_metric!r}")
 
 
 def load_config(path: str | os.PathLike | None, overrides: list[str]) -> TrainConfig:
@@ -223,12 +232,13 @@ def table1_metrics(scores: np.ndarray, labels: np.ndarray, threshold: float = 0.
 
 
 def format_table(rows: list[dict]) -> str:
-    header = "| epoch | iteration | train loss | correct acc % | wrong acc % | average % | balanced % |"
-    lines = [header, "|" + "---|" * 7]
+    header = "| epoch | iteration | train loss | correct acc % | wrong acc % | average % | balanced % | ROC-AUC |"
+    lines = [header, "|" + "---|" * 8]
     for row in rows:
         lines.append(f"| {row['epoch']} | {row['iteration']} | {row['train_loss']:.4f} | "
                      f"{100 * row['correct_accuracy']:.1f} | {100 * row['wrong_accuracy']:.1f} | "
-                     f"{100 * row['average_accuracy']:.1f} | {100 * row['balanced_accuracy']:.1f} |")
+                     f"{100 * row['average_accuracy']:.1f} | {100 * row['balanced_accuracy']:.1f} | "
+                     f"{row.get('roc_auc', float('nan')):.4f} |")
     return "\n".join(lines)
 
 
@@ -295,8 +305,15 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
     last_path = out / "last.pt"
     stored = read_checkpoint(last_path) if last_path.is_file() else None  # resume where a killed run stopped
     state = stored["extra"] if stored is not None else None
+    start = None
     if stored is not None:
         model_config = DecisionModelConfig.from_dict(stored["config"])
+    elif config.init_from:
+        start = read_checkpoint(config.init_from)  # CheckpointError names the file and what is wrong
+        model_config = DecisionModelConfig.from_dict(start["config"])
+        if rank == 0:
+            print(f"train: fine-tuning {config.init_from}: its network, caps {list(model_config.network.neighbour_caps)}"
+                  f" and scale {model_config.scale} (the config's model settings are not used)", file=sys.stderr)
     else:
         network = KPCNNConfig.from_dict({k: v for k, v in config.model.items() if k != "scale"} |
                                         {"neighbour_caps": [40] * len(config.model["widths"])})
@@ -305,7 +322,10 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
             calibrate_caps(dataset, train_indices, network, scale, config))})
         model_config = DecisionModelConfig(network=network, scale=scale)
     torch.manual_seed(config.seed)
-    model = DecisionModel(model_config).to(device)
+    model = DecisionModel(model_config)
+    if start is not None:
+        model.load_state_dict(start["state_dict"])
+    model = model.to(device)
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     steps_per_epoch = len(epoch_batches(train_indices, labels, config, 0, rank, world))
     total_steps = steps_per_epoch * config.epochs
@@ -342,6 +362,12 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
                    "train_samples": int(len(train_indices)), "validation_samples": int(len(validation_indices)),
                    "train_correct": int(counts[0]), "train_wrong": int(counts[1]), "split_seed": config.seed,
                    "train_config": asdict(config)}
+    if start is not None:  # what the fine-tuned model started from (a resumed run keeps it from its last.pt)
+        description["init_from"] = {"checkpoint": str(Path(config.init_from).resolve()),
+                                    "training_data": start.get("training_data", {}),
+                                    "validation_metrics": start.get("validation_metrics", {})}
+    elif stored is not None and "init_from" in stored.get("training_data", {}):
+        description["init_from"] = stored["training_data"]["init_from"]
 
     def checkpoint(path: Path, metrics: dict | None = None) -> None:
         if rank != 0:
@@ -395,7 +421,8 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
             scores = np.concatenate([g[0] for g in gathered])
             val_labels = np.concatenate([g[1] for g in gathered])
         metrics = {"epoch": epoch, "iteration": iteration, "train_loss": float(np.mean(losses)) if losses else
-                   float("nan"), **table1_metrics(scores, val_labels)}
+                   float("nan"), **table1_metrics(scores, val_labels),
+                   "roc_auc": roc_auc(scores, val_labels == 1) if 0 < val_labels.sum() < len(val_labels) else math.nan}
         history.append(metrics)
         if step_in_epoch >= steps_per_epoch:  # a run ended early (step cap, time budget) resumes mid-epoch
             epoch, step_in_epoch = epoch + 1, 0
@@ -403,8 +430,9 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
         if rank == 0:
             _write_metrics(out, history)
             print(format_table(history), flush=True)
-            if metrics[config.best_metric] > best:
-                best = metrics[config.best_metric]
+            value = metrics[config.best_metric]  # NaN (a validation split of one class) never beats a number
+            if not (out / "best.pt").is_file() or (not math.isnan(value) and value > best):
+                best = value if not math.isnan(value) else best
                 checkpoint(out / "best.pt", metrics)
         checkpoint(last_path)
     if world > 1:
@@ -424,11 +452,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch-size", type=int)
     parser.add_argument("--device")
     parser.add_argument("--num-workers", type=int)
+    parser.add_argument("--init-from", metavar="CHECKPOINT",
+                        help="fine-tune: start from this checkpoint's network and weights (e.g. the shipped model)")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     overrides = list(args.set)
     for key, value in (("data", args.data), ("out", args.out), ("epochs", args.epochs),
-                       ("batch_size", args.batch_size), ("device", args.device), ("num_workers", args.num_workers)):
+                       ("batch_size", args.batch_size), ("device", args.device), ("num_workers", args.num_workers),
+                       ("init_from", args.init_from)):
         if value is not None:
             overrides.append(f"{key}={value}")
     try:

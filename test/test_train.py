@@ -132,6 +132,34 @@ def test_training_resumes_after_a_kill_to_the_same_final_state(tmp_path, rng):
     assert whole["extra"]["history"] == resumed["extra"]["history"]
 
 
+def test_fine_tuning_starts_from_the_given_checkpoint_and_records_it(tmp_path, rng):
+    data = write_tiny_dataset(tmp_path / "data", rng)
+    run(tiny_config(data, tmp_path / "first"), progress=False)
+    first = read_checkpoint(tmp_path / "first" / "last.pt")
+    # learning rate 0: the weights stay those of the start; the config's (other) model settings are not used
+    other_model = json.dumps({**TINY_MODEL, "widths": [4, 8], "head_width": 8})
+    run(tiny_config(data, tmp_path / "tuned", epochs=1, learning_rate=0.0, weight_decay=0.0, model=other_model,
+                    init_from=tmp_path / "first" / "last.pt"), progress=False)
+    tuned = read_checkpoint(tmp_path / "tuned" / "last.pt")
+    assert tuned["config"] == first["config"]
+    for key, value in first["state_dict"].items():
+        if "running_" not in key and "num_batches" not in key:  # batch-norm statistics still follow the data
+            assert torch.equal(value, tuned["state_dict"][key]), key
+    origin = tuned["training_data"]["init_from"]
+    assert origin["checkpoint"] == str((tmp_path / "first" / "last.pt").resolve())
+    assert origin["validation_metrics"] == first["validation_metrics"]
+    assert 2 * tuned["extra"]["iteration"] == first["extra"]["iteration"]  # 1 epoch against 2: a fresh schedule
+
+
+def test_fine_tuning_from_a_corrupt_checkpoint_names_the_file(tmp_path, rng, capsys):
+    data = write_tiny_dataset(tmp_path / "data", rng)
+    broken = tmp_path / "broken.pt"
+    broken.write_bytes(b"not a checkpoint")
+    assert main(["--data", str(data), "--out", str(tmp_path / "run"), "--no-progress",
+                 "--init-from", str(broken)]) == 2
+    assert f"checkpoint {broken} is truncated or corrupt" in capsys.readouterr().err
+
+
 def test_train_cli_writes_checkpoints_and_table1_metrics(tmp_path, rng, capsys):
     data = write_tiny_dataset(tmp_path / "data", rng)
     out = tmp_path / "run"
@@ -140,11 +168,14 @@ def test_train_cli_writes_checkpoints_and_table1_metrics(tmp_path, rng, capsys):
                  "--set", f"model={json.dumps(TINY_MODEL)}"])
     assert code == 0
     history = json.loads((out / "metrics.json").read_text())
-    assert len(history) == 2 and {"correct_accuracy", "wrong_accuracy", "average_accuracy"} <= set(history[0])
+    assert len(history) == 2
+    assert {"correct_accuracy", "wrong_accuracy", "average_accuracy", "roc_auc"} <= set(history[0])
+    best_epoch = max(history, key=lambda row: row["roc_auc"])  # the default best_metric
     assert (out / "metrics.csv").read_text().startswith("epoch,iteration,train_loss")
     model, payload = load_checkpoint(out / "best.pt")
     assert payload["training_data"]["train_samples"] + payload["training_data"]["validation_samples"] == 16
     assert payload["validation_metrics"]["samples"] == payload["training_data"]["validation_samples"]
+    assert payload["validation_metrics"]["roc_auc"] == best_epoch["roc_auc"]
     assert len(payload["neighbour_caps"]) == 2 and all(cap >= 8 for cap in payload["neighbour_caps"])
     assert "| epoch | iteration |" in capsys.readouterr().out
 
