@@ -29,6 +29,8 @@ from dpcr_ros.model import DecisionScorer, load_checkpoint
 
 THRESHOLD = 0.5  # the paper's decision threshold for Table 1 and the confusion matrix (Sec. 4.6)
 ACCEPT_THRESHOLDS = (0.5, 0.8, 0.9, 0.95, 0.98)  # rows of the accept-threshold table of a dataset report
+# bands of a pair's ground-truth overlap: false loop closures, 3DLoMatch-like, 3DMatch-like
+OVERLAP_BANDS = {"< 0.1": (-np.inf, 0.1), "0.1 - 0.3": (0.1, 0.3), ">= 0.3": (0.3, np.inf)}
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -55,8 +57,9 @@ def confusion_matrix(scores: np.ndarray, labels: np.ndarray, threshold: float = 
 
 
 def score_dataset(model, config_payload: dict, data: str, split: str, batch_size: int, num_workers: int,
-                  device: str) -> tuple[np.ndarray, np.ndarray, int]:
-    """Scores and labels of a dataset's merged clouds (all, or the checkpoint's own validation split)."""
+                  device: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Scores, labels, kinds and pair overlaps of a dataset's merged clouds (all, or the checkpoint's own
+    validation split)."""
     from dpcr_ros.data.shards import MergedCloudDataset
     from dpcr_ros.kpconv.kpcnn import collate
     from dpcr_ros.train import PreparedDataset, TrainConfig, split_indices, worker_context
@@ -75,7 +78,7 @@ def score_dataset(model, config_payload: dict, data: str, split: str, batch_size
     for batch in loader:
         scores.append(model.scores(batch.to(device)).cpu().numpy())
         labels.append(batch.labels.numpy())
-    return np.concatenate(scores), np.concatenate(labels), len(indices)
+    return np.concatenate(scores), np.concatenate(labels), dataset.kinds[indices], dataset.overlaps[indices]
 
 
 def plot_dataset(scores: np.ndarray, labels: np.ndarray, out: Path) -> None:
@@ -114,7 +117,28 @@ def _save_figure(figure, path: Path) -> None:
     os.replace(temporary, path)
 
 
-def dataset_report(scores: np.ndarray, labels: np.ndarray) -> dict:
+def _kind_rows(scores: np.ndarray, labels: np.ndarray, kinds: np.ndarray, overlaps: np.ndarray) -> list[dict]:
+    """Per kind of sample and band of its pair's overlap: how many, the share judged right at 0.5, and the share the
+    node's default accept_threshold would accept."""
+    from dpcr_ros.data.shards import KIND_NAMES
+    from dpcr_ros.pipeline import VerifierConfig
+
+    accept = VerifierConfig().accept_threshold
+    rows = []
+    for kind, name in enumerate(KIND_NAMES):
+        for band, (low, high) in OVERLAP_BANDS.items():
+            chosen = (kinds == kind) & (overlaps >= low) & (overlaps < high)
+            if not chosen.any():
+                continue
+            judged_correct = scores[chosen] > THRESHOLD
+            rows.append({"kind": name, "pair_overlap": band, "samples": int(chosen.sum()),
+                         "judged_right": float((judged_correct == (labels[chosen] == 1)).mean()),
+                         "accept_threshold": accept, "accepted": float((scores[chosen] >= accept).mean())})
+    return rows
+
+
+def dataset_report(scores: np.ndarray, labels: np.ndarray, kinds: np.ndarray | None = None,
+                   overlaps: np.ndarray | None = None) -> dict:
     from dpcr_ros.metrics import accepted_at_false_accept_rate, roc_auc
     from dpcr_ros.train import table1_metrics
 
@@ -131,6 +155,8 @@ def dataset_report(scores: np.ndarray, labels: np.ndarray) -> dict:
         {"threshold": t, "correct_accepted": float((scores[labels == 1] >= t).mean()) if (labels == 1).any() else None,
          "wrong_accepted": float((scores[labels == 0] >= t).mean()) if (labels == 0).any() else None}
         for t in ACCEPT_THRESHOLDS]
+    if kinds is not None and overlaps is not None:
+        report["by_kind"] = _kind_rows(scores, labels, kinds, overlaps)
     return report
 
 
@@ -151,6 +177,7 @@ def dataset_markdown(report: dict, title: str) -> str:
         "| | judged correct | judged wrong |", "|---|---|---|",
         f"| true correct | {counts[0][0]} | {counts[0][1]} |",
         f"| true wrong | {counts[1][0]} | {counts[1][1]} |", "",
+        *_kind_table(report),
         "![score histogram](scores_histogram.png) ![precision-recall](precision_recall.png)", ""])
 
 
@@ -161,6 +188,17 @@ def _threshold_table(report: dict) -> list[str]:
              "| threshold | correct accepted | wrong accepted |", "|---|---|---|"]
             + [f"| {row['threshold']} | {percent(row['correct_accepted'])} | {percent(row['wrong_accepted'])} |"
                for row in rows] + [""]) if rows else []
+
+
+def _kind_table(report: dict) -> list[str]:
+    rows = report.get("by_kind", [])
+    if not rows:
+        return []
+    return ([f"By kind and pair overlap (the builder's kinds; accepted = scored at or above the node's default "
+             f"accept_threshold {rows[0]['accept_threshold']}):", "",
+             "| kind | pair overlap | samples | judged right at 0.5 | accepted |", "|---|---|---|---|---|"]
+            + [f"| {row['kind']} | {row['pair_overlap']} | {row['samples']} | {100 * row['judged_right']:.1f} % | "
+               f"{100 * row['accepted']:.1f} % |" for row in rows] + [""])
 
 
 def _false_accept_line(report: dict) -> str:
@@ -345,10 +383,10 @@ def main(argv: list[str] | None = None) -> int:
                     f"{payload.get('scale')}\n"]
         if args.data:
             began = time.perf_counter()
-            scores, labels, count = score_dataset(model, payload, args.data, args.split, args.batch_size,
-                                                  args.num_workers, args.device)
+            scores, labels, kinds, overlaps = score_dataset(model, payload, args.data, args.split, args.batch_size,
+                                                            args.num_workers, args.device)
             report["dataset"] = {"path": str(Path(args.data).resolve()), "split": args.split, **dataset_report(
-                scores, labels), "seconds": time.perf_counter() - began}
+                scores, labels, kinds, overlaps), "seconds": time.perf_counter() - began}
             plot_dataset(scores, labels, out)
             markdown.append(dataset_markdown(report["dataset"], f"Labelled merged clouds ({args.split} of "
                                                                 f"{args.data})"))

@@ -72,3 +72,23 @@ def test_dataset_report_tabulates_what_each_accept_threshold_lets_through():
     assert rows[0.95]["correct_accepted"] == 0.5 and rows[0.95]["wrong_accepted"] == pytest.approx(0.1)
     assert rows[0.98]["correct_accepted"] == 0.25 and rows[0.98]["wrong_accepted"] == 0.0
     assert "| 0.9 | 50.0 % | 10.0 % |" in dataset_markdown(report, "toy")
+
+
+def test_dataset_report_breaks_results_down_by_kind_and_pair_overlap():
+    from dpcr_ros.evaluate import dataset_markdown, dataset_report
+
+    # correct clouds of a 3DMatch-like pair (two right), of a 3DLoMatch-like pair (one of two right); two wrong
+    # large-overlap / large-error clouds of a false loop closure, one scored high enough to be accepted at 0.9
+    labels = np.array([1, 1, 1, 1, 0, 0])
+    kinds = np.array([0, 0, 0, 0, 1, 1], np.uint8)
+    overlaps = np.array([0.6, 0.5, 0.2, 0.15, 0.0, 0.0], np.float32)
+    scores = np.array([0.95, 0.7, 0.92, 0.3, 0.93, 0.1])
+    rows = dataset_report(scores, labels, kinds, overlaps)["by_kind"]
+    table = {(row["kind"], row["pair_overlap"]): row for row in rows}
+    assert set(table) == {("correct", ">= 0.3"), ("correct", "0.1 - 0.3"), ("wrong_large_overlap_large_error", "< 0.1")}
+    assert table["correct", ">= 0.3"]["judged_right"] == 1.0 and table["correct", ">= 0.3"]["accepted"] == 0.5
+    assert table["correct", "0.1 - 0.3"]["judged_right"] == 0.5
+    false_loop = table["wrong_large_overlap_large_error", "< 0.1"]
+    assert false_loop["samples"] == 2 and false_loop["judged_right"] == 0.5 and false_loop["accepted"] == 0.5
+    markdown = dataset_markdown(dataset_report(scores, labels, kinds, overlaps), "toy")
+    assert "| correct | 0.1 - 0.3 | 2 | 50.0 % | 50.0 % |" in markdown

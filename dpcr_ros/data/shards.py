@@ -114,7 +114,7 @@ def read_manifest(root: str | os.PathLike) -> dict:
 
 
 def _shard_layout(path: Path) -> dict[str, np.ndarray]:
-    """A shard's small per-sample arrays (offsets, labels, pair_ids), after checking from the array headers alone
+    """A shard's small per-sample arrays (offsets, labels, kinds, overlap, pair_ids), after checking from the array headers alone
     (no point data read) that every array is there and that the sizes agree; DatasetError names the file."""
     try:
         with np.load(path, allow_pickle=False) as archive:
@@ -128,14 +128,15 @@ def _shard_layout(path: Path) -> dict[str, np.ndarray]:
                     read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
                         np.lib.format.read_array_header_2_0
                     shapes[name] = read_header(member)[0]
-            small = {name: archive[name] for name in ("offsets", "labels", "pair_ids")}
+            small = {name: archive[name] for name in ("offsets", "labels", "kinds", "overlap", "pair_ids")}
     except DatasetError:
         raise
     except Exception as error:
         raise DatasetError(f"shard {path} could not be read: {error}") from error
     count, offsets = len(small["labels"]), small["offsets"]
     points = shapes["points"][0] if len(shapes["points"]) == 2 and shapes["points"][1] == 3 else -1
-    if (len(offsets) != count + 1 or len(small["pair_ids"]) != count or (count and offsets[0] != 0)
+    if (len(offsets) != count + 1 or any(len(small[name]) != count for name in ("kinds", "overlap", "pair_ids"))
+            or (count and offsets[0] != 0)
             or offsets[-1] != points or shapes["tags"] != (points,) or np.any(np.diff(offsets) < 0)):
         raise DatasetError(f"shard {path} has inconsistent offsets / sizes")
     return small
@@ -162,6 +163,8 @@ class MergedCloudDataset:
                                       for number, layout in enumerate(layouts)])
         self.labels = np.concatenate([layout["labels"] for layout in layouts])          # (S,) uint8, 1 = correct
         self.pair_ids = np.concatenate([layout["pair_ids"] for layout in layouts]).astype(np.int64)
+        self.kinds = np.concatenate([layout["kinds"] for layout in layouts]).astype(np.uint8)  # KIND_NAMES index
+        self.overlaps = np.concatenate([layout["overlap"] for layout in layouts]).astype(np.float32)  # of the pair
         self._cached_shards = max(1, int(cached_shards))
         self._cache: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
 
