@@ -56,7 +56,7 @@ def confusion_matrix(scores: np.ndarray, labels: np.ndarray, threshold: float = 
             [int((predicted & ~correct).sum()), int((~predicted & ~correct).sum())]]
 
 
-def score_dataset(model, config_payload: dict, data: str, split: str, batch_size: int, num_workers: int,
+def score_dataset(model, config_payload: dict, data: list[str], split: str, batch_size: int, num_workers: int,
                   device: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Scores, labels, kinds and pair overlaps of a dataset's merged clouds (all, or the checkpoint's own
     validation split)."""
@@ -354,7 +354,8 @@ def _write_atomic(path: Path, text: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="evaluate", description="Evaluate the Decision PCR decision model.")
     parser.add_argument("--checkpoint", required=True, help="checkpoint (e.g. RUN/best.pt or the shipped model)")
-    parser.add_argument("--data", help="dataset directory of labelled merged clouds")
+    parser.add_argument("--data", nargs="+", help="dataset directory of labelled merged clouds (several: read as "
+                        "one, as train reads them)")
     parser.add_argument("--split", choices=("all", "validation"), default="all",
                         help="validation: only the checkpoint's own validation split of --data")
     parser.add_argument("--pairs", help="registration pairs: a manifest.json like ../shared/data's, a 3DMatch-layout "
@@ -385,11 +386,12 @@ def main(argv: list[str] | None = None) -> int:
             began = time.perf_counter()
             scores, labels, kinds, overlaps = score_dataset(model, payload, args.data, args.split, args.batch_size,
                                                             args.num_workers, args.device)
-            report["dataset"] = {"path": str(Path(args.data).resolve()), "split": args.split, **dataset_report(
+            paths = [str(Path(d).resolve()) for d in args.data]
+            report["dataset"] = {"path": paths[0] if len(paths) == 1 else paths, "split": args.split, **dataset_report(
                 scores, labels, kinds, overlaps), "seconds": time.perf_counter() - began}
             plot_dataset(scores, labels, out)
             markdown.append(dataset_markdown(report["dataset"], f"Labelled merged clouds ({args.split} of "
-                                                                f"{args.data})"))
+                                                                f"{' + '.join(args.data)})"))
         if args.pairs:
             scorer = DecisionScorer(model, args.device, args.batch_size)
             report["registration"] = evaluate_pairs(scorer, load_pairs(args.pairs, args.min_overlap), args.max_kept,

@@ -46,7 +46,7 @@ BEST_METRICS = ("roc_auc", "average_accuracy", "balanced_accuracy", "correct_acc
 class TrainConfig:
     """Training settings; lengths in metres, angles in degrees."""
 
-    data: str = ""
+    data: str | list = ""                # dataset directory, or a list of them read as one
     out: str = "runs/decision_kpcnn"
     seed: int = 0
     validation_fraction: float = 0.2
@@ -298,7 +298,7 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
         torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    dataset = MergedCloudDataset(config.data)
+    dataset = MergedCloudDataset(config.data if isinstance(config.data, str) else [str(d) for d in config.data])
     labels = dataset.labels.astype(np.int64)
     train_indices, validation_indices = split_indices(dataset, config.validation_fraction, config.seed)
 
@@ -312,8 +312,9 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
         start = read_checkpoint(config.init_from)  # CheckpointError names the file and what is wrong
         model_config = DecisionModelConfig.from_dict(start["config"])
         if rank == 0:
-            print(f"train: fine-tuning {config.init_from}: its network, caps {list(model_config.network.neighbour_caps)}"
-                  f" and scale {model_config.scale} (the config's model settings are not used)", file=sys.stderr)
+            caps = list(model_config.network.neighbour_caps)
+            print(f"train: fine-tuning {config.init_from}: its network, caps {caps} and scale {model_config.scale} "
+                  "(the config's model settings are not used)", file=sys.stderr)
     else:
         network = KPCNNConfig.from_dict({k: v for k, v in config.model.items() if k != "scale"} |
                                         {"neighbour_caps": [40] * len(config.model["widths"])})
@@ -357,8 +358,9 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
     loader_options = {"collate_fn": collate, "num_workers": config.num_workers, "persistent_workers": False,
                       "pin_memory": device.type == "cuda",
                       "multiprocessing_context": worker_context(config.num_workers)}
-    description = {"dataset": str(Path(config.data).resolve()), "manifest": {k: v for k, v in dataset.manifest.items()
-                                                                            if k != "shards" and k != "pairs"},
+    description = {"dataset": (str(dataset.root.resolve()) if len(dataset.roots) == 1 else
+                               [str(root.resolve()) for root in dataset.roots]),
+                   "manifest": {k: v for k, v in dataset.manifest.items() if k != "shards" and k != "pairs"},
                    "train_samples": int(len(train_indices)), "validation_samples": int(len(validation_indices)),
                    "train_correct": int(counts[0]), "train_wrong": int(counts[1]), "split_seed": config.seed,
                    "train_config": asdict(config)}
@@ -442,7 +444,8 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="train", description="Train the Decision PCR decision model (KPCNN).")
-    parser.add_argument("--data", help="dataset directory (manifest.json + shard_*.npz)")
+    parser.add_argument("--data", nargs="+", help="dataset directory (manifest.json + shard_*.npz); several are "
+                        "read as one dataset (your own scans next to simulated ones, say)")
     parser.add_argument("--out", help="run directory: last.pt (resumable), best.pt, metrics.csv / .json")
     parser.add_argument("--config", default=str(DEFAULT_CONFIG) if DEFAULT_CONFIG.is_file() else None,
                         help="YAML training config (default: config/train_default.yaml)")
@@ -457,7 +460,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     overrides = list(args.set)
-    for key, value in (("data", args.data), ("out", args.out), ("epochs", args.epochs),
+    if args.data:
+        overrides.append(f"data={args.data[0] if len(args.data) == 1 else json.dumps(args.data)}")
+    for key, value in (("out", args.out), ("epochs", args.epochs),
                        ("batch_size", args.batch_size), ("device", args.device), ("num_workers", args.num_workers),
                        ("init_from", args.init_from)):
         if value is not None:

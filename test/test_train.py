@@ -108,6 +108,37 @@ def test_split_keeps_every_validation_scene_unseen_when_the_manifest_names_scene
     assert len({scene(i) for i in validation}) == 1  # 20 % of 5 scenes
 
 
+def test_several_dataset_directories_read_as_one_with_distinct_pairs_and_scenes(tmp_path, rng, capsys):
+    roots = []
+    for name in ("simulated", "own"):  # the same pair ids and scene names in both directories
+        root = write_tiny_dataset(tmp_path / name, rng, pairs=10)
+        manifest = json.loads((root / "manifest.json").read_text())
+        manifest["pairs"] = [{"pair_id": i, "name": f"scene_{i // 2}/pair_{i}", "group": f"scene_{i // 2}"}
+                             for i in range(10)]
+        (root / "manifest.json").write_text(json.dumps(manifest))
+        roots.append(root)
+    dataset = MergedCloudDataset(roots)
+    parts = [MergedCloudDataset(root) for root in roots]
+    assert len(dataset) == sum(len(part) for part in parts) == 40
+    assert np.array_equal(dataset.labels, np.concatenate([part.labels for part in parts]))
+    assert set(dataset.pair_ids[:20]) == set(range(10)) and set(dataset.pair_ids[20:]) == set(range(10, 20))
+    assert dataset[25].pair_id == dataset.pair_ids[25] and np.array_equal(dataset[25].points, parts[1][5].points)
+    assert [entry["group"] for entry in dataset.manifest["pairs"]][9:11] == ["0/scene_4", "1/scene_0"]
+    assert [m["path"] for m in dataset.manifest["datasets"]] == [str(root.resolve()) for root in roots]
+    train, validation = split_indices(dataset, 0.2, seed=1)
+    scene = lambda i: (i >= 20, dataset[i].pair_id % 10 // 2)  # noqa: E731  (directory, scene)
+    assert not {scene(i) for i in train} & {scene(i) for i in validation}
+    assert len({scene(i) for i in validation}) == 2  # 20 % of 10 scenes
+    # and train reads them as one
+    code = main(["--data", str(roots[0]), str(roots[1]), "--out", str(tmp_path / "run"), "--no-progress",
+                 "--epochs", "1", "--batch-size", "4", "--num-workers", "0", "--set", "threads=1",
+                 "--set", "calibration_samples=6", "--set", f"model={json.dumps(TINY_MODEL)}"])
+    assert code == 0
+    training_data = read_checkpoint(tmp_path / "run" / "last.pt")["training_data"]
+    assert training_data["dataset"] == [str(root.resolve()) for root in roots]
+    assert training_data["train_samples"] + training_data["validation_samples"] == 40
+
+
 def test_table1_metrics_are_class_accuracies_and_overall_accuracy():
     scores = np.array([0.9, 0.8, 0.4, 0.1, 0.2, 0.7, 0.3, 0.05, 0.45, 0.6])
     labels = np.array([1, 1, 1, 0, 0, 0, 0, 0, 0, 0])

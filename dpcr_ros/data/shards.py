@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import os
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -114,8 +115,9 @@ def read_manifest(root: str | os.PathLike) -> dict:
 
 
 def _shard_layout(path: Path) -> dict[str, np.ndarray]:
-    """A shard's small per-sample arrays (offsets, labels, kinds, overlap, pair_ids), after checking from the array headers alone
-    (no point data read) that every array is there and that the sizes agree; DatasetError names the file."""
+    """A shard's small per-sample arrays (offsets, labels, kinds, overlap, pair_ids), after checking from the array
+    headers alone (no point data read) that every array is there and that the sizes agree; DatasetError names the
+    file."""
     try:
         with np.load(path, allow_pickle=False) as archive:
             missing = [name for name in _ARRAYS if name not in archive.files]
@@ -142,22 +144,61 @@ def _shard_layout(path: Path) -> dict[str, np.ndarray]:
     return small
 
 
+def _renumbered(manifest: dict, directory: Path, position: int, offset: int) -> dict:
+    """A directory's manifest as part of a joint dataset: its path noted, pair ids shifted by ``offset``, scene
+    groups prefixed with the directory's position."""
+    pairs = []
+    for entry in manifest.get("pairs", []):
+        if isinstance(entry, dict):
+            entry = dict(entry)
+            if isinstance(entry.get("pair_id"), int) and entry["pair_id"] >= 0:
+                entry["pair_id"] += offset
+            if "group" in entry:
+                entry["group"] = f"{position}/{entry['group']}"
+        pairs.append(entry)
+    return {**manifest, "path": str(directory.resolve()), "pairs": pairs}
+
+
 class MergedCloudDataset:
-    """All samples of a dataset directory (every shard_*.npz), indexable, in bounded memory.
+    """All samples of a dataset directory (every shard_*.npz), or of several as one, indexable, in bounded memory.
 
     Construction reads only each shard's small per-sample arrays and checks every shard's layout (so a damaged
     dataset fails at once, naming the file); a shard's points are read when one of its samples is asked for, and
     the ``cached_shards`` most recently used shards stay in memory (each DataLoader worker keeps its own). The
     paper's 124k-cloud set is ~10 GB of points: held whole, once per worker, it would not fit a 24 GB machine.
+
+    Several directories (your own scans next to simulated ones, say) read as one dataset: their pair ids are
+    renumbered to stay distinct, and the manifest is a list of theirs (``datasets``) with the pairs of all, each
+    scene group prefixed by its directory's position, so a split by pair or scene never mixes two directories' own.
     """
 
-    def __init__(self, root: str | os.PathLike, cached_shards: int = 16):
-        self.root = Path(root)
-        self.manifest = read_manifest(self.root) if (self.root / "manifest.json").exists() else {}
-        self._paths = sorted(self.root.glob("shard_*.npz"))
-        if not self._paths:
-            raise DatasetError(f"{self.root} holds no shard_*.npz files")
-        layouts = [_shard_layout(path) for path in self._paths]
+    def __init__(self, root: str | os.PathLike | Sequence[str | os.PathLike], cached_shards: int = 16):
+        roots = [Path(r) for r in ([root] if isinstance(root, (str, os.PathLike)) else root)]
+        if not roots:
+            raise DatasetError("no dataset directory given")
+        self.roots, self.root = roots, roots[0]
+        self._paths, layouts, manifests, offset = [], [], [], 0
+        for position, directory in enumerate(roots):
+            manifest = read_manifest(directory) if (directory / "manifest.json").exists() else {}
+            paths = sorted(directory.glob("shard_*.npz"))
+            if not paths:
+                raise DatasetError(f"{directory} holds no shard_*.npz files")
+            own = [_shard_layout(path) for path in paths]
+            if len(roots) > 1:  # renumber this directory's pairs after those of the directories before it
+                for layout in own:
+                    layout["pair_ids"] = np.where(layout["pair_ids"] >= 0, layout["pair_ids"] + offset, -1)
+                manifest = _renumbered(manifest, directory, position, offset)
+                listed = [entry["pair_id"] for entry in manifest["pairs"] if isinstance(entry, dict)
+                          and isinstance(entry.get("pair_id"), int)]
+                offset = max([offset] + [pair_id + 1 for pair_id in listed]
+                             + [int(layout["pair_ids"].max()) + 1 for layout in own if len(layout["pair_ids"])])
+            self._paths += paths
+            layouts += own
+            manifests.append(manifest)
+        self.manifest = manifests[0] if len(roots) == 1 else {
+            "format": FORMAT_NAME, "version": FORMAT_VERSION,
+            "datasets": [{k: v for k, v in m.items() if k not in ("shards", "pairs")} for m in manifests],
+            "pairs": [entry for m in manifests for entry in m.get("pairs", [])]}
         self._index = np.concatenate([np.stack([np.full(len(layout["labels"]), number, np.int64),
                                                 np.arange(len(layout["labels"]), dtype=np.int64)], axis=1)
                                       for number, layout in enumerate(layouts)])
@@ -188,4 +229,4 @@ class MergedCloudDataset:
         return MergedCloud(points=shard["points"][start:stop], tags=shard["tags"][start:stop],
                            label=int(shard["labels"][i]), kind=int(shard["kinds"][i]),
                            re_deg=float(shard["re_deg"][i]), te_m=float(shard["te_m"][i]),
-                           overlap=float(shard["overlap"][i]), pair_id=int(shard["pair_ids"][i]))
+                           overlap=float(shard["overlap"][i]), pair_id=int(self.pair_ids[index]))
