@@ -432,9 +432,10 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
         if rank == 0:
             _write_metrics(out, history)
             print(format_table(history), flush=True)
-            value = metrics[config.best_metric]  # NaN (a validation split of one class) never beats a number
-            if not (out / "best.pt").is_file() or (not math.isnan(value) and value > best):
-                best = value if not math.isnan(value) else best
+            if metrics[config.best_metric] > best:  # False for NaN (a validation split of one class)
+                best = metrics[config.best_metric]
+                checkpoint(out / "best.pt", metrics)
+            elif not (out / "best.pt").is_file():  # a run whose figure is NaN still leaves a best.pt
                 checkpoint(out / "best.pt", metrics)
         checkpoint(last_path)
     if world > 1:

@@ -185,13 +185,13 @@ class MergedCloudDataset:
                 raise DatasetError(f"{directory} holds no shard_*.npz files")
             own = [_shard_layout(path) for path in paths]
             if len(roots) > 1:  # renumber this directory's pairs after those of the directories before it
+                own_ids = [int(layout["pair_ids"].max()) for layout in own if len(layout["pair_ids"])] + [
+                    entry["pair_id"] for entry in manifest.get("pairs", [])
+                    if isinstance(entry, dict) and isinstance(entry.get("pair_id"), int)]
                 for layout in own:
                     layout["pair_ids"] = np.where(layout["pair_ids"] >= 0, layout["pair_ids"] + offset, -1)
                 manifest = _renumbered(manifest, directory, position, offset)
-                listed = [entry["pair_id"] for entry in manifest["pairs"] if isinstance(entry, dict)
-                          and isinstance(entry.get("pair_id"), int)]
-                offset = max([offset] + [pair_id + 1 for pair_id in listed]
-                             + [int(layout["pair_ids"].max()) + 1 for layout in own if len(layout["pair_ids"])])
+                offset += max(own_ids, default=-1) + 1
             self._paths += paths
             layouts += own
             manifests.append(manifest)
