@@ -115,23 +115,34 @@ def load_config(path: str | os.PathLike | None, overrides: list[str]) -> TrainCo
 
 def split_indices(dataset: MergedCloudDataset, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """80 / 20 split fixed by ``seed``: by scene group when the manifest's pairs name one (the dataset builder's
-    "group"), else by source pair id, so validation scenes / pairs are unseen in training; else by sample."""
-    pair_ids = dataset.pair_ids
-    rng = np.random.default_rng(seed)
+    "group"), else by source pair id, so validation scenes / pairs are unseen in training; else by sample.
+
+    Several dataset directories read as one are split each on its own, with the same seed: the joint split is the
+    union of the directories' own splits. So a model trained on A and fine-tuned on A + B (same seed) never trains on
+    A's validation scenes, and the validation metrics stay those of unseen scenes.
+    """
     group_of_pair = {entry["pair_id"]: str(entry["group"]) for entry in dataset.manifest.get("pairs", [])
                      if isinstance(entry, dict) and "pair_id" in entry and "group" in entry}
+    validation = np.zeros(len(dataset), bool)
+    for part in np.unique(dataset.parts):
+        members = np.flatnonzero(dataset.parts == part)
+        validation[members] = _held_out(dataset.pair_ids[members], group_of_pair, fraction, seed)
+    return np.flatnonzero(~validation), np.flatnonzero(validation)
+
+
+def _held_out(pair_ids: np.ndarray, group_of_pair: dict, fraction: float, seed: int) -> np.ndarray:
+    """The validation mask of one directory's samples (see split_indices)."""
+    rng = np.random.default_rng(seed)
     if np.all(pair_ids >= 0) and all(int(p) in group_of_pair for p in np.unique(pair_ids)):
         keys = np.array([group_of_pair[int(p)] for p in pair_ids])
     else:
         keys = pair_ids
     if np.all(pair_ids >= 0) and len(np.unique(keys)) >= 2:
         unique_keys = rng.permutation(np.unique(keys))
-        held_out = unique_keys[: max(1, int(round(fraction * len(unique_keys))))]
-        validation = np.isin(keys, held_out)
-    else:
-        validation = np.zeros(len(dataset), bool)
-        validation[rng.permutation(len(dataset))[: max(1, int(round(fraction * len(dataset))))]] = True
-    return np.flatnonzero(~validation), np.flatnonzero(validation)
+        return np.isin(keys, unique_keys[: max(1, int(round(fraction * len(unique_keys))))])
+    validation = np.zeros(len(pair_ids), bool)
+    validation[rng.permutation(len(pair_ids))[: max(1, int(round(fraction * len(pair_ids))))]] = True
+    return validation
 
 
 def augment(points: np.ndarray, config: TrainConfig, rng: np.random.Generator) -> np.ndarray:

@@ -129,6 +129,10 @@ def test_several_dataset_directories_read_as_one_with_distinct_pairs_and_scenes(
     scene = lambda i: (i >= 20, dataset[i].pair_id % 10 // 2)  # noqa: E731  (directory, scene)
     assert not {scene(i) for i in train} & {scene(i) for i in validation}
     assert len({scene(i) for i in validation}) == 2  # 20 % of 10 scenes
+    # the joint split is each directory's own split: fine-tuning on A + B never trains on A's validation scenes
+    assert np.array_equal(dataset.parts, np.repeat([0, 1], 20))
+    own = [split_indices(part, 0.2, seed=1)[1] for part in parts]
+    assert np.array_equal(validation, np.concatenate([own[0], own[1] + len(parts[0])]))
     # and train reads them as one
     code = main(["--data", str(roots[0]), str(roots[1]), "--out", str(tmp_path / "run"), "--no-progress",
                  "--epochs", "1", "--batch-size", "4", "--num-workers", "0", "--set", "threads=1",

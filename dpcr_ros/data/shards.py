@@ -177,7 +177,7 @@ class MergedCloudDataset:
         if not roots:
             raise DatasetError("no dataset directory given")
         self.roots, self.root = roots, roots[0]
-        self._paths, layouts, manifests, offset = [], [], [], 0
+        self._paths, layouts, manifests, offset, parts = [], [], [], 0, []
         for position, directory in enumerate(roots):
             manifest = read_manifest(directory) if (directory / "manifest.json").exists() else {}
             paths = sorted(directory.glob("shard_*.npz"))
@@ -194,6 +194,7 @@ class MergedCloudDataset:
                 offset += max(own_ids, default=-1) + 1
             self._paths += paths
             layouts += own
+            parts += [np.full(len(layout["labels"]), position, np.int64) for layout in own]
             manifests.append(manifest)
         self.manifest = manifests[0] if len(roots) == 1 else {
             "format": FORMAT_NAME, "version": FORMAT_VERSION,
@@ -206,6 +207,7 @@ class MergedCloudDataset:
         self.pair_ids = np.concatenate([layout["pair_ids"] for layout in layouts]).astype(np.int64)
         self.kinds = np.concatenate([layout["kinds"] for layout in layouts]).astype(np.uint8)  # KIND_NAMES index
         self.overlaps = np.concatenate([layout["overlap"] for layout in layouts]).astype(np.float32)  # of the pair
+        self.parts = np.concatenate(parts)  # (S,) int64: position in ``roots`` of the directory a sample came from
         self._cached_shards = max(1, int(cached_shards))
         self._cache: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
 
