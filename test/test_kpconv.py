@@ -85,6 +85,30 @@ def test_merging_own_and_cross_lists_equals_searching_the_union(rng):
         assert np.array_equal(np.sort(direct, axis=1), np.sort(merged, axis=1))
 
 
+def test_kpconv_computes_its_definition(rng):
+    """out(x) = sum_h sum_k max(0, 1 - ||y_h - x - k_k|| / sigma) f(y_h) W_k over the neighbours y_h of x, written
+    out term by term here, against the chunked, augmented-matmul implementation."""
+    torch.manual_seed(0)
+    conv = KPConv(3, 5, radius=0.25, sigma=0.12)
+    supports = rng.uniform(0.0, 0.6, size=(200, 3))
+    features = torch.randn(200, 3, dtype=torch.float64)
+    _, lists = ops.NeighbourIndex(supports, 0.25).query(supports[:40], 30)
+    neighbours = torch.from_numpy(np.where(lists == ops.MISSING, 200, lists))
+    queries, points = torch.from_numpy(supports[:40]).float(), torch.from_numpy(supports).float()
+    result = conv(kernel_influence(queries, points, neighbours, conv.kernel, conv.sigma, chunk_rows=7),
+                  features.float())
+    kernel, weights = conv.kernel.double().numpy(), conv.weights.detach().double().numpy()
+    expected = np.zeros((40, 5))
+    for m in range(40):
+        for h in lists[m][lists[m] != ops.MISSING]:
+            offset = supports[h] - supports[m]
+            for k in range(len(kernel)):
+                influence = max(0.0, 1.0 - np.linalg.norm(offset - kernel[k]) / conv.sigma)
+                expected[m] += influence * features[h].numpy() @ weights[k]
+    assert np.allclose(result.detach().numpy(), expected, atol=1e-4)
+    assert np.abs(expected).max() > 0.1
+
+
 def test_kpconv_output_is_invariant_to_point_and_neighbour_order(rng):
     torch.manual_seed(0)
     conv = KPConv(4, 6, radius=0.25, sigma=0.12)
@@ -209,6 +233,28 @@ def test_the_papers_network_is_expressible():
 def test_config_rejects_a_cap_per_level_mismatch():
     with pytest.raises(ValueError, match="one neighbour cap per level"):
         KPCNNConfig(widths=(8, 16), neighbour_caps=(10,))
+
+
+def test_a_batch_searched_at_once_equals_collating_each_merged_cloud(rng):
+    from dpcr_ros.kpconv.kpcnn import collate_merged
+
+    config = KPCNNConfig(first_cell_m=0.1, widths=(8, 16, 32), head_width=16, neighbour_caps=(12, 12, 12))
+    # clouds of different sizes and places, overlapping one another in space (as hypotheses of one pair do)
+    clouds = [[cloud_pyramid(rng.uniform(-1.0, 1.0, size=(n, 3)) + offset, config) for n, offset in parts]
+              for parts in (((600, 0.0), (500, 0.3)), ((300, 0.1), (0, 0.0)), ((800, -0.5), (400, 0.0)))]
+    joint = collate_merged(clouds, [1, 0], config, labels=[1, 0, 1])
+    each = collate([prepare_merged(parts, [1, 0], config, label) for parts, label in zip(clouds, (1, 0, 1))])
+    for level in range(config.num_levels):
+        assert torch.equal(joint.points[level], each.points[level])
+        assert torch.equal(joint.lengths[level], each.lengths[level])
+        lists = [(joint.neighbours[level], each.neighbours[level])]
+        if level + 1 < config.num_levels:
+            lists.append((joint.pools[level], each.pools[level]))
+        for ours, reference in lists:  # the same neighbour set per row (order and padding width may differ)
+            shadow = len(joint.points[level])
+            as_sets = lambda rows: [set(row[row != shadow].tolist()) for row in rows]  # noqa: E731
+            assert as_sets(ours) == as_sets(reference)
+    assert torch.equal(joint.features, each.features) and torch.equal(joint.labels, each.labels)
 
 
 def test_prepare_merged_handles_an_empty_part(rng):

@@ -81,8 +81,10 @@ def kernel_influence(queries: torch.Tensor, supports: torch.Tensor, neighbours: 
         inverse[order] = torch.arange(count, device=order.device)
         shadow = torch.full((1, 3), _SHADOW_COORDINATE, dtype=supports.dtype, device=supports.device)
         padded = torch.cat([supports, shadow])
-        kernel_norms = (kernel * kernel).sum(-1)[:, None]
-        scaled_kernel = -2.0 * kernel
+        # squared distances |o - k|^2 = |o|^2 - 2 o.k + |k|^2 as ONE matmul of augmented rows: [o, |o|^2, 1] per
+        # neighbour offset o against [-2 k, 1, |k|^2] per kernel point k (no (m, h, K, 3) temporary, fewer passes)
+        kernel_rows = torch.cat([-2.0 * kernel, torch.ones_like(kernel[:, :1]), (kernel * kernel).sum(-1)[:, None]],
+                                dim=1)                                                          # (K, 5)
         step = count if chunk_rows <= 0 else chunk_rows
         extents = extent[order].tolist()
         influences, rows = [], []
@@ -91,10 +93,11 @@ def kernel_influence(queries: torch.Tensor, supports: torch.Tensor, neighbours: 
             chunk = neighbours.index_select(0, members)[:, :max(int(extents[start]), 1)]
             offsets = padded.index_select(0, chunk.reshape(-1)).reshape(*chunk.shape, 3)
             offsets -= queries.index_select(0, members)[:, None, :]                              # (m, h, 3)
-            # squared distances |o|^2 - 2 o.k + |k|^2, in place, without an (m, h, K, 3) temporary
-            influence = torch.matmul(scaled_kernel, offsets.transpose(1, 2))                    # (m, K, h)
-            influence.add_(kernel_norms).add_((offsets * offsets).sum(-1)[:, None, :])
-            influences.append(influence.clamp_(min=0.0).sqrt_().mul_(-1.0 / sigma).add_(1.0).clamp_(min=0.0))
+            augmented = torch.cat([offsets, (offsets * offsets).sum(-1, keepdim=True),
+                                   torch.ones_like(offsets[..., :1])], dim=-1)                   # (m, h, 5)
+            squared = torch.matmul(kernel_rows, augmented.transpose(1, 2))                      # (m, K, h)
+            # max(0, 1 - d / sigma), in place (clamp first: rounding can make a tiny squared distance negative)
+            influences.append(squared.clamp_(min=0.0).sqrt_().mul_(-1.0 / sigma).add_(1.0).clamp_(min=0.0))
             rows.append(torch.where(chunk < len(supports), chunk, 0).reshape(-1))
         return Neighbourhood(influences, rows, inverse)
 
@@ -122,14 +125,21 @@ class KPConv(nn.Module):
     def forward(self, neighbourhood: Neighbourhood, features: torch.Tensor) -> torch.Tensor:
         """features (N, C_in) of the supports -> (M, C_out) at the queries."""
         channels = features.shape[1]
-        weighted = []
+        weights = self.weights.reshape(-1, self.out_channels)
+        outputs = []
         for influence, rows in zip(neighbourhood.influence, neighbourhood.rows):
             # index_select rather than fancy indexing: its backward is an index_add, not a (slower) index_put
             gathered = features.index_select(0, rows).reshape(influence.shape[0], influence.shape[2], channels)
-            weighted.append((influence @ gathered).reshape(influence.shape[0], -1))                # (m, K * C_in)
-        if not weighted:
+            # (m, K * C_in) @ (K * C_in, C_out) per chunk: only the narrow outputs are concatenated and reordered
+            outputs.append((influence @ gathered).reshape(influence.shape[0], -1) @ weights)
+        if not outputs:
             return features.new_zeros((0, self.out_channels))
-        return torch.cat(weighted).index_select(0, neighbourhood.inverse) @ self.weights.reshape(-1, self.out_channels)
+        return torch.cat(outputs).index_select(0, neighbourhood.inverse)
+
+
+#: elements (queries x neighbours x channels) gathered at a time by max_pool: about 1 MB, so each chunk's gather stays
+#: in cache (one (M, H, C) gather of the first pooling measured 1.5-3x slower than chunks on 2 CPU cores)
+POOL_CHUNK_ELEMENTS = 1 << 18
 
 
 def max_pool(features: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
@@ -137,7 +147,13 @@ def max_pool(features: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
     neighbour (the points of its own coarse cell lie within the pooling radius), so the -inf padding never wins."""
     padded = torch.cat([features, torch.full((1, features.shape[1]), -torch.inf, dtype=features.dtype,
                                              device=features.device)])
-    return padded.index_select(0, neighbours.reshape(-1)).reshape(*neighbours.shape, -1).amax(dim=1)
+    count, width = neighbours.shape
+    step = count if features.device.type != "cpu" else max(1, POOL_CHUNK_ELEMENTS // max(1, width * features.shape[1]))
+    pooled = [padded.index_select(0, neighbours[start:start + step].reshape(-1))
+              .reshape(-1, width, features.shape[1]).amax(dim=1) for start in range(0, count, step)]
+    if not pooled:
+        return features.new_zeros((0, features.shape[1]))
+    return torch.cat(pooled) if len(pooled) > 1 else pooled[0]
 
 
 def global_average(features: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
