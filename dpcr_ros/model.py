@@ -28,10 +28,11 @@ import torch
 from torch import nn
 
 import dpcr_ros
-from dpcr_ros.clouds import merge_clouds, validate_cloud
+from dpcr_ros.clouds import validate_cloud
 from dpcr_ros.errors import CheckpointError, InvalidTransformError
 from dpcr_ros.kpconv import ops
-from dpcr_ros.kpconv.kpcnn import KPCNN, KPCNNBatch, KPCNNConfig, PreparedCloud, cloud_pyramid, collate, prepare_tagged
+from dpcr_ros.kpconv.kpcnn import KPCNN, KPCNNBatch, KPCNNConfig, PreparedCloud, cloud_pyramid, collate, collate_merged, \
+    prepare_merged
 
 CHECKPOINT_FORMAT = "dpcr-decision-model"
 CHECKPOINT_VERSION = 1
@@ -202,16 +203,20 @@ class _BatchedPairScorer:
     def prepare(self, transform: np.ndarray) -> PreparedCloud:
         raise NotImplementedError
 
+    def prepare_batch(self, transforms: np.ndarray) -> KPCNNBatch:
+        """The network's batch of the merged clouds of several hypotheses."""
+        return collate([self.prepare(transform) for transform in transforms])
+
     def score(self, hypotheses: np.ndarray) -> np.ndarray:
         """Score = softmax(v)_t in [0, 1] of each hypothesis ((k, 4, 4), mapping source into target)."""
         hypotheses = _validate_hypotheses(hypotheses)
         scores = np.zeros(len(hypotheses))
         for start in range(0, len(hypotheses), self.batch_size):
             began = time.perf_counter()
-            prepared = [self.prepare(transform) for transform in hypotheses[start:start + self.batch_size]]
-            batch = collate(prepared).to(self.device)
+            transforms = hypotheses[start:start + self.batch_size]
+            batch = self.prepare_batch(transforms).to(self.device)
             searched = time.perf_counter()
-            scores[start:start + len(prepared)] = self.model.scores(batch).cpu().numpy()
+            scores[start:start + len(transforms)] = self.model.scores(batch).cpu().numpy()
             self.timings["neighbours_s"] += searched - began
             self.timings["network_s"] += time.perf_counter() - searched
         return scores
@@ -279,21 +284,36 @@ class DecisionPairScorer(_BatchedPairScorer):
 
 class MergedPairScorer(_BatchedPairScorer):
     """Scores the hypotheses of one pair exactly as train.py prepares its samples: per hypothesis, the merged cloud
-    {T P, Q} in the target frame goes through kpcnn.prepare_tagged (each part subsampled on its own grid in the
-    target frame). This is the default: it matches training, and on a 2-core CPU it measured faster than
-    DecisionPairScorer's reuse (benchmarks/bench_scoring.py), whose source grid lies in the source frame."""
+    {T P, Q} in the target frame (float32, as a dataset shard stores it), scaled, each part subsampled on its own grid
+    in the target frame (kpcnn.prepare_tagged). This is the default: it matches training.
+
+    What does not depend on the hypothesis is done once per pair: the target's pyramid (the target never moves).
+    The neighbours of a whole batch are searched at once (kpcnn.collate_merged), which measured faster on a 2-core CPU
+    than DecisionPairScorer's reuse (benchmarks/bench_scoring.py), whose source grid lies in the source frame."""
 
     def __init__(self, model: DecisionModel, source: np.ndarray, target: np.ndarray, batch_size: int = 16,
                  device: str | torch.device = "cpu"):
         self.model, self.batch_size, self.device = model, max(1, int(batch_size)), device
         self.source = validate_cloud(source, "source")
         self.target = validate_cloud(target, "target")
+        self.target_levels = cloud_pyramid(self._as_stored(self.target), model.config.network)
         self.timings = {"neighbours_s": 0.0, "network_s": 0.0}
 
+    def _as_stored(self, points: np.ndarray) -> np.ndarray:
+        """Points as a merged cloud of the dataset holds them (float32), then scaled, in float64."""
+        return np.asarray(points, np.float32).astype(np.float64) * self.model.config.scale
+
+    def _source_levels(self, transform: np.ndarray) -> list[np.ndarray]:
+        moved = self.source @ transform[:3, :3].T + transform[:3, 3]
+        return cloud_pyramid(self._as_stored(moved), self.model.config.network)
+
     def prepare(self, transform: np.ndarray) -> PreparedCloud:
-        points, tags = merge_clouds(self.source @ transform[:3, :3].T + transform[:3, 3], self.target)
-        return prepare_tagged(np.asarray(points, np.float64) * self.model.config.scale, tags,
+        return prepare_merged([self._source_levels(transform), self.target_levels], [1, 0],
                               self.model.config.network)
+
+    def prepare_batch(self, transforms: np.ndarray) -> KPCNNBatch:
+        return collate_merged([[self._source_levels(transform), self.target_levels] for transform in transforms],
+                              [1, 0], self.model.config.network)
 
 
 class DecisionScorer:

@@ -70,8 +70,11 @@ def test_default_pair_scoring_prepares_merged_clouds_as_training_does(rng):
 
     source, target, transform = room_views(rng)
     model = tiny_model(scale=0.8)
-    hypotheses = np.stack([transform, perturb_transform(transform, 30, 0.5, rng)])
-    scores = DecisionScorer(model, batch_size=2).for_pair(source, target).score(hypotheses)
+    hypotheses = np.stack([transform] + [perturb_transform(transform, angle, shift, rng)
+                                         for angle, shift in ((30, 0.5), (3, 0.05), (170, 2.0), (60, 1.0))])
+    # batches of 3 and 2: the batch's neighbours are searched at once, each cloud's must stay its own
+    scores = DecisionScorer(model, batch_size=3).for_pair(source, target).score(hypotheses)
+    assert np.ptp(scores) > 0
     for hypothesis, score in zip(hypotheses, scores):
         points, tags = merge_clouds(source @ hypothesis[:3, :3].T + hypothesis[:3, 3], target)
         prepared = prepare_tagged(np.asarray(points, np.float64) * 0.8, tags, model.config.network)

@@ -184,6 +184,49 @@ def collate(clouds: list[PreparedCloud]) -> KPCNNBatch:
     return KPCNNBatch(points, neighbours, pools, lengths, features, labels)
 
 
+def collate_merged(clouds: list[list[list[np.ndarray]]], part_tags: list[int], config: KPCNNConfig,
+                   labels: list[int] | None = None) -> KPCNNBatch:
+    """The batch of several merged clouds straight from their parts' pyramids (``clouds[b][part][level]``):
+    equal to ``collate([prepare_merged(parts, part_tags, config) for parts in clouds])``, with one neighbour index
+    and one search per level for the whole batch instead of one per cloud.
+
+    For the search only, every cloud is moved along x to its own stretch of space, farther from the others than
+    any radius, so no list reaches into another cloud; the network gets the points where they are.
+    """
+    num_levels = config.num_levels
+    unions = [[np.concatenate([parts[i][level] for i in range(len(parts))]) for level in range(num_levels)]
+              for parts in clouds]
+    sizes = [[len(union[level]) for level in range(num_levels)] for union in unions]
+    starts = [float(union[0][:, 0].min()) if len(union[0]) else 0.0 for union in unions]
+    widths = [float(np.ptp(union[0][:, 0])) if len(union[0]) else 0.0 for union in unions]
+    spacing = max(widths) + 4.0 * config.radius_m(num_levels - 1) + 1.0
+    shifts = [spacing * b - start for b, start in enumerate(starts)]
+    searched = []
+    for level in range(num_levels):
+        stacked = np.concatenate([union[level] for union in unions])
+        shift = np.repeat(shifts, [size[level] for size in sizes])
+        moved = stacked.copy()
+        moved[:, 0] += shift
+        searched.append((stacked, moved))
+    points, neighbours, pools, lengths = [], [], [], []
+    for level in range(num_levels):
+        stacked, moved = searched[level]
+        cap, index = config.neighbour_caps[level], ops.NeighbourIndex(moved, config.radius_m(level))
+        shadow = len(stacked)
+        as_batch = lambda lists: torch.from_numpy(np.where(lists == ops.MISSING, shadow, lists))  # noqa: E731
+        points.append(torch.from_numpy(stacked.astype(np.float32)))
+        lengths.append(torch.tensor([size[level] for size in sizes], dtype=torch.int64))
+        neighbours.append(as_batch(ops.trim_missing_columns(index.query_indices(moved, cap))))
+        if level + 1 < num_levels:
+            pools.append(as_batch(ops.trim_missing_columns(index.query_indices(searched[level + 1][1], cap))))
+    tags = torch.from_numpy(np.concatenate([np.concatenate([np.full(len(parts[i][0]), tag, np.float32)
+                                                            for i, tag in enumerate(part_tags)])
+                                            for parts in clouds]))
+    features = torch.stack([torch.ones_like(tags), tags], dim=1)  # input features [1, tag] (paper Sec. 4)
+    labels = torch.tensor(labels if labels is not None else [-1] * len(clouds), dtype=torch.int64)
+    return KPCNNBatch(points, neighbours, pools, lengths, features, labels)
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # The network
 
@@ -233,4 +276,4 @@ def count_parameters(module: nn.Module) -> int:
 
 
 __all__ = ["KPCNNConfig", "KPCNN", "KPCNNBatch", "PreparedCloud", "cloud_pyramid", "prepare_merged",
-           "prepare_tagged", "collate", "count_parameters"]
+           "prepare_tagged", "collate", "collate_merged", "count_parameters"]

@@ -75,6 +75,19 @@ class NeighbourIndex:
         return distances, indices
 
 
+    def query_indices(self, queries: np.ndarray, cap: int) -> np.ndarray:
+        """Like ``query``, indices only (int64 (M, cap), MISSING-padded): no distances converted."""
+        queries = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
+        if len(queries) == 0 or self.n == 0:
+            return np.full((len(queries), cap), MISSING, np.int64)
+        import open3d as o3d
+
+        indices, _, _ = self._search.hybrid_search(o3d.core.Tensor(queries), self.radius, int(cap))
+        indices = indices.numpy().astype(np.int64, copy=False).reshape(len(queries), cap)
+        indices[indices < 0] = MISSING
+        return indices
+
+
 def knn_within_near(index: NeighbourIndex, queries: np.ndarray, cap: int
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Like ``index.query``, but only for the queries that have at least one support within the radius: returns
