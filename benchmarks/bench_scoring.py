@@ -1,19 +1,22 @@
-"""Time to score 100 hypotheses of one 3DMatch-sized pair with the decision model: fast per-pair path vs naive path.
+"""Time to score 100 hypotheses of one 3DMatch-sized pair with the decision model: the node's path, the per-pair
+reuse path and the naive path, in the same run.
 
 The pair is redkitchen_1_to_0 of ../shared/data (3DMatch fragments 1 -> 0) voxelised to 5 cm; hypotheses are the
-ground truth perturbed (a third small: correct, the rest 5-60 deg / 0.1-1.5 m), seeded. Paths, in the same run:
+ground truth perturbed (a third small: correct, the rest 5-60 deg / 0.1-1.5 m), seeded. Paths:
 
-* fast  (model.DecisionPairScorer): each cloud's subsampling, own neighbour lists and KD-trees once per pair; per
-  hypothesis only the moved source and the cross-cloud neighbours;
-* naive: per hypothesis merge the moved source with the target, subsample (each part on its own grid, in the target
-  frame) and search all neighbours on the merged cloud (kpcnn.prepare_tagged), as training does.
+* default (model.MergedPairScorer, what the node and `register` use): the merged cloud of each hypothesis prepared as
+  training prepares it (each part subsampled on its own grid in the target frame); the target's pyramid once per
+  pair, a batch's neighbours searched at once (kpcnn.collate_merged);
+* reuse   (model.DecisionPairScorer): each cloud's subsampling, own neighbour lists and indices once per pair; per
+  hypothesis only the moved source and the cross-cloud neighbours; the source grid lies in the source frame;
+* naive: per hypothesis merge the moved source with the target, subsample both parts and search all neighbours
+  (kpcnn.prepare_tagged), then collate, as a training sample is prepared.
 
-Both feed the same network in batches. The fast path's inputs are identical to building each merged cloud with the
-source subsampled in its own frame (test_model.py checks it); the naive path subsamples the moved source on the
-target's grid, so its scores differ slightly (reported as the mean |difference|).
+All three feed the same network in batches. Default and naive give the same inputs (their scores agree to float
+rounding); the reuse path's source grid differs, so its scores differ slightly (reported as the mean |difference|).
 
     python benchmarks/bench_scoring.py [--checkpoint PATH] [--hypotheses 100] [--batch-size 16] [--threads 2]
-                                       [--paper] [--device cpu]
+                                       [--paper] [--device cpu] [--skip-naive]
 
 Without a checkpoint (or when the shipped model is absent) it times a randomly initialised model of the default
 training config (config/train_default.yaml), neighbour caps calibrated on the ground-truth merged cloud.
@@ -34,7 +37,8 @@ import torch
 from dpcr_ros.clouds import merge_clouds, voxel_downsample
 from dpcr_ros.geometry import perturb_transform
 from dpcr_ros.kpconv import ops
-from dpcr_ros.kpconv.kpcnn import KPCNNConfig, collate, count_parameters, prepare_tagged
+from dpcr_ros.kpconv.kpcnn import KPCNNConfig, cloud_pyramid, collate, collate_merged, count_parameters, \
+    prepare_tagged
 from dpcr_ros.model import DecisionModel, DecisionModelConfig, DecisionScorer, default_model_path, load_checkpoint
 
 SHARED = Path(os.environ.get("DPCR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
@@ -106,24 +110,26 @@ def main() -> int:
           f"{args.hypotheses} hypotheses, batch {args.batch_size}, {args.threads} torch threads, device {args.device}")
     print(f"model: {origin}; first cell {network.first_cell_m} m, widths {list(network.widths)}, head "
           f"{network.head_width}, caps {list(network.neighbour_caps)}, {count_parameters(model) / 1e6:.2f} M params")
-    scorer = DecisionScorer(model, device=args.device, batch_size=args.batch_size,
-                           reuse_per_pair=True)  # the "fast" row times the per-pair reuse path
 
-    # warm-up (allocator, thread pool)
-    scorer.for_pair(source, target).score(hypotheses[:2])
+    def timed(reuse_per_pair: bool):
+        scorer = DecisionScorer(model, device=args.device, batch_size=args.batch_size, reuse_per_pair=reuse_per_pair)
+        scorer.for_pair(source, target).score(hypotheses[:args.batch_size])  # warm-up: allocator, thread pool
+        cpu_began, began = time.process_time(), time.perf_counter()
+        pair_scorer = scorer.for_pair(source, target)
+        per_pair_s = time.perf_counter() - began
+        began = time.perf_counter()
+        scores = pair_scorer.score(hypotheses)
+        total_s = per_pair_s + time.perf_counter() - began
+        timings = pair_scorer.timings
+        return (per_pair_s + timings["neighbours_s"], timings["network_s"], total_s,
+                time.process_time() - cpu_began, per_pair_s), scores
 
-    cpu_began = time.process_time()
-    began = time.perf_counter()
-    pair_scorer = scorer.for_pair(source, target)
-    per_pair_s = time.perf_counter() - began
-    began = time.perf_counter()
-    fast_scores = pair_scorer.score(hypotheses)
-    fast_total_s = per_pair_s + time.perf_counter() - began
-    cpu = [time.process_time() - cpu_began]
-    timings = pair_scorer.timings
-    sizes = pair_scorer.prepare(transform_gt).sizes
-
-    rows = [("fast (per-pair reuse)", fast_total_s, per_pair_s + timings["neighbours_s"], timings["network_s"])]
+    rows, all_scores = {}, {}
+    rows["default (node: training-path inputs, batched search)"], all_scores["default"] = timed(False)
+    rows["reuse (per-pair own lists, cross lists per hypothesis)"], all_scores["reuse"] = timed(True)
+    sizes = [len(level) for level in collate_merged([[cloud_pyramid(
+        (source @ transform_gt[:3, :3].T + transform_gt[:3, 3]) * model.config.scale, network),
+        cloud_pyramid(target * model.config.scale, network)]], [1, 0], network).points]
     if not args.skip_naive:
         cpu_began = time.process_time()
         naive_prepare_s = naive_network_s = 0.0
@@ -132,18 +138,16 @@ def main() -> int:
             began = time.perf_counter()
             prepared = []
             for transform in hypotheses[start:start + args.batch_size]:
-                moved = source * model.config.scale @ transform[:3, :3].T + transform[:3, 3] * model.config.scale
-                points, tags = merge_clouds(moved, target * model.config.scale)
-                prepared.append(prepare_tagged(points, tags, network))
+                points, tags = merge_clouds(source @ transform[:3, :3].T + transform[:3, 3], target)
+                prepared.append(prepare_tagged(np.asarray(points, np.float64) * model.config.scale, tags, network))
             batch = collate(prepared).to(args.device)
             searched = time.perf_counter()
             naive_scores.append(model.scores(batch).cpu().numpy())
             naive_prepare_s += searched - began
             naive_network_s += time.perf_counter() - searched
-        naive_scores = np.concatenate(naive_scores)
-        cpu.append(time.process_time() - cpu_began)
-        rows.append(("naive (merge, subsample, search)", naive_prepare_s + naive_network_s, naive_prepare_s,
-                     naive_network_s))
+        all_scores["naive"] = np.concatenate(naive_scores)
+        rows["naive (merge, subsample, search per hypothesis)"] = (
+            naive_prepare_s, naive_network_s, naive_prepare_s + naive_network_s, time.process_time() - cpu_began, 0.0)
 
     count = len(hypotheses)
     print(f"\nmerged-cloud points per level (ground truth): {sizes}\n")
@@ -152,14 +156,19 @@ def main() -> int:
     print("| path | total s | per hypothesis ms | neighbour search + subsampling s (share) | network s (share) | "
           "CPU s (all threads) |")
     print("|---|---|---|---|---|---|")
-    for (name, total, search, net), cpu_s in zip(rows, cpu):
+    for name, (search, net, total, cpu_s, _) in rows.items():
         print(f"| {name} | {total:.2f} | {1000 * total / count:.1f} | {search:.2f} ({100 * search / total:.0f} %) "
               f"| {net:.2f} ({100 * net / total:.0f} %) | {cpu_s:.2f} |")
-    if len(rows) == 2:
-        print(f"\nnaive / fast: total {rows[1][1] / rows[0][1]:.2f}x, neighbour search {rows[1][2] / rows[0][2]:.2f}x")
-        print(f"mean |score fast - score naive| = {np.abs(fast_scores - naive_scores).mean():.4f} (the naive path "
-              "subsamples the moved source on the target's grid; the fast path on its own)")
-    print(f"per-pair precomputation {per_pair_s * 1000:.0f} ms (included in the fast total)")
+    (default_name, default), *others = rows.items()
+    print()
+    for name, other in others:
+        print(f"{name.split(' ')[0]} / default: total {other[2] / default[2]:.2f}x, neighbour search "
+              f"{other[0] / default[0]:.2f}x, network {other[1] / default[1]:.2f}x")
+    for name in ("reuse", "naive"):
+        if name in all_scores:
+            print(f"mean |score {name} - score default| = {np.abs(all_scores[name] - all_scores['default']).mean():.4f}")
+    print(f"per-pair precomputation: default {1000 * default[4]:.0f} ms, reuse "
+          f"{1000 * rows['reuse (per-pair own lists, cross lists per hypothesis)'][4]:.0f} ms (included in the totals)")
     return 0
 
 

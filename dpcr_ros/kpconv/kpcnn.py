@@ -126,11 +126,9 @@ def prepare_merged(part_pyramids: list[list[np.ndarray]], part_tags: list[int], 
         points.append(union)
     for level in range(config.num_levels):
         cap, index = config.neighbour_caps[level], ops.NeighbourIndex(points[level], config.radius_m(level))
-        _, indices = index.query(points[level], cap)
-        neighbours.append(ops.trim_missing_columns(indices))
+        neighbours.append(ops.trim_missing_columns(index.query_indices(points[level], cap)))
         if level + 1 < config.num_levels:
-            _, indices = index.query(points[level + 1], cap)
-            pools.append(ops.trim_missing_columns(indices))
+            pools.append(ops.trim_missing_columns(index.query_indices(points[level + 1], cap)))
     tags = np.concatenate([np.full(len(pyramid[0]), tag, np.uint8) for pyramid, tag in zip(part_pyramids, part_tags)])
     return PreparedCloud([p.astype(np.float32) for p in points], neighbours, pools, tags, label)
 
