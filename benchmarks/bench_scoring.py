@@ -113,7 +113,8 @@ def main() -> int:
 
     def timed(reuse_per_pair: bool):
         scorer = DecisionScorer(model, device=args.device, batch_size=args.batch_size, reuse_per_pair=reuse_per_pair)
-        scorer.for_pair(source, target).score(hypotheses[:args.batch_size])  # warm-up: allocator, thread pool
+        # warm-up (allocator, thread pool): the first two or three batches of a process run measurably slower
+        scorer.for_pair(source, target).score(hypotheses[:3 * args.batch_size])
         cpu_began, began = time.process_time(), time.perf_counter()
         pair_scorer = scorer.for_pair(source, target)
         per_pair_s = time.perf_counter() - began
