@@ -168,6 +168,10 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
     if missing or unexpected or mismatched:
         raise CheckpointError(f"checkpoint {path} does not match the model its config describes: missing "
                               f"{missing[:5]}, unexpected {unexpected[:5]}, wrong shapes {mismatched[:5]}")
+    broken = sorted(key for key, value in stored.items()
+                    if torch.is_floating_point(value) and not bool(torch.isfinite(value).all()))
+    if broken:  # e.g. a diverged training run: it would load, then give NaN for every hypothesis
+        raise CheckpointError(f"checkpoint {path} holds NaN or Inf in {len(broken)} tensors, e.g. {broken[:3]}")
     model.load_state_dict(stored)
     return model.to(device).eval(), payload
 
@@ -336,6 +340,22 @@ class DecisionScorer:
         if self.reuse_per_pair:
             return DecisionPairScorer(self.model, source, target, self.batch_size, self.device)
         return MergedPairScorer(self.model, source, target, self.batch_size, self.device)
+
+    def warm_up(self) -> float:
+        """Score one batch of a small synthetic pair (a floor and a wall, 4 m across) once, so that the first real
+        pair does not pay for lazy initialisation (open3d's search, torch's thread pool and allocator); returns the
+        seconds it took. Raises RuntimeError if the model's scores are not probabilities."""
+        began = time.perf_counter()
+        lattice = np.stack(np.meshgrid(np.arange(0.0, 4.0, 0.05), np.arange(0.0, 4.0, 0.05), indexing="ij"),
+                           axis=-1).reshape(-1, 2)
+        room = np.concatenate([np.column_stack([lattice, np.zeros(len(lattice))]),
+                               np.column_stack([lattice[:, 0], np.zeros(len(lattice)), lattice[:, 1] / 2])])
+        hypotheses = np.repeat(np.eye(4)[None], self.batch_size, axis=0)
+        hypotheses[:, 0, 3] = np.linspace(0.0, 1.0, self.batch_size)
+        scores = self.for_pair(room, room).score(hypotheses)
+        if not np.all((scores >= 0.0) & (scores <= 1.0)):
+            raise RuntimeError(f"the decision model gives scores outside [0, 1] on a synthetic pair: {scores[:4]}")
+        return time.perf_counter() - began
 
     def score_prepared(self, prepared: list[PreparedCloud]) -> np.ndarray:
         """Scores of already prepared merged clouds (e.g. a labelled dataset), in batches."""

@@ -150,6 +150,26 @@ def test_mismatched_checkpoint_raises_checkpoint_error_naming_the_file(tmp_path)
         load_checkpoint(path)
 
 
+def test_checkpoint_with_non_finite_weights_raises_checkpoint_error_naming_the_file(tmp_path):
+    path = tmp_path / "diverged.pt"
+    model = tiny_model()
+    with torch.no_grad():
+        model.network.head[1].weight[0, 0] = float("inf")
+    save_checkpoint(path, model)
+    with pytest.raises(CheckpointError, match="diverged.pt.*NaN or Inf in 1 tensors.*head.1.weight"):
+        load_checkpoint(path)
+
+
+def test_warm_up_scores_a_synthetic_pair_and_rejects_a_model_that_gives_no_probabilities():
+    scorer = DecisionScorer(tiny_model(), batch_size=4)
+    assert scorer.warm_up() > 0
+    broken = tiny_model()
+    with torch.no_grad():
+        broken.network.head[1].bias.fill_(float("nan"))
+    with pytest.raises(RuntimeError, match="outside \\[0, 1\\]"):
+        DecisionScorer(broken, batch_size=4).warm_up()
+
+
 def test_default_model_path_is_inside_the_package():
     path = default_model_path()
     assert path.name == "decision_kpcnn.pt"

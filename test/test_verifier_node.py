@@ -423,9 +423,20 @@ def test_missing_model_file_is_reported_at_start_up_and_per_pair(context, pair, 
         rig.close()
 
 
-def test_corrupt_model_file_falls_back_to_the_named_baseline(context, pair, tmp_path):
+@pytest.mark.parametrize("damage", ["garbage bytes", "NaN weights"])
+def test_corrupt_model_file_falls_back_to_the_named_baseline(context, pair, tmp_path, damage):
     corrupt = tmp_path / "corrupt.pt"
-    corrupt.write_bytes(b"PK\x03\x04 this is not a checkpoint" * 10)
+    if damage == "garbage bytes":
+        corrupt.write_bytes(b"PK\x03\x04 this is not a checkpoint" * 10)
+    else:  # a diverged training run: a well-formed checkpoint whose every score would be NaN
+        import torch
+
+        from dpcr_ros.model import DecisionModel, save_checkpoint
+
+        model = DecisionModel()
+        with torch.no_grad():
+            model.network.head[1].bias.fill_(float("nan"))
+        save_checkpoint(corrupt, model)
     rig = Rig(context, "fallback", {**CHAMFER, "scorer": "decision", "model_path": str(corrupt),
                                     "fallback_scorer": "chamfer"})
     try:

@@ -291,6 +291,8 @@ class VerifierNode(Node):
                 # The checkpoint records the scale it was trained at (model.DecisionModelConfig.scale); overriding
                 # it is for experiments, e.g. a model trained indoors run on LiDAR clouds.
                 scorer.model.config = dataclasses.replace(scorer.model.config, scale=scale)
+            # before "ready", so the first pair is answered as fast as the rest
+            self.get_logger().info(f"decision model {path} loaded and warmed up in {scorer.warm_up():.2f} s")
             return scorer, "decision", None
         except Exception as error:  # noqa: BLE001 - a broken model file must not kill the node
             message = f"cannot load the decision model from {path}: {type(error).__name__}: {error}"
