@@ -394,6 +394,7 @@ def main(argv: list[str] | None = None) -> int:
                                                                 f"{' + '.join(args.data)})"))
         if args.pairs:
             scorer = DecisionScorer(model, args.device, args.batch_size)
+            scorer.warm_up()  # so the first pair's time per pair is not the process's lazy initialisation
             report["registration"] = evaluate_pairs(scorer, load_pairs(args.pairs, args.min_overlap), args.max_kept,
                                                     not args.no_svc, args.device)
             markdown.append(pairs_markdown(report["registration"]))
