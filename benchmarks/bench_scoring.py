@@ -167,7 +167,8 @@ def main() -> int:
               f"{other[0] / default[0]:.2f}x, network {other[1] / default[1]:.2f}x")
     for name in ("reuse", "naive"):
         if name in all_scores:
-            print(f"mean |score {name} - score default| = {np.abs(all_scores[name] - all_scores['default']).mean():.4f}")
+            difference = np.abs(all_scores[name] - all_scores["default"]).mean()
+            print(f"mean |score {name} - score default| = {difference:.4f}")
     print(f"per-pair precomputation: default {1000 * default[4]:.0f} ms, reuse "
           f"{1000 * rows['reuse (per-pair own lists, cross lists per hypothesis)'][4]:.0f} ms (included in the totals)")
     return 0

@@ -31,8 +31,8 @@ import dpcr_ros
 from dpcr_ros.clouds import validate_cloud
 from dpcr_ros.errors import CheckpointError, InvalidTransformError
 from dpcr_ros.kpconv import ops
-from dpcr_ros.kpconv.kpcnn import KPCNN, KPCNNBatch, KPCNNConfig, PreparedCloud, cloud_pyramid, collate, collate_merged, \
-    prepare_merged
+from dpcr_ros.kpconv.kpcnn import (KPCNN, KPCNNBatch, KPCNNConfig, PreparedCloud, cloud_pyramid, collate,
+                                   collate_merged, prepare_merged)
 
 CHECKPOINT_FORMAT = "dpcr-decision-model"
 CHECKPOINT_VERSION = 1

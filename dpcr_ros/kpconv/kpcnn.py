@@ -162,6 +162,11 @@ class KPCNNBatch:
         return len(self.labels)
 
 
+def input_features(tags: torch.Tensor) -> torch.Tensor:
+    """The network's input features [1, tag] per point (paper Sec. 4) from float tags (1 = source)."""
+    return torch.stack([torch.ones_like(tags), tags], dim=1)
+
+
 def collate(clouds: list[PreparedCloud]) -> KPCNNBatch:
     """Stack prepared merged clouds of different sizes into one batch (points + lengths per level)."""
     num_levels = len(clouds[0].points)
@@ -177,9 +182,8 @@ def collate(clouds: list[PreparedCloud]) -> KPCNNBatch:
             pools.append(torch.from_numpy(ops.stack_neighbours([c.pools[level] for c in clouds],
                                                                [s[level + 1] for s in sizes], level_sizes)))
     tags = torch.from_numpy(np.concatenate([c.tags for c in clouds]).astype(np.float32))
-    features = torch.stack([torch.ones_like(tags), tags], dim=1)  # input features [1, tag] (paper Sec. 4)
     labels = torch.tensor([c.label for c in clouds], dtype=torch.int64)
-    return KPCNNBatch(points, neighbours, pools, lengths, features, labels)
+    return KPCNNBatch(points, neighbours, pools, lengths, input_features(tags), labels)
 
 
 def collate_merged(clouds: list[list[list[np.ndarray]]], part_tags: list[int], config: KPCNNConfig,
@@ -199,30 +203,24 @@ def collate_merged(clouds: list[list[list[np.ndarray]]], part_tags: list[int], c
     widths = [float(np.ptp(union[0][:, 0])) if len(union[0]) else 0.0 for union in unions]
     spacing = max(widths) + 4.0 * config.radius_m(num_levels - 1) + 1.0
     shifts = [spacing * b - start for b, start in enumerate(starts)]
-    searched = []
-    for level in range(num_levels):
-        stacked = np.concatenate([union[level] for union in unions])
-        shift = np.repeat(shifts, [size[level] for size in sizes])
-        moved = stacked.copy()
-        moved[:, 0] += shift
-        searched.append((stacked, moved))
+    stacked = [np.concatenate([union[level] for union in unions]) for level in range(num_levels)]
+    moved = [points + np.column_stack([np.repeat(shifts, [size[level] for size in sizes]), np.zeros((len(points), 2))])
+             for level, points in enumerate(stacked)]
     points, neighbours, pools, lengths = [], [], [], []
     for level in range(num_levels):
-        stacked, moved = searched[level]
-        cap, index = config.neighbour_caps[level], ops.NeighbourIndex(moved, config.radius_m(level))
-        shadow = len(stacked)
+        cap, index = config.neighbour_caps[level], ops.NeighbourIndex(moved[level], config.radius_m(level))
+        shadow = len(stacked[level])
         as_batch = lambda lists: torch.from_numpy(np.where(lists == ops.MISSING, shadow, lists))  # noqa: E731
-        points.append(torch.from_numpy(stacked.astype(np.float32)))
+        points.append(torch.from_numpy(stacked[level].astype(np.float32)))
         lengths.append(torch.tensor([size[level] for size in sizes], dtype=torch.int64))
-        neighbours.append(as_batch(ops.trim_missing_columns(index.query_indices(moved, cap))))
+        neighbours.append(as_batch(ops.trim_missing_columns(index.query_indices(moved[level], cap))))
         if level + 1 < num_levels:
-            pools.append(as_batch(ops.trim_missing_columns(index.query_indices(searched[level + 1][1], cap))))
+            pools.append(as_batch(ops.trim_missing_columns(index.query_indices(moved[level + 1], cap))))
     tags = torch.from_numpy(np.concatenate([np.concatenate([np.full(len(parts[i][0]), tag, np.float32)
                                                             for i, tag in enumerate(part_tags)])
                                             for parts in clouds]))
-    features = torch.stack([torch.ones_like(tags), tags], dim=1)  # input features [1, tag] (paper Sec. 4)
     labels = torch.tensor(labels if labels is not None else [-1] * len(clouds), dtype=torch.int64)
-    return KPCNNBatch(points, neighbours, pools, lengths, features, labels)
+    return KPCNNBatch(points, neighbours, pools, lengths, input_features(tags), labels)
 
 
 # ---------------------------------------------------------------------------------------------------------------

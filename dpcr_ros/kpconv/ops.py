@@ -61,31 +61,29 @@ class NeighbourIndex:
     def query(self, queries: np.ndarray, cap: int) -> tuple[np.ndarray, np.ndarray]:
         """The (at most ``cap``) nearest supports within the radius of each query, nearest first: (distances
         float64 (M, cap), indices int64 (M, cap)), missing entries inf / MISSING."""
+        indices, squared = self._search_within(queries, cap)
+        distances = np.sqrt(squared)
+        distances[indices == MISSING] = np.inf
+        return distances, indices
+
+    def query_indices(self, queries: np.ndarray, cap: int) -> np.ndarray:
+        """Like ``query``, indices only (int64 (M, cap), MISSING-padded): no distances converted."""
+        return self._search_within(queries, cap, with_distances=False)[0]
+
+    def _search_within(self, queries: np.ndarray, cap: int, with_distances: bool = True
+                       ) -> tuple[np.ndarray, np.ndarray | None]:
+        """(indices int64 (M, cap) MISSING-padded, squared distances float64 (M, cap) or None)."""
         queries = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
         if len(queries) == 0 or self.n == 0:
-            return np.full((len(queries), cap), np.inf), np.full((len(queries), cap), MISSING, np.int64)
+            return np.full((len(queries), cap), MISSING, np.int64), np.full((len(queries), cap), np.inf)
         import open3d as o3d
 
         indices, squared, _ = self._search.hybrid_search(o3d.core.Tensor(queries), self.radius, int(cap))
         indices = indices.numpy().astype(np.int64, copy=False).reshape(len(queries), cap)
-        missing = indices < 0
-        indices[missing] = MISSING
-        distances = np.sqrt(squared.numpy().astype(np.float64).reshape(len(queries), cap))
-        distances[missing] = np.inf
-        return distances, indices
-
-
-    def query_indices(self, queries: np.ndarray, cap: int) -> np.ndarray:
-        """Like ``query``, indices only (int64 (M, cap), MISSING-padded): no distances converted."""
-        queries = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
-        if len(queries) == 0 or self.n == 0:
-            return np.full((len(queries), cap), MISSING, np.int64)
-        import open3d as o3d
-
-        indices, _, _ = self._search.hybrid_search(o3d.core.Tensor(queries), self.radius, int(cap))
-        indices = indices.numpy().astype(np.int64, copy=False).reshape(len(queries), cap)
         indices[indices < 0] = MISSING
-        return indices
+        if not with_distances:
+            return indices, None
+        return indices, squared.numpy().astype(np.float64).reshape(len(queries), cap)
 
 
 def knn_within_near(index: NeighbourIndex, queries: np.ndarray, cap: int
