@@ -32,7 +32,7 @@ from dpcr_ros.clouds import validate_cloud
 from dpcr_ros.errors import CheckpointError, InvalidTransformError
 from dpcr_ros.kpconv import ops
 from dpcr_ros.kpconv.kpcnn import (KPCNN, KPCNNBatch, KPCNNConfig, PreparedCloud, cloud_pyramid, collate,
-                                   collate_merged, prepare_merged)
+                                   collate_merged)
 
 CHECKPOINT_FORMAT = "dpcr-decision-model"
 CHECKPOINT_VERSION = 1
@@ -196,20 +196,17 @@ def _shift(indices: np.ndarray, offset: int) -> np.ndarray:
 
 
 class _BatchedPairScorer:
-    """Scores hypotheses of one pair in batches through the network; subclasses say how a merged cloud is prepared
-    (``prepare(transform) -> PreparedCloud``). ``timings`` accumulates seconds per stage (benchmarks read it)."""
+    """Scores hypotheses of one pair in batches through the network; subclasses say how a batch of merged clouds is
+    prepared (``prepare_batch(transforms) -> KPCNNBatch``). ``timings`` accumulates seconds per stage (benchmarks read it)."""
 
     model: DecisionModel
     batch_size: int
     device: str | torch.device
     timings: dict
 
-    def prepare(self, transform: np.ndarray) -> PreparedCloud:
-        raise NotImplementedError
-
     def prepare_batch(self, transforms: np.ndarray) -> KPCNNBatch:
         """The network's batch of the merged clouds of several hypotheses."""
-        return collate([self.prepare(transform) for transform in transforms])
+        raise NotImplementedError
 
     def score(self, hypotheses: np.ndarray) -> np.ndarray:
         """Score = softmax(v)_t in [0, 1] of each hypothesis ((k, 4, 4), mapping source into target)."""
@@ -285,6 +282,9 @@ class DecisionPairScorer(_BatchedPairScorer):
         tags = np.concatenate([np.ones(len(moved[0]), np.uint8), np.zeros(len(self.target_levels[0]), np.uint8)])
         return PreparedCloud(points, neighbours, pools, tags)
 
+    def prepare_batch(self, transforms: np.ndarray) -> KPCNNBatch:
+        return collate([self.prepare(transform) for transform in transforms])
+
 
 class MergedPairScorer(_BatchedPairScorer):
     """Scores the hypotheses of one pair exactly as train.py prepares its samples: per hypothesis, the merged cloud
@@ -310,10 +310,6 @@ class MergedPairScorer(_BatchedPairScorer):
     def _source_levels(self, transform: np.ndarray) -> list[np.ndarray]:
         moved = self.source @ transform[:3, :3].T + transform[:3, 3]
         return cloud_pyramid(self._as_stored(moved), self.model.config.network)
-
-    def prepare(self, transform: np.ndarray) -> PreparedCloud:
-        return prepare_merged([self._source_levels(transform), self.target_levels], [1, 0],
-                              self.model.config.network)
 
     def prepare_batch(self, transforms: np.ndarray) -> KPCNNBatch:
         return collate_merged([[self._source_levels(transform), self.target_levels] for transform in transforms],
