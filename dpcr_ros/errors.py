@@ -27,3 +27,8 @@ class CheckpointError(DpcrError):
 
 class DatasetError(DpcrError):
     """A benchmark or Decision PCR dataset on disk is malformed."""
+
+
+class VerificationCancelled(Exception):
+    """A verification was cancelled by its caller (``cancel.is_set()``, e.g. a node shutting down). Not a DpcrError:
+    nothing was wrong with the input."""

@@ -22,7 +22,8 @@ from dpcr_ros.clouds import validate_cloud, voxel_downsample
 from dpcr_ros.errors import DpcrError
 from dpcr_ros.features import Correspondences, FeatureConfig, find_correspondences
 from dpcr_ros.sc2 import HypothesisSet, SC2Config, generate_hypotheses
-from dpcr_ros.selection import DROPPED_BY_SVC, INVALID, SCORED, Scorer, Selection, check_hypotheses, select_hypothesis
+from dpcr_ros.selection import (DROPPED_BY_SVC, INVALID, SCORED, Scorer, Selection, check_hypotheses,
+                                raise_if_cancelled, select_hypothesis)
 from dpcr_ros.svc import SightViewConstraint, SVCConfig, Viewpoint
 
 STAGES = ("downsample", "features", "matching", "sc2", "svc", "scoring", "total")
@@ -124,11 +125,14 @@ class Verifier:
         self.config, self.scorer = config, scorer
 
     def verify(self, source: np.ndarray, target: np.ndarray, hypotheses: np.ndarray | None = None,
-               source_viewpoint: Viewpoint | None = None, target_viewpoint: Viewpoint | None = None) -> Verdict:
+               source_viewpoint: Viewpoint | None = None, target_viewpoint: Viewpoint | None = None,
+               cancel=None) -> Verdict:
         """Verify the pair (source, target: N x 3 metres, any resolution). Without ``hypotheses`` (K, 4, 4), FPFH
         + SC2 generate them; given ones are checked (an empty list raises NoHypothesesError; NaN / non-rigid ones
         are marked "invalid"); a scorer with ``needs_correspondences`` (InlierCountScorer) then still gets the pair's
-        FPFH matches. SVC runs when both viewpoints are given and ``config.use_svc``."""
+        FPFH matches. SVC runs when both viewpoints are given and ``config.use_svc``. ``cancel`` (anything with
+        ``is_set()``, e.g. a threading.Event) is checked between stages and between Algorithm 1's batches; once it
+        is set, errors.VerificationCancelled is raised."""
         config, timer = self.config, _StageTimer()
         started = time.perf_counter()
         _check_viewpoints(source_viewpoint, target_viewpoint)
@@ -138,6 +142,7 @@ class Verifier:
             source = voxel_downsample(validate_cloud(source, "source"), config.features.voxel_m)
             target = voxel_downsample(validate_cloud(target, "target"), config.features.voxel_m)
         correspondences, inlier_counts = None, None
+        raise_if_cancelled(cancel)
         if hypotheses is None:
             correspondences, generated = fpfh_sc2_hypotheses(
                 source, target, config.features, config.sc2, config.device, _origin(source_viewpoint),
@@ -148,6 +153,7 @@ class Verifier:
             # pair's own FPFH matches (ALGORITHMS.md section 2), the same ones SC2 would have been given.
             correspondences = find_correspondences(source, target, config.features, None, _origin(source_viewpoint),
                                                    _origin(target_viewpoint), timer)
+        raise_if_cancelled(cancel)
         svc = None
         if config.use_svc and source_viewpoint is not None and target_viewpoint is not None:
             with timer("svc"):
@@ -155,7 +161,8 @@ class Verifier:
                              timer, "svc")
         with timer("scoring"):
             pair_scorer = _Timed(self.scorer.for_pair(source, target, correspondences), timer, "scoring")
-        selection = select_hypothesis(hypotheses, pair_scorer, svc, config.max_kept, config.score_threshold)
+        selection = select_hypothesis(hypotheses, pair_scorer, svc, config.max_kept, config.score_threshold,
+                                      cancel=cancel)
         refine = getattr(pair_scorer.inner, "refined_transform", None)
         refined = refine(selection.transform) if refine is not None and selection.transform is not None else None
         timer.seconds["total"] = time.perf_counter() - started

@@ -21,7 +21,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from dpcr_ros.clouds import validate_cloud
-from dpcr_ros.errors import DegenerateCorrespondencesError, DpcrError, InvalidTransformError, NoHypothesesError
+from dpcr_ros.errors import (DegenerateCorrespondencesError, DpcrError, InvalidTransformError, NoHypothesesError,
+                             VerificationCancelled)
 
 # Why a hypothesis got no score (Selection.drop_reasons); "" means it was scored.
 SCORED = ""
@@ -101,7 +102,7 @@ def check_hypotheses(hypotheses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def select_hypothesis(hypotheses: np.ndarray, pair_scorer: PairScorer, svc=None, max_kept: int = 100,
-                      score_threshold: float = 0.6, batch_size: int = 16) -> Selection:
+                      score_threshold: float = 0.6, batch_size: int = 16, cancel=None) -> Selection:
     """Algorithm 1: SVC filter up to ``max_kept`` hypotheses in order, score them in order, stop early above
     ``score_threshold``, else return the best-scored one.
 
@@ -109,6 +110,9 @@ def select_hypothesis(hypotheses: np.ndarray, pair_scorer: PairScorer, svc=None,
     filter). SVC is evaluated only as far as needed to keep ``max_kept``. Scoring runs in batches of
     ``batch_size``; when a score exceeds the threshold, that hypothesis is returned and no further batch is scored
     (hypotheses later in the same batch keep the scores they got: they were computed, so they are reported).
+
+    ``cancel`` (anything with ``is_set()``, e.g. a threading.Event) is checked before each SVC chunk and each scoring
+    batch; once set, VerificationCancelled is raised, so a caller that is shutting down waits one batch at most.
     """
     if max_kept < 1:
         raise ValueError(f"max_kept (the paper's m) must be >= 1, got {max_kept}")
@@ -126,6 +130,7 @@ def select_hypothesis(hypotheses: np.ndarray, pair_scorer: PairScorer, svc=None,
     kept: list[int] = []
     position = 0
     while len(kept) < max_kept and position < candidates.size:
+        raise_if_cancelled(cancel)
         chunk = candidates[position:position + max_kept - len(kept)]
         position += chunk.size
         if svc is None:
@@ -140,6 +145,7 @@ def select_hypothesis(hypotheses: np.ndarray, pair_scorer: PairScorer, svc=None,
     # Score in order; the first score > threshold ends the search (the paper's truncation).
     early_stopped = False
     for start in range(0, len(kept), batch_size):
+        raise_if_cancelled(cancel)
         batch = np.asarray(kept[start:start + batch_size])
         batch_scores = np.asarray(pair_scorer.score(hypotheses[batch]), dtype=np.float64).reshape(-1)
         if batch_scores.shape != (batch.size,):
@@ -159,6 +165,12 @@ def select_hypothesis(hypotheses: np.ndarray, pair_scorer: PairScorer, svc=None,
                      score=float("nan") if best is None else float(scores[best]), scores=scores,
                      drop_reasons=[str(reason) for reason in drop_reasons], early_stopped=early_stopped,
                      violation_ratios=violation_ratios, kept_indices=np.asarray(kept, dtype=np.int64))
+
+
+def raise_if_cancelled(cancel) -> None:
+    """Raise VerificationCancelled when ``cancel`` (None or anything with ``is_set()``) is set."""
+    if cancel is not None and cancel.is_set():
+        raise VerificationCancelled("the verification was cancelled")
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -1,9 +1,12 @@
 """Algorithm 1 (select_hypothesis) and the rule-based scorers."""
 
+import threading
+
 import numpy as np
 import pytest
 
-from dpcr_ros.errors import DegenerateCorrespondencesError, DpcrError, InvalidTransformError, NoHypothesesError
+from dpcr_ros.errors import (DegenerateCorrespondencesError, DpcrError, InvalidTransformError, NoHypothesesError,
+                             VerificationCancelled)
 from dpcr_ros.features import Correspondences
 from dpcr_ros.geometry import make_transform, perturb_transform, random_rotation, transform_points
 from dpcr_ros.selection import (ChamferScorer, ICPFitnessScorer, InlierCountScorer, PairScorer, Scorer,
@@ -99,6 +102,20 @@ def test_empty_or_malformed_hypothesis_list_raises():
         select_hypothesis(np.zeros((0, 4, 4)), _TableScorer([]))
     with pytest.raises(InvalidTransformError, match="shape"):
         select_hypothesis(np.zeros((3, 3, 3)), _TableScorer([]))
+
+
+def test_cancel_set_during_scoring_stops_before_the_next_batch():
+    cancel = threading.Event()
+
+    class _CancelsAfterFirstBatch(_TableScorer):
+        def score(self, hypotheses):
+            cancel.set()  # e.g. the node was told to shut down while this batch was scored
+            return super().score(hypotheses)
+
+    scorer = _CancelsAfterFirstBatch(np.zeros(64))
+    with pytest.raises(VerificationCancelled):
+        select_hypothesis(_translations(64), scorer, max_kept=64, score_threshold=0.6, batch_size=16, cancel=cancel)
+    assert scorer.batches == [list(range(16))]  # one batch scored, the other three never started
 
 
 def test_scorer_returning_wrong_count_is_an_error():
