@@ -145,3 +145,54 @@ def test_bad_builder_settings_are_refused(pairs, tmp_path):
         builder.BuilderConfig(max_per_pair=0)
     with pytest.raises(DpcrError, match="shard"):
         builder.build_dataset(pairs, tmp_path, _config(), shard=(2, 2), progress=False)
+
+
+@pytest.mark.parametrize("correct", [True, False])
+def test_boundary_transforms_land_in_the_bands_around_the_label_boundary(correct):
+    config = _config()
+    rng = np.random.default_rng(1)
+    transform_gt = make_transform(project_to_rotation(rng.normal(size=(3, 3))), rng.normal(size=3))
+    errors = np.array([transform_errors(builder.boundary_transform(transform_gt, correct, rng, config), transform_gt)
+                       for _ in range(300)])
+    re_deg, te_m = errors[:, 0], errors[:, 1]
+    re_band = (re_deg >= 5.0) & (re_deg < 15.0) if correct else (re_deg > 15.0) & (re_deg <= 30.0)
+    te_band = (te_m >= 0.15) & (te_m < 0.30) if correct else (te_m > 0.30) & (te_m <= 0.60)
+    if correct:
+        assert np.all((re_deg < 15.0) & (te_m < 0.30))
+    else:
+        assert np.all((re_deg >= 15.0) | (te_m >= 0.30)) and np.all((re_deg <= 30.0) & (te_m <= 0.60))
+    assert np.all(re_band | te_band)  # every one is next to the boundary on at least one error
+    # each error alone and both together, about a third of the time each
+    for share in (np.mean(re_band & ~te_band), np.mean(te_band & ~re_band), np.mean(re_band & te_band)):
+        assert 0.2 < share < 0.47
+
+
+def test_boundary_share_adds_samples_on_both_sides_and_leaves_the_rest_of_the_build_alone(pairs, built, tmp_path):
+    root, _ = built
+    config = _config(non_overlap_share=0.25, boundary_share=0.5, max_per_pair=24)  # 12 + 12 boundary
+    manifest = builder.build_dataset(pairs, tmp_path, config, progress=False)
+    assert manifest["origins"]["boundary"] == 3 * 12
+    boundary = [d for p in range(manifest["pairs_total"])
+                for d in json.loads((tmp_path / f"shard_{p:06d}.json").read_text())["samples"]
+                if d["origin"] == "boundary"]
+    correct = [d for d in boundary if d["kind"] == builder.CORRECT]
+    assert len(correct) == len(boundary) // 2
+    assert all(d["re_deg"] <= 30.0 and d["te_m"] <= 0.6 for d in boundary)
+    assert all(d["kind"] in (builder.WRONG_LARGE_OVERLAP_SMALL_ERROR, builder.WRONG_SMALL_OVERLAP_SMALL_ERROR)
+               for d in boundary if d["kind"] != builder.CORRECT)
+    # the samples of overlapping pairs that are not boundary ones are those of a build without them
+    overlapping = {f"shard_{p['pair_id']:06d}.npz" for p in manifest["pairs"] if not p["false_loop"]}
+    assert len(overlapping) == 3
+    for name in overlapping:
+        shard, with_boundary = shards.read_shard(root / name), shards.read_shard(tmp_path / name)
+        keep = len(shard["labels"])
+        np.testing.assert_array_equal(with_boundary["re_deg"][:keep], shard["re_deg"])
+
+
+def test_non_overlap_share_one_uses_every_non_overlapping_pair_and_no_other():
+    from dpcr_ros.data.benchmarks import PairEntry
+
+    overlaps = [0.9, 0.25, 0.0, 0.01, 0.0]
+    entries = [PairEntry(f"p{k}", "a", "b", np.eye(4), o) for k, o in enumerate(overlaps)]
+    selection = builder.select_pairs(entries, _config(non_overlap_share=1.0))
+    assert sorted(selection) == [(2, True), (3, True), (4, True)]

@@ -168,3 +168,59 @@ def test_sample_pairs_carry_viewpoints_and_span_overlaps():
 def test_unknown_scene_kind_is_refused():
     with pytest.raises(DpcrError, match="unknown scene kind"):
         simulator.make_scene("underwater", 0)
+
+
+@pytest.fixture(scope="module")
+def twin_room_loop(indoor_scene):
+    return simulator.make_self_similar_pair(indoor_scene, "twin_room", np.random.default_rng(4), _FAST)
+
+
+def test_twin_room_false_loop_has_no_overlap_under_ground_truth_but_looks_like_a_true_pair(twin_room_loop):
+    loop = twin_room_loop
+    assert loop.overlap == 0.0
+    assert overlap_ratio(loop.source.points, loop.target.points, loop.transform_gt, 0.075) == 0.0
+    # overlaid as the clouds suggest, they coincide like a high-overlap pair
+    assert overlap_ratio(loop.source.points, loop.target.points, loop.look_alike_transform, 0.075) > 0.3
+    # and the look-alike transform is far from the truth: a verifier that accepts it closes a false loop
+    from dpcr_ros.geometry import transform_errors
+
+    _, te_m = transform_errors(loop.look_alike_transform, loop.transform_gt)
+    assert te_m > 3.0
+
+
+def test_twin_room_copy_is_apart_from_the_room(indoor_scene):
+    rng = np.random.default_rng(0)
+    corners = np.array([[x, y, 1.0] for x in (0, indoor_scene.params["width_m"])
+                        for y in (0, indoor_scene.params["depth_m"])])
+    for _ in range(8):
+        moved = transform_points(simulator.twin_room_placement(indoor_scene, rng), corners)
+        # the copy's footprint is a rotated rectangle: its corners and centre lie outside the original room
+        inside = ((moved[:, 0] > -0.1) & (moved[:, 0] < indoor_scene.params["width_m"] + 0.1)
+                  & (moved[:, 1] > -0.1) & (moved[:, 1] < indoor_scene.params["depth_m"] + 0.1))
+        assert not inside.any() and not np.allclose(moved, corners)
+
+
+def test_room_halves_are_disjoint_parts_of_one_scan_placed_apart(indoor_scene):
+    loop = simulator.make_self_similar_pair(indoor_scene, "room_halves", np.random.default_rng(5), _FAST)
+    assert loop.overlap == 0.0
+    # where they really were, the two parts are side by side but share no point (the dropped wedge)
+    tree = cKDTree(loop.target.points)
+    gap, _ = tree.query(transform_points(loop.look_alike_transform, loop.source.points))
+    assert gap.min() > 0.075
+    assert min(len(loop.source.points), len(loop.target.points)) > 0.3 * max(len(loop.source.points),
+                                                                              len(loop.target.points))
+
+
+def test_simulate_writes_self_similar_loops_only_against_each_other(tmp_path):
+    from dpcr_ros.cli import simulate
+    from dpcr_ros.data.benchmarks import ThreeDMatchScene
+
+    folder = simulate.write_scene(tmp_path, 0, "indoor", 0, seed=2, config=_FAST, self_similar_loops=2)
+    scene = ThreeDMatchScene(folder)
+    assert [(e.source, e.target) for e in scene.entries] == [("cloud_bin_1", "cloud_bin_0"),
+                                                             ("cloud_bin_3", "cloud_bin_2")]
+    assert all(e.overlap == 0.0 for e in scene.entries)
+    import json
+
+    loops = json.loads((folder / "scene.json").read_text())["self_similar_loops"]
+    assert [loop["place"] for loop in loops] == ["twin_room", "room_halves"]

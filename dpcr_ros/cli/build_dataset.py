@@ -5,6 +5,8 @@
     build_dataset --format kitti --data dataset/sequences/00 --poses dataset/poses/00.txt \\
         --calib dataset/sequences/00/calib.txt --out dpcr_kitti           # outdoor preset (5 deg / 60 cm)
     build_dataset ... --shard 3/16                                   # one of 16 array jobs over the same --out
+    build_dataset --data sim --out ds --min-overlap 0.05 --boundary-share 0.375   # + 5-15 % pairs, label boundary
+    build_dataset --data sim_false_loops --out ds_loops --non-overlap-share 1     # self-similar false loops only
 
 Resumable: rerun the same command and finished pairs are skipped. Definitions of the kinds and thresholds are in
 dpcr_ros/data/builder.py and in the manifest.
@@ -71,7 +73,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--correct-fraction", type=float, default=0.25,
                         help="share of each pair's samples that are correct (default 0.25)")
     parser.add_argument("--non-overlap-share", type=float, default=0.0,
-                        help="share of pairs drawn from non-overlapping pairs, false loop closures (default 0)")
+                        help="share of pairs drawn from non-overlapping pairs, false loop closures (default 0; "
+                             "1: every non-overlapping pair and no overlapping one)")
+    parser.add_argument("--boundary-share", type=float, default=0.0,
+                        help="share of each overlapping pair's samples that are ground-truth perturbations around "
+                             "the label boundary, half just inside (5-15 deg / 15-30 cm indoor), half just outside "
+                             "(15-30 deg / 30-60 cm) (default 0)")
     parser.add_argument("--high-overlap-ratio", type=float, default=1.0,
                         help="keep at most R pairs of overlap >= 0.3 per pair of 0.1 - 0.3, drawn at random "
                              "(default 1.0, as 3DMatch / 3DLoMatch; a negative value keeps all pairs, as the paper)")
@@ -91,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     preset = args.preset or ("outdoor" if args.format == "kitti" else "indoor")
     overrides = dict(min_overlap=args.min_overlap, max_per_pair=args.max_per_pair,
                      correct_fraction=args.correct_fraction, non_overlap_share=args.non_overlap_share,
+                     boundary_share=args.boundary_share,
                      near_miss_fill=not args.no_near_miss_fill, seed=args.seed,
                      high_overlap_ratio=None if args.high_overlap_ratio < 0 else args.high_overlap_ratio)
     if args.voxel is not None:

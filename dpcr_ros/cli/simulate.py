@@ -1,12 +1,20 @@
 """``simulate``: write a simulated registration benchmark to disk in the 3DMatch layout.
 
     simulate --scenes 20 --fragments-per-scene 16 --kind indoor --seed 0 --out sim_3dmatch
+    simulate --scenes 20 --fragments-per-scene 0 --self-similar-loops 4 --seed 0 --out sim_false_loops
 
 Each scene becomes a folder ``scene_NNNN`` with ``cloud_bin_k.npy`` (or .ply), ``gt.log`` (every fragment pair
 i < j: the matrix maps fragment j into fragment i), ``gt_overlap.log``, ``viewpoints.json`` (sensor pose in the
 fragment frame + camera model) and ``scene.json`` (scene parameters, fragment poses in the scene frame). Files are
 written atomically and ``scene.json`` last, so an interrupted run resumes at the first unfinished scene.
 The same loaders read it as real 3DMatch data (``dpcr_ros.data.benchmarks.ThreeDMatchScene``).
+
+``--self-similar-loops K`` adds K false loop closures per indoor scene that look like true ones
+(simulator.make_self_similar_pair, alternating twin_room / room_halves): two more fragments each, listed in gt.log
+only against each other (overlap 0 under the ground truth); scene.json's ``self_similar_loops`` names them with
+their place and the look-alike transform. With ``--fragments-per-scene 0`` a benchmark holds only such pairs
+(``build_dataset --non-overlap-share 1`` turns every one into false-loop samples). The ordinary fragments do not
+depend on K: the false loops draw from their own generator.
 """
 
 from __future__ import annotations
@@ -21,10 +29,11 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")  # before open3d: its TSDF integra
 
 
 def write_scene(out: Path, index: int, kind: str, fragments_per_scene: int, seed: int, fmt: str = "npy",
-                config=None, min_overlap: float = 0.0) -> Path:
+                config=None, min_overlap: float = 0.0, self_similar_loops: int = 0) -> Path:
     """Simulate scene ``index`` of a benchmark with base ``seed`` and write it under ``out``; returns its folder.
 
-    ``config`` is a simulator.FragmentConfig (default: its defaults)."""
+    ``config`` is a simulator.FragmentConfig (default: its defaults); ``self_similar_loops`` false loop pairs that
+    look alike are added after the ordinary fragments (module docstring)."""
     import numpy as np
 
     from dpcr_ros.clouds import save_cloud
@@ -36,18 +45,34 @@ def write_scene(out: Path, index: int, kind: str, fragments_per_scene: int, seed
     scene_seed = int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
     scene = simulator.make_scene(kind, scene_seed)
     config = simulator.FragmentConfig() if config is None else config
-    fragments = simulator.scene_fragments(scene, fragments_per_scene, np.random.default_rng([scene_seed, 7]), config)
+    fragments = simulator.scene_fragments(scene, fragments_per_scene, np.random.default_rng([scene_seed, 7]),
+                                          config) if fragments_per_scene else []
+    loop_rng = np.random.default_rng([scene_seed, 11])
+    loops = []
+    for k in range(self_similar_loops):
+        place = simulator.SELF_SIMILAR_PLACES[(index + k) % len(simulator.SELF_SIMILAR_PLACES)]
+        pair = simulator.make_self_similar_pair(scene, place, loop_rng, config)
+        pair.target.name, pair.source.name = f"cloud_bin_{len(fragments)}", f"cloud_bin_{len(fragments) + 1}"
+        loops.append({"target": pair.target.name, "source": pair.source.name, "place": place,
+                      "target_index": len(fragments), "source_index": len(fragments) + 1,
+                      "look_alike_transform": pair.look_alike_transform.tolist()})
+        fragments += [pair.target, pair.source]
+    ordinary = len(fragments) - 2 * len(loops)
     for fragment in fragments:
         save_cloud(folder / f"{fragment.name}.{fmt}", fragment.points)
     distance = simulator.overlap_distance_m(kind)
     log, overlaps = [], {}
-    for i in range(len(fragments)):
-        for j in range(i + 1, len(fragments)):
+    for i in range(ordinary):
+        for j in range(i + 1, ordinary):
             overlap = simulator.fragment_overlap(fragments[j], fragments[i], distance)  # source j, target i
             if overlap < min_overlap:
                 continue
             log.append((i, j, len(fragments), simulator.relative_transform(fragments[j], fragments[i])))
             overlaps[(i, j)] = overlap
+    for loop in loops:  # only against each other: each such pair is a false loop that looks like a true one
+        i, j = loop["target_index"], loop["source_index"]
+        log.append((i, j, len(fragments), simulator.relative_transform(fragments[j], fragments[i])))
+        overlaps[(i, j)] = simulator.fragment_overlap(fragments[j], fragments[i], distance)
     write_redwood_log(folder / "gt.log", log)
     write_overlap_log(folder / "gt_overlap.log", overlaps)
     viewpoints = {f.name: f.viewpoint_dict() for f in fragments}
@@ -56,7 +81,8 @@ def write_scene(out: Path, index: int, kind: str, fragments_per_scene: int, seed
         "kind": kind, "seed": scene_seed, "benchmark_seed": seed, "index": index, "params": _plain(scene.params),
         "overlap_distance_m": distance, "fragments": {f.name: {"pose": f.pose.tolist(), "points": len(f.points),
                                                                 "sensor_trajectory": f.sensor_trajectory.tolist()}
-                                                       for f in fragments}})
+                                                       for f in fragments},
+        "self_similar_loops": loops})
     return folder
 
 
@@ -84,7 +110,8 @@ def _write_json(path: Path, value) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="simulate", description=__doc__.split("\n\n")[0])
     parser.add_argument("--scenes", type=int, default=10, help="number of scenes (default 10)")
-    parser.add_argument("--fragments-per-scene", type=int, default=16, help="fragments per scene (default 16)")
+    parser.add_argument("--fragments-per-scene", type=int, default=16,
+                        help="fragments per scene (default 16; 0 with --self-similar-loops: only those pairs)")
     parser.add_argument("--kind", choices=("indoor", "outdoor"), default="indoor")
     parser.add_argument("--seed", type=int, default=0, help="benchmark seed: same seed, same benchmark")
     parser.add_argument("--out", type=Path, required=True, help="output folder (created)")
@@ -94,6 +121,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", type=int, default=16, help="depth frames fused per indoor fragment (default 16)")
     parser.add_argument("--stride", type=int, default=4,
                         help="indoor: one ray per STRIDE pixels of the 640 x 480 camera (default 4)")
+    parser.add_argument("--fusion", choices=("tsdf", "points"), default="tsdf",
+                        help="indoor: tsdf fuses the frames like a 3DMatch fragment (default); points keeps every "
+                             "depth pixel, raw per-frame noise and disparity steps (with --frames 1: single frames, "
+                             "like the shared real Kinect frames)")
+    parser.add_argument("--self-similar-loops", type=int, default=0,
+                        help="indoor: false loop closures that look alike (twin rooms, halves of a room placed "
+                             "apart) added per scene, two fragments each (default 0)")
     parser.add_argument("--beams", type=int, default=64, help="outdoor LiDAR beams (default 64)")
     parser.add_argument("--min-overlap", type=float, default=0.0,
                         help="list only pairs with at least this overlap in gt.log (default 0: all pairs, so that "
@@ -101,8 +135,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=1,
                         help="worker processes, one scene each at a time (default 1); the output does not depend on it")
     args = parser.parse_args(argv)
-    if args.scenes < 1 or args.fragments_per_scene < 2:
-        parser.error("need at least 1 scene and 2 fragments per scene")
+    if args.scenes < 1 or args.self_similar_loops < 0:
+        parser.error("need at least 1 scene and --self-similar-loops >= 0")
+    if args.fragments_per_scene < 2 and not (args.fragments_per_scene == 0 and args.self_similar_loops > 0):
+        parser.error("need at least 2 fragments per scene (or 0 with --self-similar-loops)")
+    if args.self_similar_loops and args.kind != "indoor":
+        parser.error("--self-similar-loops is for indoor scenes")
     if args.workers < 1:
         parser.error("--workers must be at least 1")
     from tqdm import tqdm
@@ -110,13 +148,15 @@ def main(argv: list[str] | None = None) -> int:
     from dpcr_ros.data import simulator
 
     config = simulator.FragmentConfig(frames=args.frames, camera=simulator.PinholeCamera(stride=args.stride),
-                                      resolution_m=args.resolution, lidar=simulator.SpinningLidar(beams=args.beams))
+                                      resolution_m=args.resolution, fusion=args.fusion,
+                                      lidar=simulator.SpinningLidar(beams=args.beams))
 
     args.out.mkdir(parents=True, exist_ok=True)
     # resumable: a scene is finished once its scene.json exists (written last)
     todo = [i for i in range(args.scenes) if not (args.out / f"scene_{i:04d}" / "scene.json").is_file()]
     done = args.scenes - len(todo)
-    task = (args.kind, args.fragments_per_scene, args.seed, args.format, config, args.min_overlap)
+    task = (args.kind, args.fragments_per_scene, args.seed, args.format, config, args.min_overlap,
+            args.self_similar_loops)
     with tqdm(total=args.scenes, initial=done, desc="scenes", unit="scene") as bar:
         if args.workers == 1:
             for index in todo:

@@ -21,7 +21,17 @@ with ground-truth-jittered transforms when SC2 finds too few), the rest wrong, s
 Within a kind, hypotheses are drawn favouring high inlier counts (those are what a verifier sees first and must
 reject), skipping near duplicates; a kind SC2 did not produce passes its quota on to the others, and small-error
 kinds may be topped up with near-miss perturbations of the ground truth (``near_miss_fill``). Optionally a share
-of pairs that do not overlap at all (false loop closures, ALGORITHMS.md section 1) contribute wrong samples only.
+of pairs that do not overlap at all (false loop closures, ALGORITHMS.md section 1) contribute wrong samples only;
+``non_overlap_share`` 1 makes every non-overlapping pair a false loop and uses no overlapping pair (a benchmark of
+self-similar false loops, ``simulate --fragments-per-scene 0 --self-similar-loops K``).
+
+The label boundary (``boundary_share``, default 0: off): a share of each overlapping pair's samples are
+perturbations of the ground truth on both sides of the thresholds, half of them just inside (correct: RE in
+[``boundary_re_from`` x, 1) x the RE threshold and / or TE in [``boundary_te_from`` x, 1) x the TE threshold;
+5 - 15 deg / 15 - 30 cm indoor) and half just outside (wrong: RE in (1, ``small_error_factor``] x the threshold
+and / or TE likewise, 15 - 30 deg / 30 - 60 cm, the other error anywhere under its threshold). The near misses a
+real scan's verifier accepts most often are of this kind (median 12 deg / 40 cm). They are drawn after every other
+sample of the pair, so a build without them is the build of earlier versions.
 ``high_overlap_ratio`` optionally thins out pairs of overlap >= 0.3 to that many per pair of 0.1 - 0.3 (3DMatch /
 3DLoMatch are about 1 : 1; a simulated scene yields mostly high-overlap pairs).
 
@@ -56,7 +66,7 @@ WRONG_SMALL_OVERLAP_SMALL_ERROR = 4
 _WRONG_KINDS = (1, 2, 3, 4)
 
 # where a sample's transform came from (sidecars and manifest)
-ORIGINS = ("sc2", "gt_jitter", "near_miss", "false_loop_sc2")
+ORIGINS = ("sc2", "gt_jitter", "near_miss", "false_loop_sc2", "boundary")
 
 
 @dataclass(frozen=True)
@@ -79,6 +89,9 @@ class BuilderConfig:
     non_overlap_share: float = 0.0     # share of pairs drawn from non-overlapping pairs (false loop closures)
     high_overlap_ratio: float | None = None  # at most this many pairs >= 0.3 per pair of 0.1 - 0.3 (None: all)
     max_false_overlap: float = 0.02    # a pair below this overlap counts as non-overlapping
+    boundary_share: float = 0.0        # share of a pair's samples drawn around the label boundary (docstring)
+    boundary_re_from: float = 1.0 / 3.0  # inside band starts at this share of the RE threshold (5 of 15 deg)
+    boundary_te_from: float = 0.5      # ... and of the TE threshold (15 of 30 cm)
     duplicate_re_deg: float = 1.0      # two hypotheses closer than this and duplicate_te_m are one
     duplicate_te_m: float = 0.02
     preset: str = "indoor"
@@ -91,8 +104,12 @@ class BuilderConfig:
         if self.max_per_pair < 1 or not 0.0 <= self.correct_fraction <= 1.0:
             raise DpcrError(f"max_per_pair must be >= 1 and correct_fraction in [0, 1], got {self.max_per_pair}, "
                             f"{self.correct_fraction}")
-        if not 0.0 <= self.non_overlap_share < 1.0:
-            raise DpcrError(f"non_overlap_share must be in [0, 1), got {self.non_overlap_share}")
+        if not 0.0 <= self.non_overlap_share <= 1.0:
+            raise DpcrError(f"non_overlap_share must be in [0, 1], got {self.non_overlap_share}")
+        if not (0.0 <= self.boundary_share <= 1.0 and 0.0 <= self.boundary_re_from < 1.0
+                and 0.0 <= self.boundary_te_from < 1.0 and self.small_error_factor > 1.0):
+            raise DpcrError("boundary_share must be in [0, 1], boundary_re_from / boundary_te_from in [0, 1) and "
+                            "small_error_factor > 1")
         if self.preset not in ("indoor", "outdoor"):
             raise DpcrError(f"preset must be 'indoor' or 'outdoor', got {self.preset!r}")
 
@@ -194,8 +211,9 @@ def build_pair(pair, pair_id: int, config: BuilderConfig, false_loop: bool = Fal
 
     chosen_transforms: list = []
     picks: list = []  # (transform, origin, rank)
-    n_correct = 0 if false_loop else int(round(config.max_per_pair * config.correct_fraction))
-    n_wrong = config.max_per_pair - n_correct
+    n_boundary = 0 if false_loop else int(round(config.max_per_pair * config.boundary_share))
+    n_correct = 0 if false_loop else int(round((config.max_per_pair - n_boundary) * config.correct_fraction))
+    n_wrong = config.max_per_pair - n_boundary - n_correct
     if n_correct:
         sc2_correct = _pick(np.nonzero(kinds == CORRECT)[0], n_correct, hypotheses, chosen_transforms, rng, config)
         picks += [(hypotheses[k], "sc2", k) for k in sc2_correct]
@@ -232,6 +250,8 @@ def build_pair(pair, pair_id: int, config: BuilderConfig, false_loop: bool = Fal
     for kind in _WRONG_KINDS:
         picks += [(hypotheses[k], origin, k) for k in sorted(wrong_picks[kind])]
     picks += [(transform, "near_miss", -1) for transform in near_misses]
+    # last, so that a build without them draws exactly what earlier versions drew
+    picks += [(boundary_transform(transform_gt, k % 2 == 0, rng, config), "boundary", -1) for k in range(n_boundary)]
 
     samples, details = [], []
     pair_overlap = float(pair.overlap) if np.isfinite(pair.overlap) else gt_overlap
@@ -272,6 +292,29 @@ def _near_miss(transform_gt: np.ndarray, rng: np.random.Generator, config: Build
     return perturb_transform(transform_gt, angle, shift, rng)
 
 
+def boundary_transform(transform_gt: np.ndarray, correct: bool, rng: np.random.Generator,
+                       config: BuilderConfig) -> np.ndarray:
+    """A perturbation of ``transform_gt`` next to the label boundary: just inside it when ``correct`` (RE in
+    [boundary_re_from, 1) x the RE threshold or TE in [boundary_te_from, 1) x the TE threshold, or both; the other
+    error under the band), else just outside (RE in (1, small_error_factor] x the threshold or TE likewise, or
+    both; the other error in the inside band or under it). Which errors are in their band is drawn 1 : 1 : 1."""
+    margin = 1e-3  # keeps RE / TE, recomputed from the matrix, on the intended side of the threshold
+    re_max, te_max = config.re_threshold_deg, config.te_threshold_m
+    inside_re, inside_te = (config.boundary_re_from * re_max, (1 - margin) * re_max), \
+        (config.boundary_te_from * te_max, (1 - margin) * te_max)
+    if correct:
+        re_band, te_band = inside_re, inside_te
+        re_rest, te_rest = (0.0, inside_re[0]), (0.0, inside_te[0])
+    else:
+        re_band = ((1 + margin) * re_max, config.small_error_factor * re_max)
+        te_band = ((1 + margin) * te_max, config.small_error_factor * te_max)
+        re_rest, te_rest = (0.0, inside_re[1]), (0.0, inside_te[1])
+    which = int(rng.integers(3))  # 0: RE in its band, 1: TE in its band, 2: both
+    angle = rng.uniform(*(re_band if which in (0, 2) else re_rest))
+    shift = rng.uniform(*(te_band if which in (1, 2) else te_rest))
+    return perturb_transform(transform_gt, angle, shift, rng)
+
+
 # ------------------------------------------------------------------------------------------------ the whole build
 def select_pairs(entries: list, config: BuilderConfig) -> list[tuple[int, bool]]:
     """(loader index, false_loop) of the pairs a build uses: every pair with overlap >= min_overlap, plus a seeded
@@ -280,8 +323,11 @@ def select_pairs(entries: list, config: BuilderConfig) -> list[tuple[int, bool]]
 
     Pairs with unknown overlap (NaN) are kept as overlapping ones; the builder measures their overlap itself.
     """
-    overlapping = [k for k, e in enumerate(entries) if not (e.overlap < config.min_overlap)]
     rng = np.random.default_rng([config.seed, 991])
+    if config.non_overlap_share >= 1.0:  # false loops only: every non-overlapping pair
+        disjoint = [k for k, e in enumerate(entries) if e.overlap < config.max_false_overlap]
+        return [(disjoint[k], True) for k in rng.permutation(len(disjoint))]
+    overlapping = [k for k, e in enumerate(entries) if not (e.overlap < config.min_overlap)]
     if config.high_overlap_ratio is not None:
         # 3DMatch's test pairs are half 3DMatch (> 0.3), half 3DLoMatch (0.1 - 0.3); a simulated scene makes far
         # more high-overlap pairs, so thin those out to keep the hard, low-overlap regime well represented
@@ -374,7 +420,7 @@ def write_dataset_manifest(out: Path, loader, selection: list, config: BuilderCo
         if sidecar.is_file():
             summaries.append(json.loads(sidecar.read_text()))
     counts = {name: sum(s["counts"][name] for s in summaries) for name in KIND_NAMES}
-    origins = {o: sum(s["origins"][o] for s in summaries) for o in ORIGINS}
+    origins = {o: sum(s["origins"].get(o, 0) for s in summaries) for o in ORIGINS}  # older sidecars lack new ones
     pairs = []
     for pair_id, (loader_index, false_loop) in enumerate(selection):
         entry = loader.entries[loader_index]

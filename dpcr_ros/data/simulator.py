@@ -989,6 +989,8 @@ class SimulatedPair:
     transform_gt: np.ndarray
     overlap: float
     requested_overlap: float | None = None
+    look_alike_transform: np.ndarray | None = None  # self-similar false loops: the transform that makes them alike
+    place: str = ""                                  # self-similar false loops: one of SELF_SIMILAR_PLACES
 
 
 def make_pair_with_overlap(scene: Scene, overlap: float, rng: np.random.Generator,
@@ -1047,3 +1049,69 @@ def make_sample_pairs(seed: int = 0, overlaps: tuple = (0.7, 0.35, 0.15, 0.0), k
             transform_gt=pair.transform_gt, overlap=pair.overlap, source_viewpoint=pair.source.viewpoint(),
             target_viewpoint=pair.target.viewpoint()))
     return pairs
+
+
+# ------------------------------------------------------------------------------------ self-similar false loops
+# False loop closures a verifier must refuse although the two clouds look alike (ALGORITHMS.md section 1): scans of
+# two identical rooms (repeated offices: same layout and furniture), and two halves of one scan placed apart.
+SELF_SIMILAR_PLACES = ("twin_room", "room_halves")
+
+
+def twin_room_placement(scene: Scene, rng: np.random.Generator) -> np.ndarray:
+    """Scene -> scene transform of an identical copy of the room, placed apart (next door, across a corridor).
+
+    The copy is turned by a multiple of 90 deg about the room's centre and moved so far that the two rooms cannot
+    share a point: their centres are the room's diagonal plus 0.2 - 4 m apart, in a random horizontal direction.
+    """
+    if scene.kind != "indoor":
+        raise DpcrError("self-similar false loops are simulated for indoor scenes only")
+    width, depth = scene.params["width_m"], scene.params["depth_m"]
+    center = np.array([width / 2, depth / 2, 0.0])
+    turn = np.eye(4)
+    turn[:3, :3] = _yaw_matrix(float(rng.integers(0, 4)) * np.pi / 2)
+    bearing = rng.uniform(0.0, 2 * np.pi)
+    shift = (math.hypot(width, depth) + rng.uniform(0.2, 4.0)) * np.array([math.cos(bearing), math.sin(bearing), 0])
+    placement = turn.copy()
+    placement[:3, 3] = center + shift - turn[:3, :3] @ center
+    return placement
+
+
+def make_self_similar_pair(scene: Scene, place: str, rng: np.random.Generator,
+                           config: FragmentConfig = FragmentConfig(), half_gap_deg: float = 16.0) -> SimulatedPair:
+    """A false loop closure of ``scene`` that looks like a true one (``place`` in SELF_SIMILAR_PLACES).
+
+    ``twin_room``: the target is scanned in the room, the source a little further along the camera path in an
+    identical copy of the room placed apart (twin_room_placement). Scanning the copy from a pose gives the points
+    of scanning the room from that pose, so the source is scanned in the room and only its pose moves into the
+    copy. The ground truth puts the clouds in different rooms (overlap 0), while ``look_alike_transform`` (the
+    source's pose in the original room) overlays them as well as any true pair.
+
+    ``room_halves``: one fragment split by bearing (the angle about the first camera's vertical axis) into a left
+    and a right part, a wedge of ``half_gap_deg`` between them dropped so that they share no point; the source
+    (right part) is then placed apart like a twin room. ``look_alike_transform`` is where the part really was.
+    """
+    if place not in SELF_SIMILAR_PLACES:
+        raise DpcrError(f"unknown self-similar place {place!r} (use one of {SELF_SIMILAR_PLACES})")
+    if scene.kind != "indoor":
+        raise DpcrError("self-similar false loops are simulated for indoor scenes only")
+    placement = twin_room_placement(scene, rng)
+    start = float(rng.uniform(0.0, 1.0))
+    stretch = float(rng.uniform(config.stretch_min, config.stretch_max))
+    if place == "twin_room":
+        target = scan_fragment(scene, start, rng, config, stretch)
+        # a little further on (up to half the longest step between fragments), as a revisit would see it
+        source = scan_fragment(scene, (start + rng.uniform(0.0, 0.5 * config.step_max)) % 1.0, rng, config, stretch)
+    else:
+        whole = scan_fragment(scene, start, rng, config, 2.0 * stretch)  # wider, so each part is a fragment's size
+        bearing = np.arctan2(whole.points[:, 0], whole.points[:, 2])
+        middle = float(np.median(bearing))
+        half_gap = 0.5 * math.radians(half_gap_deg)
+        left, right = bearing < middle - half_gap, bearing > middle + half_gap
+        target = replace(whole, points=whole.points[left])
+        source = replace(whole, points=whole.points[right], pose=whole.pose.copy())
+    look_alike = relative_transform(source, target)
+    source.pose = placement @ source.pose
+    transform_gt = relative_transform(source, target)
+    overlap = fragment_overlap(source, target, overlap_distance_m(scene.kind))
+    return SimulatedPair(source, target, transform_gt, overlap, requested_overlap=0.0,
+                         look_alike_transform=look_alike, place=place)
