@@ -1,10 +1,11 @@
-"""The whole verification of one pair: voxelise, FPFH + SC2 hypotheses, SVC, Algorithm 1 over a scorer.
+"""The whole verification of one pair: voxelise, FPFH + SC2 hypotheses, SVC, Algorithm 1 over a scorer, refinement.
 
 Used by the ROS node, the ``register`` CLI and the evaluator, so they all make the same decision:
 
     verifier = Verifier(VerifierConfig.indoor(), scorer)
     verdict = verifier.verify(source, target, source_viewpoint=Viewpoint.pinhole(), target_viewpoint=...)
-    verdict.selection.transform, verdict.selection.score, verdict.accepted, verdict.timings_s
+    verdict.transform, verdict.score, verdict.accepted, verdict.timings_s     # what to publish
+    verdict.selection.transform, verdict.selection.score, verdict.refinement  # Algorithm 1's pick, ICP's result
 
 SVC runs only when both viewpoints are given (and ``use_svc``): an unknown viewpoint switches it off rather than
 being guessed (ALGORITHMS.md section 3).
@@ -21,12 +22,13 @@ import numpy as np
 from dpcr_ros.clouds import validate_cloud, voxel_downsample
 from dpcr_ros.errors import DpcrError
 from dpcr_ros.features import Correspondences, FeatureConfig, find_correspondences
+from dpcr_ros.refinement import Refinement, RefinementConfig, refine, should_publish
 from dpcr_ros.sc2 import HypothesisSet, SC2Config, generate_hypotheses
 from dpcr_ros.selection import (DROPPED_BY_SVC, INVALID, SCORED, Scorer, Selection, check_hypotheses,
                                 raise_if_cancelled, select_hypothesis)
 from dpcr_ros.svc import SightViewConstraint, SVCConfig, Viewpoint
 
-STAGES = ("downsample", "features", "matching", "sc2", "svc", "scoring", "total")
+STAGES = ("downsample", "features", "matching", "sc2", "svc", "scoring", "refine", "total")
 
 
 @dataclass
@@ -35,7 +37,8 @@ class VerifierConfig:
 
     max_kept: the paper's m (hypotheses kept after SVC and scored). score_threshold: Algorithm 1's early stop (use
     inf for the uncalibrated baseline scorers). accept_threshold: the one decision threshold of the decision version
-    (ALGORITHMS.md section 1): the selected hypothesis is accepted when its score >= it. device: SC2's torch device.
+    (ALGORITHMS.md section 1): the published transform is accepted when its score >= it. device: SC2's torch device.
+    refinement: ICP from Algorithm 1's selection, re-scored by the same scorer (refinement.py).
     """
 
     features: FeatureConfig = field(default_factory=FeatureConfig.indoor)
@@ -46,6 +49,7 @@ class VerifierConfig:
     score_threshold: float = 0.6
     accept_threshold: float = 0.9  # shipped model: ~1-4 % false accepts (weights/MODEL_CARD.md)
     device: str = "cpu"
+    refinement: RefinementConfig = field(default_factory=RefinementConfig.indoor)
 
     def __post_init__(self) -> None:
         if int(self.max_kept) < 1:
@@ -60,16 +64,21 @@ class VerifierConfig:
 
     @classmethod
     def outdoor(cls) -> "VerifierConfig":
-        return cls(features=FeatureConfig.outdoor(), sc2=SC2Config.outdoor(), svc=SVCConfig.outdoor())
+        return cls(features=FeatureConfig.outdoor(), sc2=SC2Config.outdoor(), svc=SVCConfig.outdoor(),
+                   refinement=RefinementConfig.outdoor())
 
 
 @dataclass
 class Verdict:
-    """What ``Verifier.verify`` decided and why: the selection (per-hypothesis scores and drop reasons), the
-    hypotheses it chose from, SC2's inlier counts (None when the caller gave the hypotheses), ``accepted``
-    (selection.score >= accept_threshold), seconds per stage (STAGES) and counts ("hypotheses", "invalid",
-    "svc_rejected", "after_svc" = kept for scoring, "scored"). The selected transform is always the hypothesis
-    itself; a scorer that refines (ICP) exposes its refinement as ``refined_transform``."""
+    """What ``Verifier.verify`` decided and why: the selection (Algorithm 1's pick among the hypotheses, with
+    per-hypothesis scores and drop reasons), the hypotheses it chose from, SC2's inlier counts (None when the
+    caller gave the hypotheses), the refinement of the selection (None when refinement is disabled or nothing was
+    selected), ``accepted`` (score >= accept_threshold), seconds per stage (STAGES) and counts ("hypotheses",
+    "invalid", "svc_rejected", "after_svc" = kept for scoring, "scored").
+
+    ``transform`` / ``score`` are the PUBLISHED ones: the refined transform and its score when the refinement was
+    published (``refinement.published``), else the selection's; ``selection.transform`` / ``selection.score``
+    always stay Algorithm 1's unrefined pick."""
 
     selection: Selection
     hypotheses: np.ndarray
@@ -77,15 +86,17 @@ class Verdict:
     accepted: bool
     timings_s: dict[str, float]
     counts: dict[str, int]
-    refined_transform: np.ndarray | None = None  # ICP's refinement of the selection (ICPFitnessScorer only)
+    refinement: Refinement | None = None
 
     @property
     def transform(self) -> np.ndarray | None:
-        return self.selection.transform
+        published = self.refinement is not None and self.refinement.published
+        return self.refinement.transform if published else self.selection.transform
 
     @property
     def score(self) -> float:
-        return self.selection.score
+        published = self.refinement is not None and self.refinement.published
+        return self.refinement.score if published else self.selection.score
 
 
 class _StageTimer:
@@ -132,7 +143,8 @@ class Verifier:
         are marked "invalid"); a scorer with ``needs_correspondences`` (InlierCountScorer) then still gets the pair's
         FPFH matches. SVC runs when both viewpoints are given and ``config.use_svc``. ``cancel`` (anything with
         ``is_set()``, e.g. a threading.Event) is checked between stages and between Algorithm 1's batches; once it
-        is set, errors.VerificationCancelled is raised."""
+        is set, errors.VerificationCancelled is raised. With ``config.refinement.enabled``, the selection is then
+        refined and re-scored (``_refine``)."""
         config, timer = self.config, _StageTimer()
         started = time.perf_counter()
         _check_viewpoints(source_viewpoint, target_viewpoint)
@@ -163,12 +175,17 @@ class Verifier:
             pair_scorer = _Timed(self.scorer.for_pair(source, target, correspondences), timer, "scoring")
         selection = select_hypothesis(hypotheses, pair_scorer, svc, config.max_kept, config.score_threshold,
                                       cancel=cancel)
-        refine = getattr(pair_scorer.inner, "refined_transform", None)
-        refined = refine(selection.transform) if refine is not None and selection.transform is not None else None
+        refinement = None
+        if config.refinement.enabled and selection.transform is not None:
+            raise_if_cancelled(cancel)
+            with timer("refine"):
+                refinement = _refine(source, target, selection, pair_scorer.inner,
+                                     None if svc is None else svc.inner, config.refinement)
+        verdict = Verdict(selection, hypotheses, inlier_counts, accepted=False, timings_s=timer.seconds,
+                          counts=_counts(selection), refinement=refinement)
+        verdict.accepted = bool(verdict.score >= config.accept_threshold)  # NaN (nothing kept) -> False
         timer.seconds["total"] = time.perf_counter() - started
-        return Verdict(selection, hypotheses, inlier_counts,
-                       accepted=bool(selection.score >= config.accept_threshold),  # NaN (nothing kept) -> False
-                       timings_s=timer.seconds, counts=_counts(selection), refined_transform=refined)
+        return verdict
 
 
 def fpfh_sc2_hypotheses(source: np.ndarray, target: np.ndarray, features: FeatureConfig, sc2: SC2Config,
@@ -183,6 +200,16 @@ def fpfh_sc2_hypotheses(source: np.ndarray, target: np.ndarray, features: Featur
     with timer("sc2"):
         generated = generate_hypotheses(correspondences, sc2, device)
     return correspondences, generated
+
+
+def _refine(source: np.ndarray, target: np.ndarray, selection: Selection, pair_scorer, svc,
+            config: RefinementConfig) -> Refinement:
+    """ICP from the selection, scored by the pair scorer that selected it, published or not by
+    refinement.should_publish (score margin, and SVC when it ran)."""
+    refinement = refine(source, target, selection.transform, config, pair_scorer)
+    passes_svc = True if svc is None else bool(np.asarray(svc.check(refinement.transform[None])[1])[0])
+    refinement.published = should_publish(refinement, selection.score, config, passes_svc)
+    return refinement
 
 
 def _check_viewpoints(*viewpoints) -> None:

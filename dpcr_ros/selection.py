@@ -252,9 +252,9 @@ class ICPFitnessScorer:
     LIO-SAM style systems do: fitness = share of source points with a target point within
     ``max_correspondence_m`` after ``iterations`` steps; ties broken by lower inlier RMSE.
 
-    The score is that of the REFINED transform, but Algorithm 1 returns the hypothesis itself: the verdict is about
-    the hypothesis the front end proposed (and SVC checked). The refined transform of a scored hypothesis is
-    available from the pair scorer's ``refined_transform(hypothesis)``.
+    The score is the fitness ICP reaches from the hypothesis, but Algorithm 1 returns the hypothesis itself: the
+    selection is about the hypothesis the front end proposed (and SVC checked). Refining the selected one is the
+    verifier's refinement stage (refinement.py), the same for every scorer.
     """
 
     name = "icp_fitness"
@@ -284,7 +284,6 @@ class _ICPPairScorer:
         self.criteria = self._registration.ICPConvergenceCriteria(max_iteration=iterations)
         # Fitness moves in steps of 1 / N, so an RMSE term below half a step only breaks ties.
         self._tie_weight = 0.5 / len(source)
-        self._refined: dict[bytes, np.ndarray] = {}
 
     def _icp(self, hypothesis: np.ndarray):
         return self._registration.registration_icp(
@@ -295,13 +294,6 @@ class _ICPPairScorer:
         scores = np.empty(len(hypotheses))
         for k, hypothesis in enumerate(np.asarray(hypotheses, dtype=np.float64)):
             result = self._icp(hypothesis)
-            self._refined[hypothesis.tobytes()] = np.asarray(result.transformation).copy()
             rmse = result.inlier_rmse / self.max_correspondence_m if result.fitness > 0 else 1.0
             scores[k] = result.fitness - self._tie_weight * rmse
         return scores
-
-    def refined_transform(self, hypothesis: np.ndarray) -> np.ndarray:
-        """The transform ICP reached from ``hypothesis`` (cached when that hypothesis was scored)."""
-        hypothesis = np.asarray(hypothesis, dtype=np.float64)
-        cached = self._refined.get(hypothesis.tobytes())
-        return cached.copy() if cached is not None else np.asarray(self._icp(hypothesis).transformation).copy()

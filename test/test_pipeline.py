@@ -89,11 +89,12 @@ def test_bad_viewpoint_and_config_raise(pair):
         VerifierConfig(max_kept=0)
 
 
-def test_icp_scorer_verdict_keeps_hypothesis_and_exposes_refinement(pair):
+def test_icp_scorer_verdict_keeps_hypothesis_as_selection_and_publishes_refinement(pair):
     near_gt = perturb_transform(pair.transform_gt, 2.0, 0.04, np.random.default_rng(1))
     verdict = Verifier(_config(), ICPFitnessScorer(0.10, iterations=10)).verify(pair.source, pair.target,
                                                                                 near_gt[None])
-    np.testing.assert_array_equal(verdict.transform, near_gt)
-    assert verdict.refined_transform is not None
-    assert transform_errors(verdict.refined_transform, pair.transform_gt)[0] < transform_errors(
+    np.testing.assert_array_equal(verdict.selection.transform, near_gt)
+    assert verdict.refinement is not None and verdict.refinement.published
+    np.testing.assert_array_equal(verdict.transform, verdict.refinement.transform)
+    assert transform_errors(verdict.transform, pair.transform_gt)[0] < transform_errors(
         near_gt, pair.transform_gt)[0]

@@ -64,3 +64,33 @@ def test_unknown_scorer_is_refused_by_the_parser(cloud_files):
     folder, _ = cloud_files
     with pytest.raises(SystemExit):
         main([str(folder / "source.ply"), str(folder / "target.npy"), "--scorer", "magic"])
+
+
+def test_register_prints_the_refined_result_beside_the_unrefined_one(cloud_files, capsys):
+    folder, transform_gt = cloud_files
+    out = folder / "refined.json"
+    status = main([str(folder / "source.ply"), str(folder / "target.npy"), "--voxel", "0.08", "--no-svc",
+                   "--refine", "--transform-gt", str(folder / "transform_gt.npy"), "--json", str(out)])
+    assert status == 0
+    printed = capsys.readouterr().out
+    assert "unrefined score" in printed and "refined (ICP): score" in printed and "published:" in printed
+    report = json.loads(out.read_text())
+    refinement, selection = report["refinement"], report["selection"]
+    assert refinement["correction_deg"] >= 0 and 0 < refinement["fitness"] <= 1
+    assert "re_deg" in refinement and "re_deg" in selection
+    assert report["timings_s"]["refine"] > 0
+    published = refinement if refinement["published"] else selection
+    np.testing.assert_allclose(report["transform"], published["transform"])
+    assert report["score"] == published["score"]
+    assert transform_errors(np.array(report["transform"]), transform_gt)[0] < 2.0
+
+
+def test_register_no_refine_reports_the_selection_only(cloud_files, capsys):
+    folder, _ = cloud_files
+    out = folder / "unrefined.json"
+    assert main([str(folder / "source.ply"), str(folder / "target.npy"), "--voxel", "0.08", "--no-svc",
+                 "--no-refine", "--json", str(out)]) == 0
+    assert "refinement: off" in capsys.readouterr().out
+    report = json.loads(out.read_text())
+    assert report["refinement"] is None and report["transform"] == report["selection"]["transform"]
+    assert report["timings_s"]["refine"] == 0.0

@@ -156,14 +156,14 @@ def test_baseline_scorers_rank_ground_truth_above_wrong_hypotheses(scorer, rng):
     assert selection.index == 1
 
 
-def test_icp_scorer_keeps_the_hypothesis_and_exposes_the_refined_transform(rng):
+def test_icp_scorer_selects_the_hypothesis_itself_not_its_icp_result(rng):
     source, target, transform_gt, _ = _pair(rng)
     pair_scorer = ICPFitnessScorer(0.10, iterations=10).for_pair(source, target)
     nudged = perturb_transform(transform_gt, 1.0, 0.03, rng)
-    selection = select_hypothesis(nudged[None], pair_scorer, score_threshold=np.inf)
-    np.testing.assert_array_equal(selection.transform, nudged)
-    refined = pair_scorer.refined_transform(nudged)
-    assert np.abs(refined - transform_gt).max() < np.abs(nudged - transform_gt).max()
+    far = perturb_transform(transform_gt, 60.0, 1.0, rng)
+    selection = select_hypothesis(np.stack([far, nudged]), pair_scorer, score_threshold=np.inf)
+    assert selection.index == 1
+    np.testing.assert_array_equal(selection.transform, nudged)  # refining it is the verifier's refinement stage
 
 
 def test_inlier_count_scorer_needs_correspondences():

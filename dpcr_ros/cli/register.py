@@ -3,8 +3,9 @@
     register source.ply target.ply --preset indoor --scorer decision --json verdict.json
 
 Reads .ply / .pcd / .npy / .npz (clouds.load_cloud), runs ``pipeline.Verifier`` (voxel grid, FPFH, matching,
-SC2-PCR, SVC, Algorithm 1 over the chosen scorer) and prints the selected transform (source -> target), its score,
-whether it is accepted, and the seconds spent in each stage. SVC needs the sensor viewpoint of each cloud; this
+SC2-PCR, SVC, Algorithm 1 over the chosen scorer, refinement) and prints the selected hypothesis with its score,
+its ICP refinement with the refined score (``--no-refine`` skips it), the published transform (source -> target)
+and whether it is accepted, and the seconds spent in each stage. SVC needs the sensor viewpoint of each cloud; this
 command assumes each cloud is expressed in its own sensor frame (the 3DMatch fragment / KITTI scan convention:
 sensor at the origin, a pinhole camera looking along +z indoors, a spinning LiDAR outdoors). When that is not true,
 pass ``--no-svc``: an unknown viewpoint must switch SVC off rather than be guessed (ALGORITHMS.md section 3).
@@ -47,6 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--model", type=Path, default=None,
                         help="decision model checkpoint for --scorer decision (default: the shipped model)")
     parser.add_argument("--no-svc", action="store_true", help="switch the sight-view constraint off")
+    parser.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
+                        help="refine the selected hypothesis by coarse-to-fine point-to-plane ICP and re-score it "
+                             "with the same scorer (default: the preset's RefinementConfig.enabled)")
     parser.add_argument("--max-kept", type=int, default=None, metavar="M",
                         help="hypotheses kept after SVC and scored (the paper's m); default: the preset's")
     parser.add_argument("--transform-gt", type=Path, default=None, metavar="FILE",
@@ -69,6 +73,12 @@ def _verifier_config(args: argparse.Namespace):
         changes["features"] = FeatureConfig.for_voxel(args.voxel, config.features.max_correspondences)
     if args.max_kept is not None:
         changes["max_kept"] = args.max_kept
+    if args.voxel is not None or args.refine is not None:
+        from dpcr_ros.refinement import RefinementConfig
+
+        refinement = (RefinementConfig.for_voxel(args.voxel) if args.voxel is not None else config.refinement)
+        changes["refinement"] = dataclasses.replace(
+            refinement, enabled=config.refinement.enabled if args.refine is None else args.refine)
     if args.scorer != "decision":
         # Rule-based scores are not calibrated probabilities: score all m, take the best (ARCHITECTURE.md).
         changes["score_threshold"] = math.inf
@@ -132,8 +142,12 @@ def run(args: argparse.Namespace) -> dict:
         "svc": config.use_svc and source_viewpoint is not None,
         "points": {"source": int(len(source)), "target": int(len(target))},
         "selected_index": index,
-        "transform": None if selection.transform is None else np.asarray(selection.transform).tolist(),
-        "score": None if not math.isfinite(selection.score) else float(selection.score),
+        # the published transform and score: the refinement's when it was published, else the selection's
+        "transform": None if verdict.transform is None else np.asarray(verdict.transform).tolist(),
+        "score": _number(verdict.score),
+        "selection": {"transform": None if selection.transform is None else np.asarray(selection.transform).tolist(),
+                      "score": _number(selection.score)},
+        "refinement": _refinement_report(verdict.refinement),
         # The accept threshold is a calibrated probability: it means something for the decision model only.
         "accepted": bool(verdict.accepted) if args.scorer == "decision" else None,
         "inlier_count": (None if index is None or verdict.inlier_counts is None
@@ -145,15 +159,37 @@ def run(args: argparse.Namespace) -> dict:
     if args.transform_gt is not None and selection.transform is not None:
         from dpcr_ros.geometry import transform_errors
 
-        re_deg, te_m = transform_errors(selection.transform, _load_transform(args.transform_gt))
-        report["re_deg"], report["te_m"] = float(re_deg), float(te_m)
+        transform_gt = _load_transform(args.transform_gt)
+        for part, transform in ((report, verdict.transform), (report["selection"], selection.transform),
+                                (report["refinement"], None if verdict.refinement is None
+                                 else verdict.refinement.transform)):
+            if transform is not None:
+                re_deg, te_m = transform_errors(transform, transform_gt)
+                part["re_deg"], part["te_m"] = float(re_deg), float(te_m)
     return report
+
+
+def _number(value: float) -> float | None:
+    return None if not math.isfinite(value) else float(value)
+
+
+def _refinement_report(refinement) -> dict | None:
+    if refinement is None:
+        return None
+    return {"transform": np.asarray(refinement.transform).tolist(), "score": _number(refinement.score),
+            "published": bool(refinement.published), "fitness": float(refinement.fitness),
+            "inlier_rmse_m": float(refinement.inlier_rmse_m), "correction_deg": float(refinement.correction_deg),
+            "correction_m": float(refinement.correction_m), "seconds": float(refinement.seconds)}
 
 
 def _decision_text(accepted: bool | None) -> str:
     if accepted is None:
         return "no accept decision (the score of a rule-based scorer is not calibrated)"
     return "ACCEPTED" if accepted else "REJECTED (score below the accept threshold)"
+
+
+def _errors_text(part: dict) -> str:
+    return f" (RE {part['re_deg']:.3f} deg, TE {100 * part['te_m']:.2f} cm)" if "re_deg" in part else ""
 
 
 def format_report(report: dict) -> str:
@@ -167,9 +203,19 @@ def format_report(report: dict) -> str:
     if report["transform"] is None:
         lines.append("no hypothesis survived: nothing selected")
     else:
+        refinement = report["refinement"]
         lines.append(f"selected hypothesis #{report['selected_index']} (SC2 inliers {report['inlier_count']}), "
-                     f"score {report['score']}, {_decision_text(report['accepted'])}"
+                     f"unrefined score {report['selection']['score']}{_errors_text(report['selection'])}"
                      f"{' (early stop)' if report['early_stopped'] else ''}")
+        if refinement is None:
+            lines.append("refinement: off")
+        else:
+            lines.append(f"refined (ICP): score {refinement['score']}{_errors_text(refinement)}, fitness "
+                         f"{refinement['fitness']:.3f}, inlier RMSE {100 * refinement['inlier_rmse_m']:.2f} cm, moved "
+                         f"{refinement['correction_deg']:.3f} deg / {100 * refinement['correction_m']:.2f} cm, "
+                         f"{'published' if refinement['published'] else 'NOT published (the unrefined one is)'}")
+        published = "refined" if refinement is not None and refinement["published"] else "unrefined"
+        lines.append(f"published: {published}, score {report['score']}, {_decision_text(report['accepted'])}")
         lines.append("transform (source -> target):")
         lines += ["  " + " ".join(f"{value:+.6f}" for value in row) for row in report["transform"]]
     if "re_deg" in report:
