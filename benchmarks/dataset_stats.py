@@ -1,16 +1,20 @@
 """How close is the simulation to real 3DMatch? Statistics of simulated and real pairs side by side; not a test.
 
-    python benchmarks/dataset_stats.py [--sim DIR | --simulate-scenes 4] [--real ../shared/data] [--max-pairs 40]
+    python benchmarks/dataset_stats.py [--sim DIR [DIR ...] | --simulate-scenes 4] [--real ../shared/data]
+        [--real-pairs real_val/manifest.json] [--max-pairs 40] [--min-overlap 0.1]
 
-For each set of pairs: points per fragment at 5 cm, the overlap distribution, the FPFH inlier-ratio distribution
+For each set of pairs (one column each): points per fragment at 5 cm, the surface noise (median distance of a source
+point at 1 cm to the target under the ground truth, over the points within 5 cm of it: the thickness a fused
+fragment's surface or a raw frame's depth noise gives), the overlap distribution, the FPFH inlier-ratio distribution
 (share of correspondences within 10 cm under the ground truth) and SC2's Top-1 / Top-10 / Top-100 RR (RE < 15 deg,
 TE < 30 cm), split into 3DMatch-like pairs (overlap >= 0.3) and 3DLoMatch-like pairs (0.1 - 0.3). Reference
 figures: real redkitchen 1 -> 0 has ~5100 points per fragment at 5 cm and an inlier ratio of ~0.22 at 80 %
 overlap; the paper's 3DLoMatch FPFH pairs mostly have inlier ratios under 5 %.
 
-``--sim`` reads a benchmark written by ``simulate`` (3DMatch layout); ``--simulate-scenes N`` simulates N indoor
-scenes into a temporary folder first. The real set is the RGB-D pairs of ../shared/data (only 3 pairs: a sanity
-anchor, not a distribution).
+``--sim`` reads benchmarks written by ``simulate`` (3DMatch layout; several: a column each); ``--simulate-scenes N``
+simulates N indoor scenes into a temporary folder first. The real set is the RGB-D pairs of ../shared/data (only 3
+pairs: a sanity anchor, not a distribution), split into fused fragments and single frames; ``--real-pairs`` adds
+columns of other real pair manifests (e.g. the low-overlap crops of dpcr_ros.data.real_validation).
 """
 
 from __future__ import annotations
@@ -64,13 +68,26 @@ def pair_statistics(pair: benchmarks.RegistrationPair, rng: np.random.Generator)
     else:
         correct = np.zeros(0, bool)
     return {"name": pair.name, "points": [len(source), len(target)], "overlap": float(overlap),
+            "surface_noise_m": _surface_noise(pair),
             "inlier_ratio": inlier_ratio, "top1": bool(correct[:1].any()), "top10": bool(correct[:10].any()),
             "top100": bool(correct[:100].any()), "hypotheses": len(hypotheses), "seconds": time.perf_counter() - started}
 
 
-def collect(loader, max_pairs: int, seed: int, label: str) -> list[dict]:
-    """Statistics of up to ``max_pairs`` pairs with overlap >= 0.1, drawn evenly over the overlap range."""
-    candidates = [k for k, e in enumerate(loader.entries) if not e.overlap < 0.1]
+def _surface_noise(pair: benchmarks.RegistrationPair) -> float:
+    """Median distance (m) of the source's 1 cm points to the target's under the ground truth, over those within
+    5 cm (the overlap): how thick a surface seen by both clouds is."""
+    from scipy.spatial import cKDTree
+
+    source = transform_points(pair.transform_gt, voxel_downsample(pair.source, 0.01))
+    distances, _ = cKDTree(voxel_downsample(pair.target, 0.01)).query(source, distance_upper_bound=0.05)
+    near = distances[np.isfinite(distances)]
+    return float(np.median(near)) if len(near) else float("nan")
+
+
+def collect(loader, max_pairs: int, seed: int, label: str, min_overlap: float = 0.1) -> list[dict]:
+    """Statistics of up to ``max_pairs`` pairs with overlap >= ``min_overlap``, drawn evenly over the overlap
+    range."""
+    candidates = [k for k, e in enumerate(loader.entries) if not e.overlap < min_overlap]
     if len(candidates) > max_pairs:  # spread over the overlap range rather than taking the first scenes only
         order = sorted(candidates, key=lambda k: loader.entries[k].overlap)
         candidates = [order[int(i)] for i in np.linspace(0, len(order) - 1, max_pairs)]
@@ -95,12 +112,15 @@ def describe(rows: list[dict]) -> dict[str, str]:
     points = [p for row in rows for p in row["points"]]
     overlaps = np.array([row["overlap"] for row in rows])
     cells = {"pairs": str(len(rows)), "points per fragment at 5 cm (p10 / p50 / p90)": _quantiles(points, 0),
+             "surface noise, mm (p10 / p50 / p90)": _quantiles(1000 * np.array([r["surface_noise_m"] for r in rows]),
+                                                              1),
              "overlap (p10 / p50 / p90)": _quantiles(overlaps)}
-    for low, high in ((0.1, 0.3), (0.3, 0.5), (0.5, 0.8), (0.8, 1.01)):
-        cells[f"  share of pairs with overlap {low:.1f} - {min(high, 1.0):.1f}"] = \
+    for low, high in ((0.05, 0.1), (0.1, 0.3), (0.3, 0.5), (0.5, 0.8), (0.8, 1.01)):
+        cells[f"  share of pairs with overlap {low:.2f} - {min(high, 1.0):.2f}"] = \
             f"{np.mean((overlaps >= low) & (overlaps < high)):.0%}" if len(rows) else "-"
     for band, short, (low, high) in (("3DMatch-like (overlap >= 0.3)", "3DMatch-like", (0.3, 1.01)),
-                                     ("3DLoMatch-like (overlap 0.1 - 0.3)", "3DLoMatch-like", (0.1, 0.3))):
+                                     ("3DLoMatch-like (overlap 0.1 - 0.3)", "3DLoMatch-like", (0.1, 0.3)),
+                                     ("very low overlap (0.05 - 0.1)", "0.05 - 0.1", (0.05, 0.1))):
         selected = [row for row in rows if low <= row["overlap"] < high]
         ratios = np.array([row["inlier_ratio"] for row in selected])
         cells[f"{band}: pairs"] = str(len(selected))
@@ -114,34 +134,47 @@ def describe(rows: list[dict]) -> dict[str, str]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--sim", type=Path, help="a simulated benchmark (simulate --out DIR)")
+    parser.add_argument("--sim", type=Path, nargs="+", help="simulated benchmarks (simulate --out DIR), a column each")
     parser.add_argument("--simulate-scenes", type=int, default=3, help="else simulate this many scenes first")
     parser.add_argument("--fragments-per-scene", type=int, default=16)
     parser.add_argument("--real", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
+    parser.add_argument("--real-pairs", type=Path, nargs="*", default=[],
+                        help="more real pair manifests (shared/data layout), a column each")
+    parser.add_argument("--min-overlap", type=float, default=0.1, help="pairs below this overlap are left out")
     parser.add_argument("--max-pairs", type=int, default=40, help="simulated pairs measured at most")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
-    sim_root = args.sim
-    if sim_root is None:
+    sim_roots = args.sim
+    if sim_roots is None:
         from dpcr_ros.cli import simulate
 
-        sim_root = Path(tempfile.mkdtemp(prefix="dpcr_sim_"))
+        sim_roots = [Path(tempfile.mkdtemp(prefix="dpcr_sim_"))]
         simulate.main(["--scenes", str(args.simulate_scenes), "--fragments-per-scene",
-                       str(args.fragments_per_scene), "--seed", str(args.seed), "--out", str(sim_root)])
-    simulated = benchmarks.ConcatenatedPairs(benchmarks.three_d_match_scenes(sim_root))
-    columns = {"simulated": describe(collect(simulated, args.max_pairs, args.seed, "simulated"))}
+                       str(args.fragments_per_scene), "--seed", str(args.seed), "--out", str(sim_roots[0])])
+    columns = {}
+    for sim_root in sim_roots:
+        simulated = benchmarks.ConcatenatedPairs(benchmarks.three_d_match_scenes(sim_root))
+        columns[f"sim {sim_root.name}"] = describe(collect(simulated, args.max_pairs, args.seed, sim_root.name,
+                                                           args.min_overlap))
     if (args.real / "manifest.json").is_file():
-        real = benchmarks.SharedSamples(args.real, groups=("3dmatch",))
-        columns["real (shared/data RGB-D)"] = describe(collect(real, 10, args.seed, "real"))
+        for label, group in (("real fragments", "3dmatch_redkitchen"), ("real frames", "3dmatch_rgbd")):
+            real = benchmarks.SharedSamples(args.real, groups=(group,))
+            columns[label] = describe(collect(real, 10, args.seed, label, args.min_overlap))
     else:
-        print(f"no real scans at {args.real}: simulated column only", file=sys.stderr)
+        print(f"no real scans at {args.real}: simulated columns only", file=sys.stderr)
+    for manifest in args.real_pairs:
+        from dpcr_ros.evaluate import load_pairs
+
+        real = benchmarks.PairList([pair for pair in load_pairs(manifest, args.min_overlap)])
+        columns[f"real {manifest.parent.name}"] = describe(collect(real, args.max_pairs, args.seed, manifest.parent.name,
+                                                                   args.min_overlap))
     keys = list(next(iter(columns.values())).keys())
     width = max(len(k) for k in keys) + 2
-    print(f"{'':<{width}}" + "".join(f"{name:>34}" for name in columns))
+    print(f"{'':<{width}}" + "".join(f"{name:>24}" for name in columns))
     for key in keys:
-        print(f"{key:<{width}}" + "".join(f"{column.get(key, '-'):>34}" for column in columns.values()))
-    print(f"(simulated: {sim_root}; RR criterion RE < 15 deg, TE < 30 cm; inliers: residual < 10 cm)")
+        print(f"{key:<{width}}" + "".join(f"{column.get(key, '-'):>24}" for column in columns.values()))
+    print(f"(simulated: {', '.join(map(str, sim_roots))}; RR criterion RE < 15 deg, TE < 30 cm; inliers: residual < 10 cm)")
     return 0
 
 
