@@ -28,6 +28,7 @@ setup(
     entry_points={
         "console_scripts": [
             "verifier_node = dpcr_ros.ros.verifier_node:main",
+            "verifier_lifecycle_node = dpcr_ros.ros.verifier_lifecycle_node:main",
             "train = dpcr_ros.train:main",
             "evaluate = dpcr_ros.evaluate:main",
             "register = dpcr_ros.cli.register:main",

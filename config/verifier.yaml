@@ -39,6 +39,18 @@
     # Seconds between periodic status messages on /diagnostics (inputs, synchroniser drops, model).
     diagnostics_period: 1.0
 
+    log:
+      # Seconds: a repeated warning (pairs dropped from the pending queue or refused for the same reason,
+      # synchroniser drops) is logged at most once per period, with the count held back; /diagnostics counts all.
+      throttle_period: 2.0
+
+    refinement:
+      # Refine the selected hypothesis (coarse-to-fine point-to-plane ICP), score the refined transform with the
+      # same scorer, publish it with its own score; the unrefined selection stays in the diagnostics.
+      enabled: true
+      # The refined transform is published when its score >= the selection's minus this margin.
+      score_margin: 0.0
+
     hypotheses:
       # true: no hypotheses topic; FPFH + SC2 generate them inside the node (a complete global registration node).
       generate: false

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseArray, TransformStamped
+from geometry_msgs.msg import PoseArray, PoseWithCovarianceStamped, TransformStamped
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import PointCloud2
@@ -64,6 +64,8 @@ class Outputs:
     scores: list[list[float]] = field(default_factory=list)
     diagnostics: list = field(default_factory=list)  # DiagnosticStatus of the node
     merged: list[PointCloud2] = field(default_factory=list)
+    selected_poses: list[PoseWithCovarianceStamped] = field(default_factory=list)
+    accepted_poses: list[PoseWithCovarianceStamped] = field(default_factory=list)
 
 
 class Probe(Node):
@@ -87,6 +89,10 @@ class Probe(Node):
         self.create_subscription(Float32MultiArray, "hypothesis_scores",
                                  lambda m: self.out.scores.append(list(m.data)), reliable)
         self.create_subscription(PointCloud2, "merged_cloud", lambda m: self.out.merged.append(m), reliable)
+        self.create_subscription(PoseWithCovarianceStamped, "selected_pose",
+                                 lambda m: self.out.selected_poses.append(m), reliable)
+        self.create_subscription(PoseWithCovarianceStamped, "accepted_pose",
+                                 lambda m: self.out.accepted_poses.append(m), reliable)
         self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, reliable)
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:

@@ -1,4 +1,5 @@
-"""geometry_msgs <-> numpy for the node's inputs and outputs: PoseArray of hypotheses, TransformStamped, stamps.
+"""geometry_msgs <-> numpy for the node's inputs and outputs: PoseArray of hypotheses, TransformStamped,
+PoseWithCovarianceStamped, stamps.
 
 Hypothesis convention (docs/ROS_INTERFACE.md): pose i of the ``hypotheses`` PoseArray maps source-frame points into
 the target frame, p_target = R_i p_source + t_i, with the array in the front end's rank order; the PoseArray's
@@ -11,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from builtin_interfaces.msg import Time as TimeMsg
-from geometry_msgs.msg import Pose, PoseArray, Transform, TransformStamped
+from geometry_msgs.msg import Pose, PoseArray, PoseWithCovarianceStamped, Transform, TransformStamped
 
 from dpcr_ros.errors import InvalidTransformError, NoHypothesesError
 from dpcr_ros.geometry import make_transform, quaternion_to_rotation, rotation_to_quaternion
@@ -93,19 +94,44 @@ def hypotheses_from_pose_array(msg: PoseArray, max_count: int | None = None) -> 
     return HypothesesFromMsg(hypotheses, invalid, normalised, problems)
 
 
+def _transform_to_pose(transform: np.ndarray) -> Pose:
+    pose = Pose()
+    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in transform[:3, 3])
+    q = rotation_to_quaternion(transform[:3, :3])
+    pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = (float(v) for v in q)
+    return pose
+
+
 def pose_array_from_hypotheses(hypotheses: np.ndarray, frame_id: str, stamp: TimeMsg | None = None) -> PoseArray:
     """A PoseArray (frame = target frame) of a (K, 4, 4) hypothesis stack, in its order."""
     msg = PoseArray()
     msg.header.frame_id = frame_id
     if stamp is not None:
         msg.header.stamp = stamp
-    for transform in np.asarray(hypotheses, dtype=np.float64).reshape(-1, 4, 4):
-        pose = Pose()
-        pose.position.x, pose.position.y, pose.position.z = (float(v) for v in transform[:3, 3])
-        q = rotation_to_quaternion(transform[:3, :3])
-        pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = (float(v) for v in q)
-        msg.poses.append(pose)
+    msg.poses = [_transform_to_pose(t) for t in np.asarray(hypotheses, dtype=np.float64).reshape(-1, 4, 4)]
     return msg
+
+
+def pose_with_covariance_to_msg(transform: np.ndarray, covariance: np.ndarray, frame_id: str,
+                                stamp: TimeMsg | None = None) -> PoseWithCovarianceStamped:
+    """PoseWithCovarianceStamped of a 4 x 4 source -> target transform (frame = target) and its 6 x 6 covariance
+    (x, y, z, rot x, rot y, rot z; row-major, as geometry_msgs/PoseWithCovariance has it)."""
+    covariance = np.asarray(covariance, dtype=np.float64)
+    if covariance.shape != (6, 6):
+        raise ValueError(f"a pose covariance is 6 x 6, got shape {covariance.shape}")
+    msg = PoseWithCovarianceStamped()
+    msg.header.frame_id = frame_id
+    if stamp is not None:
+        msg.header.stamp = stamp
+    msg.pose.pose = _transform_to_pose(np.asarray(transform, dtype=np.float64))
+    msg.pose.covariance = covariance.reshape(-1).tolist()
+    return msg
+
+
+def transform_from_pose(pose: Pose) -> np.ndarray:
+    """4 x 4 transform of a geometry_msgs Pose; raises InvalidTransformError on NaN or a zero quaternion."""
+    transform, _ = _pose_to_transform(pose)
+    return transform
 
 
 def transform_to_msg(transform: np.ndarray, frame_id: str, child_frame_id: str,

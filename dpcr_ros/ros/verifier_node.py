@@ -24,8 +24,13 @@ baseline name to verify with that baseline instead (diagnostics then say WARN, n
 from __future__ import annotations
 
 import collections
+import contextlib
 import dataclasses
+import functools
 import math
+import os
+import signal
+import sys
 import threading
 import time
 import traceback
@@ -35,20 +40,22 @@ from typing import Any
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import PoseArray, TransformStamped
+from geometry_msgs.msg import PoseArray, PoseWithCovarianceStamped, TransformStamped
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from rclpy.qos_overriding_options import QoSOverridingOptions
+from rclpy.signals import SignalHandlerOptions, install_signal_handlers
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Bool, Float32, Float32MultiArray, MultiArrayDimension
 
 from dpcr_ros.clouds import merge_clouds, voxel_downsample
-from dpcr_ros.errors import DpcrError
+from dpcr_ros.covariance import Fit, fit_of, pose_covariance
+from dpcr_ros.errors import DpcrError, VerificationCancelled
 from dpcr_ros.geometry import make_transform, quaternion_to_rotation, transform_points
-from dpcr_ros.ros.conversions import (format_stamp, hypotheses_from_pose_array, ns_to_stamp, stamp_to_ns,
-                                      transform_to_msg)
+from dpcr_ros.ros.conversions import (format_stamp, hypotheses_from_pose_array, ns_to_stamp,
+                                      pose_with_covariance_to_msg, stamp_to_ns, transform_to_msg)
 from dpcr_ros.ros.pointcloud2 import cloud_from_msg, cloud_to_msg
 from dpcr_ros.ros.sync import Drop, Match, StampSynchronizer
 
@@ -93,6 +100,12 @@ _PARAMETERS: dict[str, tuple[Any, str, Any, bool]] = {
                    "0.30 outdoor)", _float_range(0.0, 10.0), True),
     "scale": (0.0, "Factor applied to the merged cloud before the decision model scores it (paper: 0.4 outdoor); "
               "0 = the checkpoint's own (the scale it was trained at)", _float_range(0.0, 100.0), True),
+    "refinement.enabled": (True, "Refine the selected hypothesis (coarse-to-fine point-to-plane ICP, open3d), score "
+                           "the refined transform with the same scorer and publish it with its own score; the "
+                           "unrefined selection stays in the diagnostics", None, True),
+    "refinement.score_margin": (0.0, "The refined transform is published when its score is at least the "
+                                "selection's minus this (scorer units; the selection is published otherwise)",
+                                _float_range(0.0, 1.0e6), True),
     "svc.enabled": (True, "Run the sight-view constraint (needs both viewpoints; model 'none' switches it off)",
                     None, True),
     "hypotheses.generate": (False, "No hypotheses topic: generate hypotheses with FPFH + SC2 inside the node",
@@ -115,6 +128,9 @@ _PARAMETERS: dict[str, tuple[Any, str, Any, bool]] = {
                              None, False),
     "diagnostics_period": (1.0, "Seconds between periodic input/model status messages on /diagnostics",
                            _float_range(0.05, 3600.0), True),
+    "log.throttle_period": (2.0, "Seconds: a repeated warning (pairs dropped or refused for the same reason, "
+                            "synchroniser drops) is logged at most once per period, with the count of those held "
+                            "back", _float_range(0.0, 3600.0), True),
 }
 for _side in ("source", "target"):
     _PARAMETERS.update({
@@ -135,6 +151,17 @@ for _side in ("source", "target"):
     })
 
 
+# Refusals by kind: one throttled log key and one /diagnostics counter each.
+BAD_INPUT, STALE_STAMP, WORKER_BUSY, NO_MODEL, INTERNAL_ERROR = (
+    "bad_input", "stale_stamp", "worker_busy", "no_model", "internal_error")
+REFUSAL_KINDS = (BAD_INPUT, STALE_STAMP, WORKER_BUSY, NO_MODEL, INTERNAL_ERROR)
+SYNC_DROPS = "sync_drops"
+
+# Seconds a shutdown waits for the running verification to end at its next batch (VerificationCancelled); a
+# verification still inside one long native call after that is left behind and the process exits 0 without it.
+SHUTDOWN_GRACE_S = 0.6
+
+
 @dataclass
 class _Pair:
     """A synchronised set waiting for the worker."""
@@ -143,70 +170,75 @@ class _Pair:
     received_s: float  # time.monotonic() when the set completed
 
 
-class VerifierNode(Node):
-    """The verifier node; see the module docstring. ``kwargs`` go to rclpy's Node (parameter_overrides, ...)."""
+class WarningThrottle:
+    """At most one log line per key and ``period_s``; the lines held back are counted and named in the next line
+    of that key (or by ``flush`` once the period is over), so a flood of drops is a few lines with counts."""
 
-    def __init__(self, **kwargs) -> None:
-        super().__init__(NODE_NAME, **kwargs)
+    def __init__(self, period_s: float):
+        self.period_s = float(period_s)
+        self._last_logged_s: dict[str, float] = {}
+        self._held = collections.Counter()
+        self.held_total = 0
+
+    def admit(self, key: str, now_s: float) -> int | None:
+        """None when this line is to be held back (it is counted), else the count held back since the last line."""
+        last = self._last_logged_s.get(key)
+        if last is not None and now_s - last < self.period_s:
+            self._held[key] += 1
+            self.held_total += 1
+            return None
+        self._last_logged_s[key] = now_s
+        return self._held.pop(key, 0)
+
+    def flush(self, now_s: float) -> list[tuple[str, int]]:
+        """(key, count) of the lines held back whose period is over; they count as logged now."""
+        due = [(key, count) for key, count in self._held.items() if now_s - self._last_logged_s[key] >= self.period_s]
+        for key, _ in due:
+            del self._held[key]
+            self._last_logged_s[key] = now_s
+        return due
+
+
+class _VerifierServer:
+    """What verifier_node does, for a host that is an rclpy Node (VerifierNode) or a LifecycleNode
+    (verifier_lifecycle_node.VerifierLifecycleNode): parameters, configuration, inputs, worker, outputs.
+
+    The host calls ``_init_server`` once, then ``_configure`` (parameters -> configuration, model loaded and warmed),
+    ``_create_outputs``, ``_start`` (subscriptions, status timer, worker) and, to undo them, ``_stop``,
+    ``_destroy_outputs``."""
+
+    _lifecycle = False  # a lifecycle host: configure-time parameters may be set while unconfigured
+
+    def _init_server(self) -> None:
         self._declare_parameters()
         self._lock = threading.Lock()
+        self._wakeup = threading.Condition(self._lock)
+        self._cancel = threading.Event()  # set: the running verification stops at its next batch
+        self._worker: threading.Thread | None = None
+        self._inputs: list = []
+        self._outputs: dict[str, Any] = {}
+        self._status_timer = None
+        self._configured = False
+        self._reset_counters()
+        self._throttle = WarningThrottle(float(self._param("log.throttle_period")))
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+    def _reset_counters(self) -> None:
         self._consecutive_rejections = 0
         self._pairs_verified = 0
-        self._pairs_refused = 0
-        self._pending_dropped = 0
+        self._pairs_cancelled = 0
+        self._refusals = dict.fromkeys(REFUSAL_KINDS, 0)
         self._last_sync_drops: list[str] = []
         self._target_cache: tuple[int, np.ndarray] | None = None  # (id of latched msg, points)
-        self._startup_problems: list[tuple[int, str]] = []
-
-        self._preset = self._choice("preset", ("indoor", "outdoor"))
-        self._config = self._make_config()
-        self._source_viewpoint, self._target_viewpoint = self._viewpoint("source"), self._viewpoint("target")
-        self._scorer, self._scorer_name, self._scorer_error = self._make_scorer()
-        self._generate = bool(self._param("hypotheses.generate"))
-        self._max_poses = int(self._param("hypotheses.max_count"))
-        self._expected_frames = {SOURCE: self._param("frames.source"), TARGET: self._param("frames.target")}
-
-        latched = TARGET if self._param("target.latched") else None
-        streams = (SOURCE, TARGET) if self._generate else (SOURCE, TARGET, HYPOTHESES)
-        self._sync = StampSynchronizer(streams, slop_ns=int(round(self._param("sync.slop") * 1e9)),
-                                       queue_size=int(self._param("sync.queue_size")), latched=latched)
         self._pending: collections.deque[_Pair] = collections.deque()
-        self._pending_size = int(self._param("pending_queue_size"))
-        self._wakeup = threading.Condition(self._lock)
-        self._stopping = False
-
-        reliable = QoSProfile(depth=10)
-        self._pub_transform = self.create_publisher(TransformStamped, "selected_transform", reliable)
-        self._pub_confidence = self.create_publisher(Float32, "confidence", reliable)
-        self._pub_accepted = self.create_publisher(Bool, "accepted", reliable)
-        self._pub_scores = self.create_publisher(Float32MultiArray, "hypothesis_scores", reliable)
-        self._pub_merged = self.create_publisher(PointCloud2, "merged_cloud", reliable)
-        self._pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", reliable)
-
-        overrides = QoSOverridingOptions.with_default_policies()
-        self.create_subscription(PointCloud2, "source_cloud", lambda m: self._on_input(SOURCE, m),
-                                 qos_profile_sensor_data, qos_overriding_options=overrides)
-        self.create_subscription(PointCloud2, "target_cloud", lambda m: self._on_input(TARGET, m),
-                                 qos_profile_sensor_data, qos_overriding_options=overrides)
-        if not self._generate:
-            self.create_subscription(PoseArray, "hypotheses", lambda m: self._on_input(HYPOTHESES, m),
-                                     qos_profile_sensor_data, qos_overriding_options=overrides)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
-        self._diagnostics_timer = self.create_timer(float(self._param("diagnostics_period")), self._publish_status)
-
-        self._worker = threading.Thread(target=self._work, name="verifier_worker", daemon=True)
-        self._worker.start()
-        mode = "generating hypotheses (FPFH + SC2)" if self._generate else "verifying hypotheses from 'hypotheses'"
-        self.get_logger().info(
-            f"ready: scorer {self._scorer_name}, preset {self._preset}, voxel {self._config.features.voxel_m} m, "
-            f"m = {self._config.max_kept}, SVC {'on' if self._svc_active() else 'off'}, {mode}, "
-            f"target {'latched' if latched else 'synchronised'}")
+        self._in_progress: tuple[int, float] | None = None  # (stamp ns, time.monotonic() at start) of the pair
 
     # -- parameters --------------------------------------------------------------------------------------------
 
     def _declare_parameters(self) -> None:
         for name, (default, description, value_range, read_only) in _PARAMETERS.items():
-            descriptor = ParameterDescriptor(description=description, read_only=read_only)
+            # A lifecycle node takes configure-time parameters while unconfigured (_on_set_parameters checks it).
+            descriptor = ParameterDescriptor(description=description, read_only=read_only and not self._lifecycle)
             if value_range is not None:
                 if isinstance(value_range[0], FloatingPointRange):
                     descriptor.floating_point_range = value_range
@@ -231,18 +263,58 @@ class VerifierNode(Node):
         (self.get_logger().error if level == _ERROR else self.get_logger().warning)(message)
 
     def _on_set_parameters(self, parameters) -> SetParametersResult:
-        # Ranges and read-only flags are checked by rclpy; the run-time ones are read again for every pair.
+        # Ranges (and, on the plain node, read-only flags) are checked by rclpy; run-time ones are read per pair.
+        if self._lifecycle and self._configured:
+            fixed = [p.name for p in parameters if _PARAMETERS.get(p.name, (None, None, None, False))[3]]
+            if fixed:
+                return SetParametersResult(successful=False, reason=(
+                    f"{', '.join(fixed)} can only be set while the node is unconfigured (cleanup first)"))
         return SetParametersResult(successful=True)
+
+    # -- configuration -----------------------------------------------------------------------------------------
+
+    def _configure(self) -> None:
+        """Parameters -> configuration, viewpoints, scorer (the decision model loaded and warmed up), synchroniser.
+        Problems land in ``_startup_problems`` (level, message)."""
+        self._startup_problems: list[tuple[int, str]] = []
+        self._reset_counters()
+        self._throttle = WarningThrottle(float(self._param("log.throttle_period")))
+        self._preset = self._choice("preset", ("indoor", "outdoor"))
+        self._config = self._make_config()
+        self._source_viewpoint, self._target_viewpoint = self._viewpoint("source"), self._viewpoint("target")
+        self._scorer, self._scorer_name, self._scorer_error = self._make_scorer()
+        self._generate = bool(self._param("hypotheses.generate"))
+        self._max_poses = int(self._param("hypotheses.max_count"))
+        self._expected_frames = {SOURCE: self._param("frames.source"), TARGET: self._param("frames.target")}
+        latched = TARGET if self._param("target.latched") else None
+        streams = (SOURCE, TARGET) if self._generate else (SOURCE, TARGET, HYPOTHESES)
+        self._sync = StampSynchronizer(streams, slop_ns=int(round(self._param("sync.slop") * 1e9)),
+                                       queue_size=int(self._param("sync.queue_size")), latched=latched)
+        self._pending_size = int(self._param("pending_queue_size"))
+        self._configured = True
+
+    def _summary(self) -> str:
+        mode = "generating hypotheses (FPFH + SC2)" if self._generate else "verifying hypotheses from 'hypotheses'"
+        return (f"scorer {self._scorer_name}, preset {self._preset}, voxel {self._config.features.voxel_m} m, "
+                f"m = {self._config.max_kept}, SVC {'on' if self._svc_active() else 'off'}, {mode}, "
+                f"target {'latched' if self._sync.latched else 'synchronised'}")
 
     def _make_config(self):
         from dpcr_ros.features import FeatureConfig
         from dpcr_ros.pipeline import VerifierConfig
 
         config = VerifierConfig.outdoor() if self._preset == "outdoor" else VerifierConfig.indoor()
+        from dpcr_ros.refinement import RefinementConfig
+
         voxel = float(self._param("voxel_size"))
+        refinement = config.refinement
         if voxel > 0:
             config = dataclasses.replace(
                 config, features=FeatureConfig.for_voxel(voxel, config.features.max_correspondences))
+            refinement = RefinementConfig.for_voxel(voxel)
+        config = dataclasses.replace(config, refinement=dataclasses.replace(
+            refinement, enabled=bool(self._param("refinement.enabled")),
+            score_margin=float(self._param("refinement.score_margin"))))
         device = self._choice("device", ("cpu", "cuda"))
         if device == "cuda":
             import torch
@@ -303,7 +375,7 @@ class VerifierNode(Node):
             if fallback:
                 message += f" (fallback_scorer {fallback!r} is not one of {list(BASELINES)})"
             self._startup_problem(_ERROR, message + "; every pair will be refused until the node is restarted "
-                                  "with a valid model_path or a fallback_scorer")
+                                  "(or cleaned up and configured again) with a valid model_path or a fallback_scorer")
             return None, "decision", message
 
     def _baseline(self, name: str):
@@ -316,21 +388,79 @@ class VerifierNode(Node):
             return ICPFitnessScorer(max_correspondence_m=2.0 * voxel)
         return ChamferScorer(truncation_m=2.0 * voxel)
 
+    # -- start / stop ------------------------------------------------------------------------------------------
+
+    def _create_outputs(self, create_publisher) -> None:
+        """Publishers, made with ``create_publisher`` (the node's, or a lifecycle node's create_lifecycle_publisher)."""
+        reliable = QoSProfile(depth=10)
+        for name, msg_type, topic in (
+                ("transform", TransformStamped, "selected_transform"),
+                ("selected_pose", PoseWithCovarianceStamped, "selected_pose"),
+                ("accepted_pose", PoseWithCovarianceStamped, "accepted_pose"),
+                ("confidence", Float32, "confidence"), ("accepted", Bool, "accepted"),
+                ("scores", Float32MultiArray, "hypothesis_scores"), ("merged", PointCloud2, "merged_cloud"),
+                ("diagnostics", DiagnosticArray, "/diagnostics")):
+            self._outputs[name] = create_publisher(msg_type, topic, reliable)
+
+    def _destroy_outputs(self, destroy_publisher) -> None:
+        for publisher in self._outputs.values():
+            destroy_publisher(publisher)
+        self._outputs = {}
+
+    def _start(self) -> None:
+        """Subscriptions, the periodic status and the worker: from here on pairs are verified."""
+        overrides = QoSOverridingOptions.with_default_policies()
+        streams = [(SOURCE, PointCloud2, "source_cloud"), (TARGET, PointCloud2, "target_cloud")]
+        if not self._generate:
+            streams.append((HYPOTHESES, PoseArray, "hypotheses"))
+        self._inputs = [self.create_subscription(msg_type, topic, functools.partial(self._on_input, stream),
+                                                 qos_profile_sensor_data, qos_overriding_options=overrides)
+                        for stream, msg_type, topic in streams]
+        self._status_timer = self.create_timer(float(self._param("diagnostics_period")), self._publish_status)
+        with self._lock:
+            self._pending.clear()
+        self._worker = threading.Thread(target=self._work, args=(self._cancel,), name="verifier_worker",
+                                        daemon=True)
+        self._worker.start()
+
+    def _stop(self, timeout_s: float = SHUTDOWN_GRACE_S) -> bool:
+        """Undo ``_start``: no new input, pending pairs dropped, the running verification cancelled at its next
+        batch. Returns False when the worker was still inside one long call after ``timeout_s`` (it ends by itself
+        once that call returns, and publishes nothing more)."""
+        for subscription in self._inputs:
+            self.destroy_subscription(subscription)
+        self._inputs = []
+        if self._status_timer is not None:
+            self.destroy_timer(self._status_timer)
+            self._status_timer = None
+        worker = self._worker
+        with self._wakeup:
+            self._pending.clear()
+            self._cancel.set()
+            self._wakeup.notify_all()
+        self._cancel = threading.Event()  # the next _start's worker gets a fresh one; the old worker keeps its own
+        self._worker = None
+        if worker is None:
+            return True
+        worker.join(timeout=timeout_s)
+        return not worker.is_alive()
+
     # -- inputs ------------------------------------------------------------------------------------------------
 
     def _on_input(self, stream: str, msg) -> None:
         """Executor thread: only stamps and the synchroniser, so subscriptions stay responsive."""
         stamp_ns = stamp_to_ns(msg.header.stamp)
+        dropped: list[_Pair] = []
         with self._lock:
             matches, drops = self._sync.add(stream, stamp_ns, msg)
             for match in matches:
                 if len(self._pending) >= self._pending_size:
-                    old = self._pending.popleft()
-                    self._pending_dropped += 1
-                    self._refuse(old.match, "worker busy: pair dropped from the pending queue "
-                                 f"(pending_queue_size {self._pending_size})", level=_WARN, locked=True)
+                    dropped.append(self._pending.popleft())
                 self._pending.append(_Pair(match, time.monotonic()))
                 self._wakeup.notify()
+        for old in dropped:
+            self._refuse(old.match, "worker busy: pair dropped from the pending queue "
+                         f"(pending_queue_size {self._pending_size})", WORKER_BUSY, level=_WARN)
         if drops:
             self._report_drops(drops)
 
@@ -338,33 +468,50 @@ class VerifierNode(Node):
         summary = collections.Counter((d.stream, d.reason) for d in drops)
         text = ", ".join(f"{count} {stream} ({reason})" for (stream, reason), count in summary.items())
         self._last_sync_drops = [text] + self._last_sync_drops[:4]
-        self.get_logger().warning(
-            f"synchroniser dropped {text}; stamps within sync.slop={self._sync.slop_ns / 1e9} s are needed "
-            f"(latest dropped stamp {format_stamp(drops[-1].stamp_ns)} s)", throttle_duration_sec=2.0)
+        self._warn(SYNC_DROPS, f"synchroniser dropped {text}; stamps within sync.slop={self._sync.slop_ns / 1e9} s "
+                               f"are needed (latest dropped stamp {format_stamp(drops[-1].stamp_ns)} s)")
+
+    def _warn(self, key: str, message: str, level: int = _WARN) -> None:
+        """A log line through the throttle: the first of its kind at once, then at most one per period, each with
+        the count of those held back."""
+        held = self._throttle.admit(key, time.monotonic())
+        if held is None:
+            return
+        if held:
+            message += f" [{held} more like this in the last {self._throttle.period_s:g} s, not logged]"
+        (self.get_logger().error if level == _ERROR else self.get_logger().warning)(message)
 
     # -- worker ------------------------------------------------------------------------------------------------
 
-    def _work(self) -> None:
+    def _work(self, cancel: threading.Event) -> None:
         while True:
             with self._wakeup:
-                while not self._pending and not self._stopping:
+                while not self._pending and not cancel.is_set():
                     self._wakeup.wait(timeout=0.5)
-                if self._stopping:
+                if cancel.is_set():
                     return
                 pair = self._pending.popleft()
             try:
-                self._verify(pair)
+                self._in_progress = (pair.match.stamp_ns, time.monotonic())
+                self._verify(pair, cancel)
+            except VerificationCancelled:
+                with self._lock:
+                    self._pairs_cancelled += 1
+                self.get_logger().info(f"pair {format_stamp(pair.match.stamp_ns)} s: verification cancelled "
+                                       "(the node is stopping)")
+                return
             except Exception as error:  # noqa: BLE001 - the node outlives any one pair
-                if not self.context.ok():
-                    return  # shutting down (Ctrl-C while a pair was verified): publishers are gone
-                self.get_logger().error(f"internal error on pair {format_stamp(pair.match.stamp_ns)} s: "
-                                        f"{type(error).__name__}: {error}\n{traceback.format_exc()}")
+                if cancel.is_set() or not self.context.ok():
+                    return  # stopping (Ctrl-C while a pair was verified): publishers are gone
                 try:
-                    self._refuse(pair.match, f"internal error: {type(error).__name__}: {error}")
+                    self._refuse(pair.match, f"internal error: {type(error).__name__}: {error}", INTERNAL_ERROR,
+                                 log_detail=traceback.format_exc())
                 except Exception:  # noqa: BLE001
-                    if not self.context.ok():
+                    if cancel.is_set() or not self.context.ok():
                         return
                     raise
+            finally:
+                self._in_progress = None
 
     def _cloud(self, match: Match, stream: str) -> np.ndarray:
         msg = match.items[stream]
@@ -391,20 +538,20 @@ class VerifierNode(Node):
                 raise DpcrError(f"hypotheses are in frame {frame!r} but the target cloud is in {target_frame!r}; "
                                 "poses must map source points into the target frame")
 
-    def _verify(self, pair: _Pair) -> None:
+    def _verify(self, pair: _Pair, cancel: threading.Event) -> None:
         from dpcr_ros.pipeline import Verifier
 
         match = pair.match
         started = time.perf_counter()
         queued_s = time.monotonic() - pair.received_s
         if self._scorer is None:
-            self._refuse(match, self._scorer_error)
+            self._refuse(match, self._scorer_error, NO_MODEL)
             return
         limit = float(self._param("stale_stamp_limit"))
         age_s = (self.get_clock().now().nanoseconds - match.stamp_ns) / 1e9
         if limit > 0 and age_s > limit:
             self._refuse(match, f"stale stamp: the pair is {age_s:.3f} s old, more than stale_stamp_limit "
-                                f"{limit} s", level=_WARN)
+                                f"{limit} s", STALE_STAMP, level=_WARN)
             return
         notes: list[str] = []
         try:
@@ -417,7 +564,7 @@ class VerifierNode(Node):
                 hypotheses = read.hypotheses
                 if read.invalid:
                     notes.append(f"{len(read.invalid)} hypotheses refused ({'; '.join(read.problems)})")
-                    self.get_logger().warning(f"pair {format_stamp(match.stamp_ns)} s: {notes[-1]}")
+                    self._warn(BAD_INPUT, f"pair {format_stamp(match.stamp_ns)} s: {notes[-1]}")
                 if read.normalised:
                     notes.append(f"{len(read.normalised)} non-unit quaternions normalised")
                 if len(match.items[HYPOTHESES].poses) > self._max_poses:
@@ -430,18 +577,30 @@ class VerifierNode(Node):
                 self._config, max_kept=max_kept, accept_threshold=float(self._param("accept_threshold")),
                 # Baseline scores are not probabilities: Algorithm 1's early stop is off for them (selection.py).
                 score_threshold=math.inf if baseline else float(self._param("score_threshold")))
-            verdict = Verifier(config, self._scorer).verify(source, target, hypotheses,
-                                                           self._source_viewpoint, self._target_viewpoint)
+            verdict = Verifier(config, self._scorer).verify(source, target, hypotheses, self._source_viewpoint,
+                                                           self._target_viewpoint, cancel=cancel)
         except DpcrError as error:
-            self._refuse(match, str(error))
+            self._refuse(match, str(error), BAD_INPUT)
             return
+        if cancel.is_set():
+            raise VerificationCancelled("the node stopped while the pair was verified")
         self._publish_verdict(match, verdict, source, target, notes,
                               dict(verdict.timings_s, convert=convert_s, queue=queued_s), started)
 
     # -- outputs -----------------------------------------------------------------------------------------------
 
+    def _covariance(self, verdict, source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, Fit]:
+        """The published transform's covariance from its confidence and its fit on the voxel grid (covariance.py)."""
+        voxel = self._config.features.voxel_m
+        fit = fit_of(voxel_downsample(source, voxel), voxel_downsample(target, voxel), verdict.transform,
+                     max_distance_m=2.0 * voxel)
+        # A baseline's score is not a probability: its covariance is the fit's alone.
+        confidence = verdict.score if self._scorer_name == "decision" else 1.0
+        return pose_covariance(confidence, fit, floor_m=0.5 * voxel), fit
+
     def _publish_verdict(self, match, verdict, source, target, notes, timings_s, started) -> None:
         selection = verdict.selection
+        out = self._outputs
         stamp = ns_to_stamp(match.stamp_ns)
         source_frame = match.items[SOURCE].header.frame_id
         target_frame = match.items[TARGET].header.frame_id
@@ -449,29 +608,35 @@ class VerifierNode(Node):
         scores.layout.dim = [MultiArrayDimension(label="hypotheses", size=len(selection.scores),
                                                  stride=len(selection.scores))]
         scores.data = np.asarray(selection.scores, dtype=np.float32).tolist()
-        self._pub_scores.publish(scores)
-        self._pub_confidence.publish(Float32(data=float(selection.score)))
-        self._pub_accepted.publish(Bool(data=bool(verdict.accepted)))
-        if selection.transform is not None:
+        out["scores"].publish(scores)
+        out["confidence"].publish(Float32(data=float(verdict.score)))
+        out["accepted"].publish(Bool(data=bool(verdict.accepted)))
+        fit = None
+        if verdict.transform is not None:
             if self._param("publish_merged_cloud"):
                 voxel = self._config.features.voxel_m
-                points, tags = merge_clouds(transform_points(selection.transform, voxel_downsample(source, voxel)),
+                points, tags = merge_clouds(transform_points(verdict.transform, voxel_downsample(source, voxel)),
                                             voxel_downsample(target, voxel))
-                self._pub_merged.publish(cloud_to_msg(points, target_frame, stamp, tags))
-            self._pub_transform.publish(transform_to_msg(selection.transform, target_frame, source_frame, stamp))
+                out["merged"].publish(cloud_to_msg(points, target_frame, stamp, tags))
+            covariance, fit = self._covariance(verdict, source, target)
+            pose = pose_with_covariance_to_msg(verdict.transform, covariance, target_frame, stamp)
+            out["selected_pose"].publish(pose)
+            if verdict.accepted:
+                out["accepted_pose"].publish(pose)
+            out["transform"].publish(transform_to_msg(verdict.transform, target_frame, source_frame, stamp))
         with self._lock:
             self._pairs_verified += 1
             self._consecutive_rejections = 0 if verdict.accepted else self._consecutive_rejections + 1
             rejections = self._consecutive_rejections
         total_s = time.perf_counter() - started
         if verdict.accepted:
-            level, message = _OK, f"accepted hypothesis {selection.index} with score {selection.score:.4g}"
+            level, message = _OK, f"accepted hypothesis {selection.index} with score {verdict.score:.4g}"
         elif selection.index is None:
             level, message = _WARN, ("rejected: no hypothesis left to score "
                                      f"({verdict.counts.get('svc_rejected', 0)} removed by SVC, "
                                      f"{verdict.counts.get('invalid', 0)} invalid)")
         else:
-            level, message = _WARN, (f"rejected: best score {selection.score:.4g} < accept_threshold "
+            level, message = _WARN, (f"rejected: best score {verdict.score:.4g} < accept_threshold "
                                      f"{self._param('accept_threshold')}")
         if self._scorer_name.endswith("(fallback)"):
             level = max(level, _WARN)
@@ -481,12 +646,16 @@ class VerifierNode(Node):
         values = {
             "stamp": format_stamp(match.stamp_ns), "source_frame": source_frame, "target_frame": target_frame,
             "scorer": self._scorer_name, "accepted": str(bool(verdict.accepted)),
-            "selected_index": str(selection.index), "best_score": f"{selection.score:.6g}",
+            "selected_index": str(selection.index), "best_score": f"{verdict.score:.6g}",
+            "selection_score": f"{selection.score:.6g}",
             "accept_threshold": str(self._param("accept_threshold")), "early_stopped": str(selection.early_stopped),
             "source_points": str(len(source)), "target_points": str(len(target)),
             "stamp_skew_s": f"{match.skew_ns / 1e9:.9f}", "consecutive_rejections": str(rejections),
             "rejection_reason": "" if verdict.accepted else message,
         }
+        if fit is not None:
+            values.update({"fit_fitness": f"{fit.fitness:.4f}", "fit_rmse_m": f"{fit.rmse_m:.6f}"})
+        values.update(self._refinement_values(verdict))
         values.update({f"count_{key}": str(value) for key, value in verdict.counts.items()})
         values.update({f"latency_{stage}_s": f"{seconds:.6f}" for stage, seconds in timings_s.items()})
         values["latency_node_s"] = f"{total_s:.6f}"
@@ -495,26 +664,36 @@ class VerifierNode(Node):
                                f"({verdict.counts.get('hypotheses', 0)} in, {verdict.counts.get('after_svc', 0)} "
                                f"after SVC, {verdict.counts.get('scored', 0)} scored, {total_s:.3f} s)")
 
-    def _refuse(self, match: Match, reason: str, level: int = _ERROR, locked: bool = False) -> None:
-        """A pair that could not be verified: a log line and a diagnostics status; nothing else is published."""
-        if locked:
-            self._pairs_refused += 1
+    @staticmethod
+    def _refinement_values(verdict) -> dict[str, str]:
+        """Diagnostics of the refinement stage, when it ran: the unrefined selection stays visible beside it."""
+        refinement = getattr(verdict, "refinement", None)
+        if refinement is None or verdict.selection.transform is None:
+            return {}
+        from dpcr_ros.geometry import transform_errors
+
+        correction_deg, correction_m = transform_errors(verdict.selection.transform, refinement.transform)
+        return {"refined": str(verdict.transform is refinement.transform or
+                               np.array_equal(verdict.transform, refinement.transform)),
+                "refined_score": f"{refinement.score:.6g}", "refinement_correction_deg": f"{correction_deg:.4f}",
+                "refinement_correction_m": f"{correction_m:.5f}"}
+
+    def _refuse(self, match: Match, reason: str, kind: str, level: int = _ERROR, log_detail: str = "") -> None:
+        """A pair that could not be verified: a diagnostics status (always) and a log line (throttled per kind);
+        nothing else is published."""
+        with self._lock:
+            self._refusals[kind] += 1
             self._consecutive_rejections += 1
             rejections = self._consecutive_rejections
-        else:
-            with self._lock:
-                self._pairs_refused += 1
-                self._consecutive_rejections += 1
-                rejections = self._consecutive_rejections
         frames = {stream: getattr(getattr(item, "header", None), "frame_id", "") for stream, item in
                   match.items.items()}
         values = {"stamp": format_stamp(match.stamp_ns), "accepted": "False", "rejection_reason": reason,
-                  "consecutive_rejections": str(rejections), "stamp_skew_s": f"{match.skew_ns / 1e9:.9f}",
-                  "scorer": self._scorer_name}
+                  "refusal_kind": kind, "consecutive_rejections": str(rejections),
+                  "stamp_skew_s": f"{match.skew_ns / 1e9:.9f}", "scorer": self._scorer_name}
         values.update({f"{stream}_frame": frame for stream, frame in frames.items()})
         self._publish_diagnostic(level, f"pair refused: {reason}", values)
-        log = self.get_logger().error if level == _ERROR else self.get_logger().warning
-        log(f"pair {format_stamp(match.stamp_ns)} s refused: {reason}")
+        self._warn(kind, f"pair {format_stamp(match.stamp_ns)} s refused: {reason}" +
+                   (f"\n{log_detail}" if log_detail else ""), level=level)
 
     def _publish_diagnostic(self, level: int, message: str, values: dict[str, str], name: str = "verification"):
         status = DiagnosticStatus(level=bytes([level]), name=f"{self.get_name()}: {name}", message=message,
@@ -523,16 +702,29 @@ class VerifierNode(Node):
         array = DiagnosticArray()
         array.header.stamp = self.get_clock().now().to_msg()
         array.status = [status]
-        self._pub_diagnostics.publish(array)
+        self._outputs["diagnostics"].publish(array)
 
     def _publish_status(self) -> None:
-        """Periodic status of the inputs (synchroniser drops, queue) and of the scorer (start-up problems)."""
+        """Periodic status of the inputs (synchroniser drops, queue), the refusals and the scorer (start-up
+        problems); also logs the counts of warnings the throttle held back."""
+        for key, count in self._throttle.flush(time.monotonic()):
+            self.get_logger().warning(f"{count} more {key.replace('_', ' ')} warnings in the last "
+                                      f"{self._throttle.period_s:g} s, not logged")
         with self._lock:
             drops = dict(self._sync.drops)
             pending = self._sync.pending()
-            values = {"pairs_verified": str(self._pairs_verified), "pairs_refused": str(self._pairs_refused),
-                      "pending_pairs": str(len(self._pending)), "pending_dropped": str(self._pending_dropped),
-                      "consecutive_rejections": str(self._consecutive_rejections)}
+            values = {"pairs_verified": str(self._pairs_verified),
+                      "pairs_refused": str(sum(self._refusals.values())),
+                      "pairs_cancelled": str(self._pairs_cancelled),
+                      "pending_pairs": str(len(self._pending)),
+                      "pending_dropped": str(self._refusals[WORKER_BUSY]),
+                      "consecutive_rejections": str(self._consecutive_rejections),
+                      "warnings_not_logged": str(self._throttle.held_total)}
+            in_progress = self._in_progress
+        if in_progress is not None:
+            values["verifying_stamp"] = format_stamp(in_progress[0])
+            values["verifying_for_s"] = f"{time.monotonic() - in_progress[1]:.3f}"
+            values.update({f"refused_{kind}": str(count) for kind, count in self._refusals.items()})
         values.update({f"sync_dropped_{reason}": str(count) for reason, count in drops.items()})
         values.update({f"sync_queued_{stream}": str(count) for stream, count in pending.items()})
         values["scorer"] = self._scorer_name
@@ -545,18 +737,63 @@ class VerifierNode(Node):
             message = "; ".join(text for _, text in self._startup_problems) + "; " + message
         self._publish_diagnostic(level, message, values, name="status")
 
+
+class VerifierNode(_VerifierServer, Node):
+    """The verifier node; see the module docstring. ``kwargs`` go to rclpy's Node (parameter_overrides, ...)."""
+
+    def __init__(self, **kwargs) -> None:
+        Node.__init__(self, NODE_NAME, **kwargs)
+        self._init_server()
+        self._configure()
+        self._create_outputs(self.create_publisher)
+        self._start()
+        self.get_logger().info(f"ready: {self._summary()}")
+
+    def stop(self, timeout_s: float = SHUTDOWN_GRACE_S) -> bool:
+        """Stop verifying (idempotent): see ``_stop``. True when no verification was left running."""
+        return self._stop(timeout_s)
+
     def destroy_node(self) -> None:
-        with self._wakeup:
-            self._stopping = True
-            self._wakeup.notify_all()
-        self._worker.join(timeout=5.0)
+        self.stop()
         super().destroy_node()
 
 
-def main(args: list[str] | None = None) -> None:
-    """Console script ``verifier_node`` (ros2 run dpcr_ros verifier_node --ros-args --params-file ...)."""
-    rclpy.init(args=args)
-    node = VerifierNode()
+@contextlib.contextmanager
+def _signals_interrupt():
+    """SIGINT / SIGTERM raise KeyboardInterrupt in the main thread (between two torch calls, so at once) while the
+    node starts up: loading and warming the model is in the main thread, outside any executor."""
+    previous = {number: signal.getsignal(number) for number in (signal.SIGINT, signal.SIGTERM)}
+
+    def interrupt(number, frame):
+        raise KeyboardInterrupt(signal.Signals(number).name)
+
+    for number in previous:
+        signal.signal(number, interrupt)
+    try:
+        yield
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler if handler is not None else signal.SIG_DFL)
+
+
+def run_node(make_node, args: list[str] | None = None) -> None:
+    """Console-script body: start a node made by ``make_node()``, spin it until SIGINT / SIGTERM or an external
+    shutdown, shut down in order, and end the process with exit code 0.
+
+    Order: the running verification is cancelled (it ends at its next batch, ``node.stop``), then the executor, the
+    node and rclpy. A signal during start-up (model load and warm-up) ends it there. The process then exits at once
+    (os._exit after flushing): tearing down the interpreter's torch and open3d modules takes seconds, and an
+    interpreter torn down under a torch call still running in another thread aborts ("terminate called without an
+    active exception"), which a verification or lifecycle transition inside one long native call would cause."""
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        with _signals_interrupt():
+            node = make_node()
+    except KeyboardInterrupt:
+        rclpy.try_shutdown()
+        _exit_now()
+    # From here rclpy's handlers: they wake the executor, which a Python handler could not do.
+    install_signal_handlers(SignalHandlerOptions.ALL)
     executor = MultiThreadedExecutor(num_threads=2)
     executor.add_node(node)
     try:
@@ -564,10 +801,26 @@ def main(args: list[str] | None = None) -> None:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        executor.shutdown()
-        node.destroy_node()
-        if rclpy.ok():
-            rclpy.try_shutdown()
+        stopped = node.stop()
+        stopped = executor.shutdown(timeout_sec=SHUTDOWN_GRACE_S) and stopped
+        if stopped:
+            node.destroy_node()
+        else:
+            node.get_logger().warning("still busy at shutdown (a verification or transition inside one long call); "
+                                      "exiting without waiting for it")
+        rclpy.try_shutdown()
+        _exit_now()
+
+
+def _exit_now() -> None:
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
+
+
+def main(args: list[str] | None = None) -> None:
+    """Console script ``verifier_node`` (ros2 run dpcr_ros verifier_node --ros-args --params-file ...)."""
+    run_node(VerifierNode, args)
 
 
 if __name__ == "__main__":
