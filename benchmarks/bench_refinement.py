@@ -82,8 +82,9 @@ def real_pairs() -> list[dict]:
             "frames_49": "3dmatch_rgbd/redkitchen_frames_49", "fragment_0": "3dmatch_redkitchen/cloud_bin_0",
             "fragment_1": "3dmatch_redkitchen/cloud_bin_1"}
     clouds = {name: voxel_downsample(load(key), 0.01) for name, key in keys.items()}  # 1 cm: ICP sees 5 cm anyway
+    # (a frame is never paired with fragment 0: it was fused into it, they share measurements)
     combos = [("frames_10", "frames_00"), ("frames_49", "frames_00"), ("frames_49", "frames_10"),
-              ("fragment_1", "fragment_0"), ("fragment_1", "frames_00"), ("frames_49", "fragment_0")]
+              ("fragment_1", "fragment_0"), ("fragment_1", "frames_00")]
     pairs = []
     for source_name, target_name in combos:
         transform_gt = invert_transform(in_00[target_name]) @ in_00[source_name]
@@ -101,15 +102,19 @@ def real_pairs() -> list[dict]:
                                   overlap=overlap))
     for pair in pairs:
         pair["source_viewpoint"] = pair["target_viewpoint"] = Viewpoint.pinhole()
-    return pairs
+    return sorted(pairs, key=lambda pair: pair["overlap"])  # low overlap first: where a verifier earns its keep
 
 
-def sim_pairs(folder: Path) -> list[dict]:
+def listed_pairs(folder: Path, max_overlap: float) -> list[dict]:
+    """The pairs of a folder evaluate --pairs reads (simulate's scenes, real_validation's manifest) of overlap 5 %
+    up to ``max_overlap``, and its false loop closures (no correct hypothesis), false loops first."""
     from dpcr_ros.evaluate import load_pairs
 
-    return [dict(name=p.name, source=p.source, target=p.target, transform_gt=p.transform_gt, overlap=p.overlap,
-                 source_viewpoint=p.source_viewpoint, target_viewpoint=p.target_viewpoint)
-            for p in load_pairs(folder) if p.overlap >= 0.05]
+    pairs = [dict(name=p.name, source=p.source, target=p.target, transform_gt=p.transform_gt, overlap=p.overlap,
+                  source_viewpoint=p.source_viewpoint, target_viewpoint=p.target_viewpoint,
+                  false_loop=getattr(p, "false_loop", False))
+             for p in load_pairs(folder) if getattr(p, "false_loop", False) or 0.05 <= p.overlap <= max_overlap]
+    return sorted(pairs, key=lambda pair: (not pair["false_loop"], pair["overlap"]))
 
 
 def _errors(transform, transform_gt) -> tuple[float, float]:
@@ -120,7 +125,8 @@ def _errors(transform, transform_gt) -> tuple[float, float]:
 def study_pair(pair: dict, scorer, config: VerifierConfig, near: int, rng: np.random.Generator,
                with_sc2: bool) -> list[dict]:
     records = []
-    base = dict(pair=pair["name"], overlap=float(pair["overlap"]))
+    false_loop = bool(pair.get("false_loop", False))
+    base = dict(pair=pair["name"], overlap=float(pair["overlap"]), false_loop=false_loop)
     if with_sc2:
         began = time.perf_counter()
         verdict = Verifier(config, scorer).verify(pair["source"], pair["target"], None, pair["source_viewpoint"],
@@ -132,7 +138,7 @@ def study_pair(pair: dict, scorer, config: VerifierConfig, near: int, rng: np.ra
                                 errors_before=_errors(verdict.selection.transform, pair["transform_gt"]),
                                 errors_after=_errors(r.transform, pair["transform_gt"]), passes_svc=r.published,
                                 refine_s=verdict.timings_s["refine"], pair_s=seconds, fitness=r.fitness))
-    if near:
+    if near and not false_loop:  # a false loop has no ground truth to perturb
         source = voxel_downsample(pair["source"], config.features.voxel_m)
         target = voxel_downsample(pair["target"], config.features.voxel_m)
         pair_scorer = scorer.for_pair(source, target)
@@ -141,12 +147,15 @@ def study_pair(pair: dict, scorer, config: VerifierConfig, near: int, rng: np.ra
                                                  rng.uniform(0.02, 0.6), rng) for _ in range(near)])
         before = pair_scorer.score(hypotheses)
         for hypothesis, score_before in zip(hypotheses, before):
+            cpu_began = time.process_time()
             refinement = refine(source, target, hypothesis, config.refinement, pair_scorer)
+            cpu_s = time.process_time() - cpu_began
             passes = bool(np.asarray(svc.check(refinement.transform[None])[1])[0])
             records.append(dict(base, study="near", score_before=float(score_before), score_after=refinement.score,
                                 errors_before=_errors(hypothesis, pair["transform_gt"]),
                                 errors_after=_errors(refinement.transform, pair["transform_gt"]),
-                                passes_svc=passes, refine_s=refinement.seconds, fitness=refinement.fitness))
+                                passes_svc=passes, refine_s=refinement.seconds, refine_cpu_s=cpu_s,
+                                fitness=refinement.fitness))
     return records
 
 
@@ -155,8 +164,13 @@ def _published(record: dict, margin: float) -> bool:
 
 
 def summary(records: list[dict]) -> str:
+    # records of a first version of this script, which paired frame 49 with fragment 0 (it is fused into it)
+    records = [r for r in records if not (r["pair"].startswith("frames_49") and "->fragment_0" in r["pair"])]
     criterion = RegistrationCriterion()
     ok = lambda errors: errors[0] < criterion.max_re_deg and errors[1] < criterion.max_te_m  # noqa: E731
+    for record in records:  # a false loop has no correct transform
+        if record.get("false_loop"):
+            record["errors_before"] = record["errors_after"] = (float("inf"), float("inf"))
     lines = []
     for study in ("sc2", "near"):
         chosen = [r for r in records if r["study"] == study]
@@ -179,6 +193,8 @@ def summary(records: list[dict]) -> str:
                   "correct accepted | wrong accepted |", "|---|---|---|---|---|---|---|---|"]
         policies = [("unrefined", lambda r: False), ("refined, always", lambda r: True),
                     ("refined if it passes SVC", lambda r: r["passes_svc"])]
+        policies += [(f"refined if score >= before - {m:g} (SVC not asked)",
+                      lambda r, m=m: r["score_after"] >= r["score_before"] - m) for m in MARGINS]
         policies += [(f"refined if SVC and score >= before - {m:g}", lambda r, m=m: _published(r, m)) for m in MARGINS]
         for label, policy in policies:
             published = np.array([policy(r) for r in chosen])
@@ -190,6 +206,14 @@ def summary(records: list[dict]) -> str:
                          f"{(~correct & correct_before).sum()} | {_mean(errors[correct, 0], 2)} | "
                          f"{_mean(100 * errors[correct, 1], 1)} | {(accepted & correct).sum()} / {correct.sum()} | "
                          f"{(accepted & ~correct).sum()} / {(~correct).sum()} |")
+        loops = [r for r in chosen if r.get("false_loop")]
+        if loops:
+            lines.append(f"\nfalse loops: {len(loops)}; selection accepted before refinement "
+                         f"{sum(r['score_before'] >= ACCEPT for r in loops)}, refined accepted (SVC and margin 0.05) "
+                         f"{sum(_published(r, 0.05) and r['score_after'] >= ACCEPT or not _published(r, 0.05) and r['score_before'] >= ACCEPT for r in loops)}"
+                         f", refined accepted (always published) {sum(r['score_after'] >= ACCEPT for r in loops)}; "
+                         f"max score before {max(r['score_before'] for r in loops):.3f}, after "
+                         f"{max(r['score_after'] for r in loops):.3f}")
         lines.append("")
     return "\n".join(lines)
 
@@ -200,12 +224,13 @@ def _mean(values: np.ndarray, digits: int = 3) -> str:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--sim", type=Path, default=None, help="simulated scenes (simulate --out DIR) instead of the "
-                        "real pairs")
+    parser.add_argument("--sim", type=Path, default=None, help="pairs that evaluate --pairs reads instead of the real "
+                        "pairs built here: simulated scenes (simulate --out DIR), a real_validation manifest")
     parser.add_argument("--model", default=None, help="decision model checkpoint (default: the shipped one)")
     parser.add_argument("--near", type=int, default=12, help="perturbed ground truths per pair")
     parser.add_argument("--no-sc2", action="store_true", help="skip the whole-Verifier study")
     parser.add_argument("--max-pairs", type=int, default=0, help="at most this many pairs (0: all)")
+    parser.add_argument("--max-overlap", type=float, default=1.0, help="with --sim: pairs of overlap 5 %% up to this")
     parser.add_argument("--schedule", choices=("default", "wide", "point_to_point"), default="default",
                         help="default: RefinementConfig.indoor(); wide: correspondences within 10, 4, 1.5 voxels; "
                              "point_to_point: the default distances, point-to-point")
@@ -228,7 +253,7 @@ def main() -> int:
                   "point_to_point": RefinementConfig.for_voxel(0.05, point_to_plane=False)}[args.schedule]
     config = dataclasses.replace(VerifierConfig.indoor(), refinement=dataclasses.replace(
         refinement, enabled=True, score_margin=float("inf")))  # always computed; policies applied afterwards
-    pairs = sim_pairs(args.sim) if args.sim is not None else real_pairs()
+    pairs = listed_pairs(args.sim, args.max_overlap) if args.sim is not None else real_pairs()
     if args.max_pairs:
         pairs = pairs[:args.max_pairs]
     overlaps = ", ".join(f"{pair['overlap']:.2f}" for pair in pairs)
@@ -236,8 +261,10 @@ def main() -> int:
     rng = np.random.default_rng(0)
     records = []
     for index, pair in enumerate(pairs):
+        began = time.perf_counter()
         records += study_pair(pair, scorer, config, args.near, rng, not args.no_sc2)
-        print(f"[{index + 1}/{len(pairs)}] {pair['name']} overlap {pair['overlap']:.2f}", flush=True)
+        print(f"[{index + 1}/{len(pairs)}] {pair['name']} overlap {pair['overlap']:.2f} "
+              f"({time.perf_counter() - began:.1f} s)", flush=True)
         if args.out is not None:
             args.out.parent.mkdir(parents=True, exist_ok=True)
             temporary = args.out.with_name(f".{args.out.name}.tmp")
