@@ -126,3 +126,39 @@ def accepted_at_false_accept_rate(scores, labels, max_false_accept_rate: float =
         return 0.0, float("inf")
     best = np.flatnonzero(allowed)[np.argmax(true_accepts[allowed])]
     return float(true_accepts[best] / correct_sorted.size), float(thresholds[best])
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Calibration (ALGORITHMS.md section 9): is a score of 0.8 right 80 % of the time?
+
+CALIBRATION_BINS = 15  # equal-width bins of the score over [0, 1], as in Guo et al. (ICML 2017)
+
+
+def reliability_bins(scores, labels, bins: int = CALIBRATION_BINS) -> dict:
+    """The reliability diagram's data: ``bins`` equal-width bins of the score over [0, 1] (a score of exactly 1
+    falls in the last), per bin the number of hypotheses, their mean score and the fraction of them that is correct
+    (NaN for an empty bin). The score is read as the probability that the hypothesis is correct."""
+    if bins < 1:
+        raise ValueError(f"bins must be >= 1, got {bins}")
+    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+    labels = np.asarray(labels, dtype=bool).reshape(-1)
+    if scores.shape != labels.shape:
+        raise DpcrError(f"{scores.size} scores for {labels.size} labels")
+    if scores.size == 0 or not np.all((scores >= 0) & (scores <= 1)):
+        raise DpcrError("reliability bins need at least one score, every one in [0, 1]")
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    index = np.minimum((scores * bins).astype(np.int64), bins - 1)
+    counts = np.bincount(index, minlength=bins)
+    with np.errstate(invalid="ignore"):
+        mean_score = np.bincount(index, weights=scores, minlength=bins) / counts
+        fraction_correct = np.bincount(index, weights=labels.astype(np.float64), minlength=bins) / counts
+    return {"edges": edges, "counts": counts, "mean_score": mean_score, "fraction_correct": fraction_correct}
+
+
+def expected_calibration_error(scores, labels, bins: int = CALIBRATION_BINS) -> float:
+    """ECE: the bin-weighted mean of |fraction correct - mean score| over ``bins`` equal-width score bins
+    (reliability_bins); 0 for a perfectly calibrated score."""
+    figures = reliability_bins(scores, labels, bins)
+    filled = figures["counts"] > 0
+    gaps = np.abs(figures["fraction_correct"][filled] - figures["mean_score"][filled])
+    return float(np.sum(figures["counts"][filled] * gaps) / figures["counts"].sum())

@@ -12,6 +12,10 @@ target queries against the source's index in the source frame), and each query's
 its nearest ``cap``. This equals building the merged cloud's inputs from scratch with
 :func:`dpcr_ros.kpconv.kpcnn.prepare_merged` (the reference path, test_model.py checks it) because the model defines
 the merged cloud's levels as the union of its parts' own subsamplings (see kpcnn.py).
+
+Calibration (ALGORITHMS.md section 9): a checkpoint may carry a temperature T fitted on held-out simulated scenes
+(``python -m dpcr_ros.calibrate``); the model then gives Score = sigmoid((v_t - v_f) / T), which is softmax(v / T)_t.
+Every score the package emits goes through :meth:`DecisionModel.scores`, so every score is the calibrated one.
 """
 
 from __future__ import annotations
@@ -64,6 +68,67 @@ class DecisionModelConfig:
                    input_features=tuple(values["input_features"]))
 
 
+@dataclass(frozen=True)
+class TemperatureCalibration:
+    """Temperature scaling of the two logits (Guo et al., ICML 2017): Score = sigmoid(margin / T), margin = v_t - v_f.
+
+    T > 1 softens an over-confident model, T = 1 is the identity. Monotone: it changes no ranking and no decision at
+    0.5, only what a score means. Stored in a checkpoint as plain values (``to_dict``), readable with
+    torch.load(weights_only=True)."""
+
+    temperature: float = 1.0
+
+    def __post_init__(self):
+        if not (np.isfinite(self.temperature) and self.temperature > 0):
+            raise ValueError(f"temperature must be a finite number > 0, got {self.temperature}")
+
+    @property
+    def is_identity(self) -> bool:
+        return self.temperature == 1.0
+
+    def scores(self, margins):
+        """Calibrated scores of logit margins v_t - v_f (numpy array or torch tensor, computed in float64)."""
+        if isinstance(margins, torch.Tensor):
+            return torch.sigmoid(margins.double() / self.temperature)
+        return 1.0 / (1.0 + np.exp(-np.asarray(margins, dtype=np.float64) / self.temperature))
+
+    def margins(self, scores) -> np.ndarray:
+        """The logit margins behind calibrated ``scores`` (the inverse of ``scores``; scores are clipped to
+        [1e-15, 1 - 1e-15], i.e. margins within about +-34.5 T)."""
+        scores = np.clip(np.asarray(scores, dtype=np.float64), 1e-15, 1.0 - 1e-15)
+        return self.temperature * np.log(scores / (1.0 - scores))
+
+    def to_dict(self) -> dict:
+        return {"method": "temperature", "temperature": float(self.temperature)}
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "TemperatureCalibration":
+        if values.get("method") != "temperature":
+            raise ValueError(f"unknown calibration method {values.get('method')!r} (this dpcr_ros reads 'temperature')")
+        return cls(float(values["temperature"]))
+
+
+def fit_temperature(margins: np.ndarray, labels: np.ndarray) -> TemperatureCalibration:
+    """The temperature that minimises the negative log-likelihood of ``labels`` (1 = correct) under
+    sigmoid(margin / T): a one-dimensional convex problem in 1 / T, solved over log T in [1e-2, 1e2]."""
+    from scipy.optimize import minimize_scalar
+
+    margins = np.asarray(margins, dtype=np.float64).reshape(-1)
+    labels = np.asarray(labels).reshape(-1) == 1
+    if margins.shape != labels.shape or margins.size == 0 or not np.all(np.isfinite(margins)):
+        raise ValueError("fit_temperature needs finite margins, one per label")
+    if labels.all() or not labels.any():
+        raise ValueError("fit_temperature needs both correct and wrong samples")
+    signed = np.where(labels, margins, -margins)  # NLL = mean log(1 + exp(-signed / T))
+
+    def nll(log_temperature: float) -> float:
+        return float(np.mean(np.logaddexp(0.0, -signed / np.exp(log_temperature))))
+
+    result = minimize_scalar(nll, bounds=(np.log(1e-2), np.log(1e2)), method="bounded",
+                             options={"xatol": 1e-6})
+    return TemperatureCalibration(float(np.exp(result.x)))
+
+
 def class_targets(labels: torch.Tensor) -> torch.Tensor:
     """Dataset labels (1 = correct) -> class indices of the logits (0 = correct)."""
     return torch.where(labels == 1, CORRECT_CLASS, 1 - CORRECT_CLASS)
@@ -72,19 +137,26 @@ def class_targets(labels: torch.Tensor) -> torch.Tensor:
 class DecisionModel(nn.Module):
     """The KPCNN classifier of merged clouds plus its config."""
 
-    def __init__(self, config: DecisionModelConfig | None = None):
+    def __init__(self, config: DecisionModelConfig | None = None, calibration: TemperatureCalibration | None = None):
         super().__init__()
         self.config = config or DecisionModelConfig()
         self.network = KPCNN(self.config.network)
+        self.calibration = calibration or TemperatureCalibration()  # identity unless a checkpoint carries one
 
     def forward(self, batch: KPCNNBatch) -> torch.Tensor:
         """Two logits (v_t, v_f) per merged cloud of the batch."""
         return self.network(batch)
 
     @torch.no_grad()
+    def margins(self, batch: KPCNNBatch) -> torch.Tensor:
+        """Logit margin v_t - v_f per merged cloud (uncalibrated softmax(v)_t = sigmoid(margin))."""
+        logits = self.network(batch)
+        return logits[:, CORRECT_CLASS] - logits[:, 1 - CORRECT_CLASS]
+
+    @torch.no_grad()
     def scores(self, batch: KPCNNBatch) -> torch.Tensor:
-        """Score = softmax(v)_t per merged cloud, in [0, 1]."""
-        return torch.softmax(self.network(batch), dim=1)[:, CORRECT_CLASS]
+        """Score = softmax(v / T)_t per merged cloud, in [0, 1] (T = the checkpoint's temperature, else 1)."""
+        return self.calibration.scores(self.margins(batch))
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -103,7 +175,6 @@ def save_checkpoint(path: str | os.PathLike, model: DecisionModel, training_data
     ``extra`` holds anything else that torch.load(weights_only=True) can read back (train.py stores its optimiser,
     scheduler, iteration and RNG state there for resuming).
     """
-    path = Path(path)
     network = model.config.network
     payload = {
         "format": CHECKPOINT_FORMAT,
@@ -120,6 +191,14 @@ def save_checkpoint(path: str | os.PathLike, model: DecisionModel, training_data
         "state_dict": {key: value.detach().cpu() for key, value in model.state_dict().items()},
         "extra": dict(extra or {}),
     }
+    if not model.calibration.is_identity:
+        payload["calibration"] = model.calibration.to_dict()
+    write_payload(path, payload)
+
+
+def write_payload(path: str | os.PathLike, payload: dict) -> None:
+    """Write a checkpoint payload atomically (temp file + fsync + os.replace)."""
+    path = Path(path)
     buffer = io.BytesIO()
     torch.save(payload, buffer)
     temporary = path.with_name(f".{path.name}.tmp")
@@ -158,7 +237,12 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
         config = DecisionModelConfig.from_dict(payload["config"])
     except (KeyError, TypeError, ValueError) as error:
         raise CheckpointError(f"checkpoint {path} has an invalid model config: {error}") from error
-    model = DecisionModel(config)
+    try:
+        calibration = (TemperatureCalibration.from_dict(dict(payload["calibration"])) if "calibration" in payload
+                       else TemperatureCalibration())
+    except (KeyError, TypeError, ValueError) as error:
+        raise CheckpointError(f"checkpoint {path} has an invalid calibration: {error}") from error
+    model = DecisionModel(config, calibration)
     expected = model.state_dict()
     stored = payload["state_dict"]
     missing = sorted(set(expected) - set(stored))
@@ -368,6 +452,7 @@ def load_decision_model(path: str | os.PathLike | None = None, device: str | tor
     path = Path(path) if path is not None else default_model_path()
     model, payload = load_checkpoint(path, device)
     metadata = {key: payload.get(key) for key in ("package_version", "training_data", "validation_metrics",
-                                                   "first_cell_m", "scale", "neighbour_caps")}
+                                                   "first_cell_m", "scale", "neighbour_caps", "calibration",
+                                                   "accept_threshold")}
     metadata["path"] = str(path)
     return DecisionScorer(model, device, batch_size, metadata)

@@ -54,6 +54,7 @@ class RegistrationPair:
     overlap: float = float("nan")
     source_viewpoint: object | None = None
     target_viewpoint: object | None = None
+    false_loop: bool = False  # the clouds do not overlap at all: no hypothesis is correct, accepting one is a false loop
 
 
 @dataclass(frozen=True)
