@@ -8,7 +8,9 @@ histogram per class and a precision-recall curve; written as report.md, report.j
 precision_recall.png. Registration pairs: one SC2 hypothesis list per pair (dpcr_ros.pipeline.Verifier), then every
 scorer (decision model, inlier count, ICP fitness, Chamfer) selects from the same list; RR, mean RE / TE of the
 successful pairs, Top-m RR, time per pair and the pooled decision figures of dpcr_ros.metrics (ROC-AUC, share of
-correct hypotheses accepted at 1 % false accepts), in one table.
+correct hypotheses accepted at 1 % false accepts), in one table. With ``--refine``, the decision model's choice is
+also refined (dpcr_ros.refinement) and re-scored, and its row "<model> + refinement" (RR, RE / TE, accepts) stands
+beside the unrefined one.
 """
 
 from __future__ import annotations
@@ -25,10 +27,13 @@ import numpy as np
 import torch
 
 from dpcr_ros.errors import CheckpointError, DatasetError, DpcrError
+from dpcr_ros.metrics import CALIBRATION_BINS
 from dpcr_ros.model import DecisionScorer, load_checkpoint
 
 THRESHOLD = 0.5  # the paper's decision threshold for Table 1 and the confusion matrix (Sec. 4.6)
 ACCEPT_THRESHOLDS = (0.5, 0.8, 0.9, 0.95, 0.98)  # rows of the accept-threshold table of a dataset report
+# a pair (of a layout without a false_loop flag) whose ground-truth overlap is below this is a false loop closure
+FALSE_LOOP_MAX_OVERLAP = 0.01
 # bands of a pair's ground-truth overlap: false loop closures, 3DLoMatch-like, 3DMatch-like
 OVERLAP_BANDS = {"< 0.1": (-np.inf, 0.1), "0.1 - 0.3": (0.1, 0.3), ">= 0.3": (0.3, np.inf)}
 
@@ -58,8 +63,16 @@ def confusion_matrix(scores: np.ndarray, labels: np.ndarray, threshold: float = 
 
 def score_dataset(model, config_payload: dict, data: list[str], split: str, batch_size: int, num_workers: int,
                   device: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Scores, labels, kinds and pair overlaps of a dataset's merged clouds (all, or the checkpoint's own
-    validation split)."""
+    """Scores (the model's calibrated ones), labels, kinds and pair overlaps of a dataset's merged clouds (all, or
+    the checkpoint's own validation split)."""
+    margins, labels, kinds, overlaps = dataset_margins(model, config_payload, data, split, batch_size, num_workers,
+                                                       device)
+    return model.calibration.scores(margins), labels, kinds, overlaps
+
+
+def dataset_margins(model, config_payload: dict, data: list[str], split: str, batch_size: int, num_workers: int,
+                    device: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """As score_dataset, but the logit margins v_t - v_f (what a calibration is fitted to) instead of scores."""
     from dpcr_ros.data.shards import MergedCloudDataset
     from dpcr_ros.kpconv.kpcnn import collate
     from dpcr_ros.train import PreparedDataset, TrainConfig, split_indices, worker_context
@@ -74,11 +87,13 @@ def score_dataset(model, config_payload: dict, data: list[str], split: str, batc
     batches = [indices[s:s + batch_size].tolist() for s in range(0, len(indices), batch_size)]
     loader = torch.utils.data.DataLoader(prepared, batch_sampler=batches, collate_fn=collate,
                                          num_workers=num_workers, multiprocessing_context=worker_context(num_workers))
-    scores, labels = [], []
-    for batch in loader:
-        scores.append(model.scores(batch.to(device)).cpu().numpy())
+    margins, labels = [], []
+    from tqdm import tqdm
+
+    for batch in tqdm(loader, total=len(batches), desc="merged clouds", unit="batch"):
+        margins.append(model.margins(batch.to(device)).double().cpu().numpy())
         labels.append(batch.labels.numpy())
-    return np.concatenate(scores), np.concatenate(labels), dataset.kinds[indices], dataset.overlaps[indices]
+    return np.concatenate(margins), np.concatenate(labels), dataset.kinds[indices], dataset.overlaps[indices]
 
 
 def plot_dataset(scores: np.ndarray, labels: np.ndarray, out: Path) -> None:
@@ -111,6 +126,39 @@ def plot_dataset(scores: np.ndarray, labels: np.ndarray, out: Path) -> None:
     plt.close("all")
 
 
+def plot_reliability(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, title: str) -> None:
+    """Reliability diagram: per score bin (metrics.reliability_bins), the fraction of correct hypotheses against the
+    mean score, one line per named (scores, labels); the diagonal is a perfectly calibrated score."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from dpcr_ros.metrics import expected_calibration_error, reliability_bins
+
+    figure, (axis, counts_axis) = plt.subplots(2, 1, figsize=(5, 6.5), sharex=True,
+                                               gridspec_kw={"height_ratios": [3, 1]})
+    axis.plot([0, 1], [0, 1], color="0.6", linestyle="--", linewidth=1, label="calibrated")
+    for name, (scores, labels) in curves.items():
+        bins = reliability_bins(scores, labels)
+        filled = bins["counts"] > 0
+        line, = axis.plot(bins["mean_score"][filled], bins["fraction_correct"][filled], marker="o", markersize=3,
+                          label=f"{name}: ECE {expected_calibration_error(scores, labels):.3f}")
+        centres = (bins["edges"][:-1] + bins["edges"][1:]) / 2
+        counts_axis.step(centres, np.maximum(bins["counts"], 0.5), where="mid", color=line.get_color())
+    axis.set_ylabel("fraction correct")
+    axis.set_xlim(0, 1)
+    axis.set_ylim(0, 1)
+    axis.set_title(title, fontsize=9)
+    axis.legend(fontsize=7, loc="upper left")
+    counts_axis.set_yscale("log")
+    counts_axis.set_xlabel(f"score ({CALIBRATION_BINS} equal-width bins)")
+    counts_axis.set_ylabel("count")
+    figure.tight_layout()
+    _save_figure(figure, path)
+    plt.close(figure)
+
+
 def _save_figure(figure, path: Path) -> None:
     temporary = path.with_name(f".{path.stem}.tmp.png")
     figure.savefig(temporary, dpi=110)
@@ -138,7 +186,7 @@ def _kind_rows(scores: np.ndarray, labels: np.ndarray, kinds: np.ndarray, overla
 
 
 def dataset_report(scores: np.ndarray, labels: np.ndarray, kinds: np.ndarray | None = None,
-                   overlaps: np.ndarray | None = None) -> dict:
+                   overlaps: np.ndarray | None = None, uncalibrated_scores: np.ndarray | None = None) -> dict:
     from dpcr_ros.metrics import accepted_at_false_accept_rate, roc_auc
     from dpcr_ros.train import table1_metrics
 
@@ -157,6 +205,18 @@ def dataset_report(scores: np.ndarray, labels: np.ndarray, kinds: np.ndarray | N
         for t in ACCEPT_THRESHOLDS]
     if kinds is not None and overlaps is not None:
         report["by_kind"] = _kind_rows(scores, labels, kinds, overlaps)
+    report["calibration"] = calibration_report(scores, labels, uncalibrated_scores)
+    return report
+
+
+def calibration_report(scores: np.ndarray, labels: np.ndarray, uncalibrated_scores: np.ndarray | None = None) -> dict:
+    """ECE and the reliability diagram's bins of the scores (and of the uncalibrated ones, when given)."""
+    from dpcr_ros.metrics import expected_calibration_error, reliability_bins
+
+    report = {"bins": CALIBRATION_BINS, "ece": expected_calibration_error(scores, labels == 1),
+              "reliability": {key: value.tolist() for key, value in reliability_bins(scores, labels == 1).items()}}
+    if uncalibrated_scores is not None:
+        report["ece_uncalibrated"] = expected_calibration_error(uncalibrated_scores, labels == 1)
     return report
 
 
@@ -178,7 +238,18 @@ def dataset_markdown(report: dict, title: str) -> str:
         f"| true correct | {counts[0][0]} | {counts[0][1]} |",
         f"| true wrong | {counts[1][0]} | {counts[1][1]} |", "",
         *_kind_table(report),
-        "![score histogram](scores_histogram.png) ![precision-recall](precision_recall.png)", ""])
+        *_calibration_lines(report),
+        "![score histogram](scores_histogram.png) ![precision-recall](precision_recall.png) "
+        "![reliability](reliability.png)", ""])
+
+
+def _calibration_lines(report: dict) -> list[str]:
+    figures = report.get("calibration")
+    if figures is None:
+        return []
+    before = (f" (uncalibrated: {figures['ece_uncalibrated']:.4f})" if "ece_uncalibrated" in figures else "")
+    return [f"Expected calibration error (|fraction correct - mean score| weighted over {figures['bins']} "
+            f"equal-width score bins): {figures['ece']:.4f}{before}.", ""]
 
 
 def _threshold_table(report: dict) -> list[str]:
@@ -215,8 +286,10 @@ def _false_accept_line(report: dict) -> str:
 
 def load_pairs(path: str | os.PathLike, min_overlap: float = 0.0) -> list:
     """Registration pairs from a manifest.json in the layout of ../shared/data (clouds as .npy, pairs with src,
-    tgt, T_src_to_tgt), or any other layout dpcr_ros.data.benchmarks.load_pairs reads (a 3DMatch scene folder, a
-    root of such scenes). ``min_overlap``: keep pairs with at least this overlap (unknown overlap only at 0)."""
+    tgt, T_src_to_tgt, optionally viewpoints and ``false_loop``, as dpcr_ros.data.real_validation writes), or any
+    other layout dpcr_ros.data.benchmarks.load_pairs reads (a 3DMatch scene folder, a root of such scenes; there a
+    pair of overlap below FALSE_LOOP_MAX_OVERLAP is a false loop). ``min_overlap``: keep pairs with at least this
+    overlap (unknown overlap only at 0)."""
     from dpcr_ros.data import benchmarks
 
     path = Path(path)
@@ -239,9 +312,12 @@ def load_pairs(path: str | os.PathLike, min_overlap: float = 0.0) -> list:
                               for key in ("source_viewpoint", "target_viewpoint")]
                 pairs.append(benchmarks.RegistrationPair(entry["name"], source, target,
                                                          np.array(entry["T_src_to_tgt"], dtype=np.float64),
-                                                         overlap, *viewpoints))
+                                                         overlap, *viewpoints, bool(entry.get("false_loop", False))))
             return pairs
-    return list(benchmarks.load_pairs(path, min_overlap=min_overlap))
+    pairs = list(benchmarks.load_pairs(path, min_overlap=min_overlap))
+    for pair in pairs:  # layouts without a false_loop flag: a pair that does not overlap is a false loop closure
+        pair.false_loop = bool(pair.overlap < FALSE_LOOP_MAX_OVERLAP)  # NaN (unknown) is not
+    return pairs
 
 
 def _algorithm1(selection, threshold: float) -> int | None:
@@ -265,23 +341,38 @@ class _Capturing:
 
     def for_pair(self, source, target, correspondences=None):
         self.clouds = (source, target, correspondences)
-        return self.inner.for_pair(source, target, correspondences)
+        self.pair_scorer = self.inner.for_pair(source, target, correspondences)
+        return self.pair_scorer
 
 
-def evaluate_pairs(decision: DecisionScorer, pairs: list, max_kept: int, use_svc: bool, device: str) -> dict:
-    """Every scorer selects from the same SC2 hypotheses of each pair; returns per-scorer figures."""
+def evaluate_pairs(decision: DecisionScorer, pairs: list, max_kept: int, use_svc: bool, device: str,
+                   refinement=None) -> dict:
+    """Every scorer selects from the same SC2 hypotheses of each pair; returns per-scorer figures. With
+    ``refinement`` (a refinement.RefinementConfig), the decision model's Algorithm 1 choice is also refined and
+    re-scored by the same pair scorer, as pipeline.Verifier does, and reported as its own row
+    ("<model> + refinement": the published transform and score) beside the unrefined one."""
     from dpcr_ros import metrics
     from dpcr_ros.pipeline import Verifier, VerifierConfig
     from dpcr_ros.selection import ChamferScorer, ICPFitnessScorer, InlierCountScorer, select_hypothesis
     from dpcr_ros.svc import SightViewConstraint
 
     config = dataclasses.replace(VerifierConfig.indoor(), max_kept=max_kept, use_svc=use_svc, device=device,
-                                 score_threshold=float("inf"))  # score all m; Algorithm 1 replayed below
+                                 score_threshold=float("inf"),  # score all m; Algorithm 1 replayed below
+                                 refinement=dataclasses.replace(VerifierConfig.indoor().refinement, enabled=False))
+    refined_name = f"{decision.name} + refinement" if refinement is not None else None
     scorers = [decision, InlierCountScorer(), ICPFitnessScorer(), ChamferScorer()]
     criterion = metrics.RegistrationCriterion()
-    results = {scorer.name: {"transforms": [], "seconds": [], "scores": [], "labels": []} for scorer in scorers}
+    # a calibrated model is also reported as it was before calibration, from the same scores (no second scoring)
+    calibrated = not decision.model.calibration.is_identity
+    uncalibrated = f"{decision.name} (uncalibrated)" if calibrated else None
+    decision_names = {decision.name, uncalibrated} - {None}
+    names = ([scorer.name for scorer in scorers] + ([uncalibrated] if calibrated else [])
+             + ([refined_name] if refined_name else []))
+    results = {name: {"transforms": [], "seconds": [], "scores": [], "labels": [], "selected": []} for name in names}
     hypotheses_per_pair, front_end_s = [], []
-    for pair in pairs:
+    from tqdm import tqdm
+
+    for pair in tqdm(pairs, desc="pairs", unit="pair"):
         # the decision model's run makes the pair's hypotheses (FPFH + SC2) and keeps what for_pair was given
         capture = _Capturing(decision)
         verdict = Verifier(config, capture).verify(pair.source, pair.target, None, pair.source_viewpoint,
@@ -299,20 +390,54 @@ def evaluate_pairs(decision: DecisionScorer, pairs: list, max_kept: int, use_svc
             selection = select_hypothesis(hypotheses, scorer.for_pair(*capture.clouds), svc, max_kept,
                                           float("inf"))
             selections[scorer.name] = (selection, time.perf_counter() - began)
+        if uncalibrated is not None:  # the same model's scores before its calibration (monotone: same ranking)
+            selection = verdict.selection
+            scores = np.full(len(selection.scores), np.nan)
+            scored = np.isfinite(selection.scores)
+            scores[scored] = 1.0 / (1.0 + np.exp(-decision.model.calibration.margins(selection.scores[scored])))
+            selections[uncalibrated] = (dataclasses.replace(selection, scores=scores), selections[decision.name][1])
+        if refined_name is not None:
+            _refine_choice(results[refined_name], verdict, capture, hypotheses, pair, refinement, criterion,
+                           selections[decision.name][1], config.use_svc)
         for name, (selection, seconds) in selections.items():
-            chosen = (_algorithm1(selection, VerifierConfig.indoor().score_threshold) if name == decision.name
+            chosen = (_algorithm1(selection, VerifierConfig.indoor().score_threshold) if name in decision_names
                       else selection.index)
             entry = results[name]
             entry["transforms"].append(None if chosen is None else hypotheses[chosen])
             entry["seconds"].append(seconds)
             scored = np.isfinite(selection.scores)
             entry["scores"].append(selection.scores[scored])
-            entry["labels"].append(criterion.labels(hypotheses[scored], pair.transform_gt))
-    transforms_gt = [pair.transform_gt for pair in pairs]
-    report = {"pairs": len(pairs), "criterion": criterion.describe(), "max_kept": max_kept, "svc": use_svc,
-              "top_m_rr": metrics.top_m_recall(hypotheses_per_pair, transforms_gt, max_kept, criterion),
+            # a false loop has no correct hypothesis: whatever is accepted of it is a false accept
+            labels = (np.zeros(int(scored.sum()), bool) if getattr(pair, "false_loop", False)
+                      else criterion.labels(hypotheses[scored], pair.transform_gt))
+            entry["labels"].append(labels)
+            entry["selected"].append({"score": float("nan") if chosen is None else float(selection.scores[chosen]),
+                                      "correct": chosen is not None and not getattr(pair, "false_loop", False)
+                                      and bool(criterion.labels(hypotheses[chosen][None], pair.transform_gt)[0])})
+    # RR and Top-m RR over the pairs that overlap; false loops are counted by what is accepted of them
+    real = [k for k, pair in enumerate(pairs) if not getattr(pair, "false_loop", False)]
+    transforms_gt = [pairs[k].transform_gt for k in real]
+    overlaps = np.array([pairs[k].overlap for k in real])
+    report = {"pairs": len(pairs), "false_loops": len(pairs) - len(real), "criterion": criterion.describe(),
+              "max_kept": max_kept, "svc": use_svc,
+              "top_m_rr": metrics.top_m_recall([hypotheses_per_pair[k] for k in real], transforms_gt, max_kept,
+                                               criterion) if real else float("nan"),
+              # SC2's first hypothesis (the front end's own choice, before SVC)
+              "sc2_first_rr": float(np.mean([len(hypotheses_per_pair[k]) > 0 and bool(criterion.labels(
+                  hypotheses_per_pair[k][:1], pairs[k].transform_gt)[0]) for k in real])) if real else float("nan"),
               "front_end_s_per_pair": float(np.mean(front_end_s)), "scorers": {}}
+    accept_thresholds = {decision.name: float(decision.metadata.get("accept_threshold") or
+                                              VerifierConfig().accept_threshold)}
+    if calibrated:
+        accept_thresholds[uncalibrated] = VerifierConfig().accept_threshold
+    if refined_name is not None:
+        accept_thresholds[refined_name] = accept_thresholds[decision.name]
+        report["refinement"] = _refinement_counts(results[decision.name], results[refined_name], refinement)
     for name, entry in results.items():
+        if name in accept_thresholds:
+            report["scorers"].setdefault(name, {}).update(_accept_figures(
+                entry, real, overlaps, accept_thresholds[name], len(pairs)))
+        entry["transforms"] = [entry["transforms"][k] for k in real]
         re_deg, te_m = metrics.registration_errors(entry["transforms"], transforms_gt)
         mean_re, mean_te = metrics.mean_errors_of_successes(re_deg, te_m, criterion)
         figures = {"rr": metrics.registration_recall(re_deg, te_m, criterion), "mean_re_deg": mean_re,
@@ -323,15 +448,87 @@ def evaluate_pairs(decision: DecisionScorer, pairs: list, max_kept: int, use_svc
             figures["accepted_at_1pct_false_accepts"] = metrics.accepted_at_false_accept_rate(scores, labels)[0]
         except DpcrError:  # pooled hypotheses all correct or all wrong: no ROC figures
             figures["pooled_roc_auc"] = figures["accepted_at_1pct_false_accepts"] = float("nan")
-        report["scorers"][name] = figures
+        if name in decision_names and len(scores):  # probabilities: how well calibrated, pooled
+            figures["ece"] = metrics.expected_calibration_error(scores, labels)
+            figures["reliability"] = {key: value.tolist() for key, value in
+                                      metrics.reliability_bins(scores, labels).items()}
+            figures["pooled"] = {"scores": scores, "labels": labels}  # for the diagram; dropped before writing
+        report["scorers"][name] = {**report["scorers"].get(name, {}), **figures}
     return report
+
+
+def _refine_choice(entry: dict, verdict, capture: _Capturing, hypotheses: np.ndarray, pair, refinement, criterion,
+                   scoring_s: float, use_svc: bool) -> None:
+    """The decision model's Algorithm 1 choice, refined and re-scored by its own pair scorer and published or not
+    by the Verifier's policy (refinement.should_publish, SVC included when it runs), appended to ``entry``."""
+    from dpcr_ros.pipeline import VerifierConfig
+    from dpcr_ros.refinement import refine, should_publish
+    from dpcr_ros.svc import SightViewConstraint
+
+    began = time.perf_counter()
+    chosen = _algorithm1(verdict.selection, VerifierConfig.indoor().score_threshold)
+    transform, score, published = None, float("nan"), False
+    if chosen is not None:
+        source, target = capture.clouds[:2]
+        unrefined_score = float(verdict.selection.scores[chosen])
+        result = refine(source, target, hypotheses[chosen], refinement, capture.pair_scorer)
+        passes_svc = True
+        if use_svc and pair.source_viewpoint is not None and pair.target_viewpoint is not None:
+            svc = SightViewConstraint(source, target, pair.source_viewpoint, pair.target_viewpoint,
+                                      VerifierConfig.indoor().svc)
+            passes_svc = bool(np.asarray(svc.check(result.transform[None])[1])[0])
+        published = should_publish(result, unrefined_score, refinement, passes_svc)
+        transform, score = (result.transform, result.score) if published else (hypotheses[chosen], unrefined_score)
+    false_loop = getattr(pair, "false_loop", False)
+    entry["transforms"].append(transform)
+    entry["seconds"].append(scoring_s + time.perf_counter() - began)
+    scored = np.isfinite(verdict.selection.scores)  # the pooled figures are the same hypotheses' as the model's
+    entry["scores"].append(verdict.selection.scores[scored])
+    entry["labels"].append(np.zeros(int(scored.sum()), bool) if false_loop
+                           else criterion.labels(hypotheses[scored], pair.transform_gt))
+    entry["selected"].append({"score": score, "published": published, "correct": transform is not None
+                              and not false_loop and bool(criterion.labels(transform[None], pair.transform_gt)[0])})
+
+
+def _refinement_counts(unrefined: dict, refined: dict, refinement) -> dict:
+    """Pairs whose selection refinement turned correct / wrong, and how often the refined transform was published."""
+    before = np.array([s["correct"] for s in unrefined["selected"]], bool)
+    after = np.array([s["correct"] for s in refined["selected"]], bool)
+    return {"config": dataclasses.asdict(refinement), "published": int(sum(s["published"] for s in refined["selected"])),
+            "wrong_to_correct": int((~before & after).sum()), "correct_to_wrong": int((before & ~after).sum())}
+
+
+# bands of a pair's overlap for the accept figures of issue 10 (3DMatch-like, 3DLoMatch-like, below)
+ACCEPT_BANDS = {">= 0.25": (0.25, np.inf), "0.10 - 0.25": (0.10, 0.25), "< 0.10": (-np.inf, 0.10)}
+
+
+def _accept_figures(entry: dict, real: list[int], overlaps: np.ndarray, threshold: float, pairs: int) -> dict:
+    """What one accept threshold lets through, per pair's selected hypothesis: correct selections accepted by band
+    of overlap, wrong selections accepted (share of all pairs), false loops accepted."""
+    selected = entry["selected"]
+    accepted = np.array([s["score"] >= threshold for s in selected])  # NaN (nothing selected) is never accepted
+    correct = np.array([s["correct"] for s in selected])
+    is_real = np.zeros(len(selected), bool)
+    is_real[real] = True
+    bands = {}
+    for band, (low, high) in ACCEPT_BANDS.items():
+        chosen = np.zeros(len(selected), bool)
+        chosen[real] = (overlaps >= low) & (overlaps < high)
+        bands[band] = {"pairs": int(chosen.sum()), "correct_selected": int((chosen & correct).sum()),
+                       "correct_accepted": int((chosen & correct & accepted).sum())}
+    return {"accept_threshold": threshold, "accepted_by_band": bands,
+            "wrong_selections_accepted": int((is_real & ~correct & accepted).sum()),
+            "false_loops_accepted": int((~is_real & accepted).sum()), "pairs_for_accepts": pairs}
 
 
 def pairs_markdown(report: dict) -> str:
     lines = [f"## Registration ({report['pairs']} pairs, {report['criterion']}, m = {report['max_kept']}, "
              f"SVC {'on' if report['svc'] else 'off'})", "",
-             f"Top-{report['max_kept']} RR (ceiling of any selector): {100 * report['top_m_rr']:.1f} %; front end "
+             f"Top-{report['max_kept']} RR (ceiling of any selector): {100 * report['top_m_rr']:.1f} %; SC2's first "
+             f"hypothesis: RR {100 * report.get('sc2_first_rr', float('nan')):.1f} %; front end "
              f"(FPFH + SC2) {report['front_end_s_per_pair']:.2f} s per pair. Mean RE / TE over successful pairs.",
+             f"RR over the {report['pairs'] - report.get('false_loops', 0)} overlapping pairs; the "
+             f"{report.get('false_loops', 0)} false loops count only as all-wrong hypotheses in the pooled figures.",
              "The decision model selects by Algorithm 1 (threshold 0.6); baselines take the best of all m.", "",
              "| scorer | RR % | RE deg | TE cm | scoring s / pair | pooled ROC-AUC | accepted at 1 % false accepts |",
              "|---|---|---|---|---|---|---|"]
@@ -339,6 +536,29 @@ def pairs_markdown(report: dict) -> str:
         lines.append(f"| {name} | {100 * f['rr']:.1f} | {f['mean_re_deg']:.2f} | {100 * f['mean_te_m']:.1f} | "
                      f"{f['scoring_s_per_pair']:.2f} | {f['pooled_roc_auc']:.3f} | "
                      f"{100 * f['accepted_at_1pct_false_accepts']:.1f} % |")
+    if "refinement" in report:
+        counts = report["refinement"]
+        lines += ["", f"Refinement (coarse-to-fine ICP of the decision model's choice, re-scored by the model; the "
+                  f"\"+ refinement\" row is what is published): refined transform published on {counts['published']} "
+                  f"pairs; selections turned correct {counts['wrong_to_correct']}, turned wrong "
+                  f"{counts['correct_to_wrong']}."]
+    accepting = {name: f for name, f in report["scorers"].items() if "accepted_by_band" in f}
+    if accepting:
+        bands = list(next(iter(accepting.values()))["accepted_by_band"])
+        lines += ["", "Decision scores as probabilities: ECE over the pooled scored hypotheses "
+                  f"({CALIBRATION_BINS} equal-width bins), and what each model's accept threshold lets through "
+                  "(accepted = the selected hypothesis scores at or above it). Correct selections accepted / correct "
+                  "selections, by the pair's ground-truth overlap:", "",
+                  "| scorer | ECE | accept threshold | " + " | ".join(f"correct accepted, overlap {b}" for b in bands)
+                  + " | wrong selections accepted | false loops accepted |",
+                  "|---|---|---|" + "---|" * (len(bands) + 2)]
+        for name, f in accepting.items():
+            cells = [f"{f['accepted_by_band'][b]['correct_accepted']} / {f['accepted_by_band'][b]['correct_selected']}"
+                     for b in bands]
+            lines.append(f"| {name} | {f.get('ece', float('nan')):.3f} | {f['accept_threshold']:.4f} | "
+                         + " | ".join(cells) + f" | {f['wrong_selections_accepted']} / "
+                         f"{report['pairs'] - report.get('false_loops', 0)} | {f['false_loops_accepted']} / "
+                         f"{report.get('false_loops', 0)} |")
     return "\n".join(lines + [""])
 
 
@@ -367,6 +587,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--num-workers", type=int, default=1)
     parser.add_argument("--max-kept", type=int, default=100, help="Algorithm 1's m")
     parser.add_argument("--no-svc", action="store_true")
+    parser.add_argument("--refine", action="store_true",
+                        help="with --pairs: also refine the decision model's choice (RefinementConfig.indoor(), "
+                             "enabled) and report it beside the unrefined one")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args(argv)
@@ -384,19 +607,36 @@ def main(argv: list[str] | None = None) -> int:
                     f"{payload.get('scale')}\n"]
         if args.data:
             began = time.perf_counter()
-            scores, labels, kinds, overlaps = score_dataset(model, payload, args.data, args.split, args.batch_size,
-                                                            args.num_workers, args.device)
+            margins, labels, kinds, overlaps = dataset_margins(model, payload, args.data, args.split, args.batch_size,
+                                                               args.num_workers, args.device)
+            scores = model.calibration.scores(margins)
+            uncalibrated = None if model.calibration.is_identity else 1.0 / (1.0 + np.exp(-margins))
             paths = [str(Path(d).resolve()) for d in args.data]
             report["dataset"] = {"path": paths[0] if len(paths) == 1 else paths, "split": args.split, **dataset_report(
-                scores, labels, kinds, overlaps), "seconds": time.perf_counter() - began}
+                scores, labels, kinds, overlaps, uncalibrated), "seconds": time.perf_counter() - began}
             plot_dataset(scores, labels, out)
+            curves = {"this model": (scores, labels == 1)}
+            if uncalibrated is not None:
+                curves["uncalibrated"] = (uncalibrated, labels == 1)
+            plot_reliability(curves, out / "reliability.png", f"merged clouds of {' + '.join(args.data)}")
             markdown.append(dataset_markdown(report["dataset"], f"Labelled merged clouds ({args.split} of "
                                                                 f"{' + '.join(args.data)})"))
         if args.pairs:
-            scorer = DecisionScorer(model, args.device, args.batch_size)
+            scorer = DecisionScorer(model, args.device, args.batch_size,
+                                    metadata={"accept_threshold": payload.get("accept_threshold")})
             scorer.warm_up()  # so the first pair's time per pair is not the process's lazy initialisation
+            from dpcr_ros.refinement import RefinementConfig
+
+            refinement = dataclasses.replace(RefinementConfig.indoor(), enabled=True) if args.refine else None
             report["registration"] = evaluate_pairs(scorer, load_pairs(args.pairs, args.min_overlap), args.max_kept,
-                                                    not args.no_svc, args.device)
+                                                    not args.no_svc, args.device, refinement)
+            curves = {}
+            for name, figures in report["registration"]["scorers"].items():
+                pooled = figures.pop("pooled", None)  # arrays: drawn, not written to report.json
+                if pooled is not None:
+                    curves[name] = (pooled["scores"], pooled["labels"])
+            if curves:
+                plot_reliability(curves, out / "pairs_reliability.png", f"pooled hypotheses of {args.pairs}")
             markdown.append(pairs_markdown(report["registration"]))
     except (CheckpointError, DatasetError, DpcrError) as error:
         print(f"evaluate: error: {error}", file=sys.stderr)
