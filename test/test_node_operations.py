@@ -65,7 +65,8 @@ class _Remote:
         self.executor.add_node(self.probe)
         self.output = ""
 
-    def discovered(self, timeout_s: float = 60.0) -> bool:
+    def discovered(self, timeout_s: float = 180.0) -> bool:
+        # generous: loading and warming the decision model takes 2 s on an idle machine, a minute on a loaded one
         return wait_for_subscribers(self.executor, [self.probe.pub_source, self.probe.pub_target,
                                                     self.probe.pub_hypotheses], timeout_s)
 
@@ -208,27 +209,30 @@ def test_warning_throttle_logs_once_per_period_and_counts_the_rest():
 
 
 def test_a_flood_of_refused_pairs_is_a_few_log_lines_with_counts_and_every_one_is_counted(context, pair):
-    remote = _Remote(context, "flood", {**CHAMFER, "stale_stamp_limit": 1.0, "log.throttle_period": 2.0,
+    remote = _Remote(context, "flood", {**CHAMFER, "stale_stamp_limit": 1.0, "log.throttle_period": 5.0,
                                         "diagnostics_period": 0.2, "sync.queue_size": 50})
     flood = 40
     try:
         assert remote.discovered(), "node process not discovered"
         old_ns = time.time_ns() - 1000 * SECOND  # every pair is 1000 s old: refused as stale
+        started = time.monotonic()
         for k in range(flood):
+            # one pair at a time: the node's sensor-data subscriptions keep 5 messages, a burst would lose some
             remote.probe.publish_pair(pair, old_ns + k * SECOND)
-        assert spin_until(remote.executor, lambda: len(remote.probe.verification_statuses()) >= flood, 60.0)
+            assert spin_until(remote.executor, lambda: len(remote.probe.verification_statuses()) > k, 30.0)
+        flood_s = time.monotonic() - started
         # Once the throttle's period is over, the periodic status logs what it held back.
         counted = lambda: any(values(s).get("refused_stale_stamp") == str(flood)  # noqa: E731
                               for s in remote.probe.periodic_statuses())
-        assert spin_until(remote.executor, counted, 10.0)
-        spin_until(remote.executor, lambda: False, 3.0)
+        assert spin_until(remote.executor, counted, 10.0), values(remote.probe.periodic_statuses()[-1])
+        spin_until(remote.executor, lambda: False, 6.0)
         status = values(remote.probe.periodic_statuses()[-1])
     finally:
         output = remote.close()
     assert all(values(s)["refusal_kind"] == "stale_stamp" for s in remote.probe.verification_statuses())
     logged = re.findall(r"refused: stale stamp.*?(?:\[(\d+) more like this)?$", output, flags=re.M)
     summarised = [int(n) for n in re.findall(r"(\d+) more stale stamp warnings in the last", output)]
-    assert 1 <= len(logged) <= 3, output[-3000:]
+    assert 1 <= len(logged) <= 2 + flood_s / 5.0, output[-3000:]  # one line per throttle period at most
     # every refusal is either a log line or counted in one
     assert len(logged) + sum(int(n) for n in logged if n) + sum(summarised) == flood, output[-3000:]
     assert int(status["warnings_not_logged"]) == flood - len(logged)
@@ -239,6 +243,7 @@ def test_a_flood_of_refused_pairs_is_a_few_log_lines_with_counts_and_every_one_i
 def _client_module():
     spec = importlib.util.spec_from_file_location("loop_closure_client", ROOT / "examples" / "loop_closure_client.py")
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
     spec.loader.exec_module(module)
     return module
 
@@ -260,7 +265,7 @@ def test_loop_closure_client_gets_the_verdict_of_its_stamp_accepted_rejected_or_
         client.request(cloud_to_msg(pair.source, "lidar"), cloud_to_msg(pair.target, "map"),
                        pose_array_from_hypotheses(hypotheses, "map"), stamp_ns)
     try:
-        assert client.wait_for_verifier(executor, 60.0), "node process not discovered"
+        assert client.wait_for_verifier(executor, 180.0), "node process not discovered"
         request(pair.hypotheses, 60 * SECOND)
         accepted = client.wait_for_verdict(executor, 60 * SECOND, 30.0)
         request(far_off, 61 * SECOND)

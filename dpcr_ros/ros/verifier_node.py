@@ -720,11 +720,11 @@ class _VerifierServer:
                       "pending_dropped": str(self._refusals[WORKER_BUSY]),
                       "consecutive_rejections": str(self._consecutive_rejections),
                       "warnings_not_logged": str(self._throttle.held_total)}
+            values.update({f"refused_{kind}": str(count) for kind, count in self._refusals.items()})
             in_progress = self._in_progress
         if in_progress is not None:
             values["verifying_stamp"] = format_stamp(in_progress[0])
             values["verifying_for_s"] = f"{time.monotonic() - in_progress[1]:.3f}"
-            values.update({f"refused_{kind}": str(count) for kind, count in self._refusals.items()})
         values.update({f"sync_dropped_{reason}": str(count) for reason, count in drops.items()})
         values.update({f"sync_queued_{stream}": str(count) for stream, count in pending.items()})
         values["scorer"] = self._scorer_name
