@@ -582,6 +582,8 @@ def main(argv: list[str] | None = None) -> int:
                         "scene folder (gt.log), or a root of such scene folders")
     parser.add_argument("--min-overlap", type=float, default=0.0,
                         help="with --pairs: only pairs with at least this overlap (e.g. 0.3 for 3DMatch)")
+    parser.add_argument("--max-pairs", type=int, default=0,
+                        help="with --pairs: at most this many pairs, evenly spaced over the list (0: all)")
     parser.add_argument("--out", default="evaluation", help="report directory")
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--num-workers", type=int, default=1)
@@ -628,8 +630,11 @@ def main(argv: list[str] | None = None) -> int:
             from dpcr_ros.refinement import RefinementConfig
 
             refinement = dataclasses.replace(RefinementConfig.indoor(), enabled=True) if args.refine else None
-            report["registration"] = evaluate_pairs(scorer, load_pairs(args.pairs, args.min_overlap), args.max_kept,
-                                                    not args.no_svc, args.device, refinement)
+            pairs = load_pairs(args.pairs, args.min_overlap)
+            if 0 < args.max_pairs < len(pairs):
+                pairs = [pairs[int(k)] for k in np.linspace(0, len(pairs) - 1, args.max_pairs).round()]
+            report["registration"] = evaluate_pairs(scorer, pairs, args.max_kept, not args.no_svc, args.device,
+                                                    refinement)
             curves = {}
             for name, figures in report["registration"]["scorers"].items():
                 pooled = figures.pop("pooled", None)  # arrays: drawn, not written to report.json

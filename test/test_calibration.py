@@ -108,3 +108,15 @@ def test_calibrate_stores_the_temperature_and_the_threshold_of_one_percent_false
     assert payload["accept_threshold"] == pytest.approx(threshold)
     assert payload["accept_threshold_fitted_on"]["false_accept_rate"] <= 0.01
     assert json.dumps(payload["calibration"]["fitted_on"])  # plain values only
+
+
+def test_the_dataset_report_gives_the_ece_of_the_scores_and_of_the_uncalibrated_ones(rng):
+    from dpcr_ros.evaluate import dataset_report
+
+    margins = rng.normal(0.0, 6.0, 2000)
+    labels = (rng.random(margins.size) < 1.0 / (1.0 + np.exp(-margins / 2.0))).astype(int)
+    calibrated, raw = TemperatureCalibration(2.0).scores(margins), TemperatureCalibration().scores(margins)
+    figures = dataset_report(calibrated, labels, uncalibrated_scores=raw)["calibration"]
+    assert figures["bins"] == 15 and sum(figures["reliability"]["counts"]) == 2000
+    assert figures["ece"] == pytest.approx(expected_calibration_error(calibrated, labels == 1))
+    assert figures["ece"] < figures["ece_uncalibrated"]
