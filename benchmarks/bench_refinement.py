@@ -231,12 +231,17 @@ def main() -> int:
     parser.add_argument("--no-sc2", action="store_true", help="skip the whole-Verifier study")
     parser.add_argument("--max-pairs", type=int, default=0, help="at most this many pairs (0: all)")
     parser.add_argument("--max-overlap", type=float, default=1.0, help="with --sim: pairs of overlap 5 %% up to this")
+    parser.add_argument("--max-false-loops", type=int, default=-1, help="with --sim: at most this many false loops "
+                        "(-1: all)")
     parser.add_argument("--schedule", choices=("default", "wide", "point_to_point"), default="default",
                         help="default: RefinementConfig.indoor(); wide: correspondences within 10, 4, 1.5 voxels; "
                              "point_to_point: the default distances, point-to-point")
     parser.add_argument("--out", type=Path, default=None, help="records (JSON) written here")
     parser.add_argument("--report", type=Path, default=None, help="print the tables of earlier records and exit")
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads (on a loaded 2-core machine, 2 threads spin-wait: 0.3 s per scoring call "
+                             "with 1, 5-7 s with 2, measured here)")
+    parser.add_argument("--resume", action="store_true", help="keep the records already in --out, skip their pairs")
     args = parser.parse_args()
     if args.report is not None:
         print(summary(json.loads(args.report.read_text())["records"]))
@@ -252,16 +257,24 @@ def main() -> int:
                   "wide": RefinementConfig.for_voxel(0.05, max_correspondence_distances_m=(0.5, 0.2, 0.075)),
                   "point_to_point": RefinementConfig.for_voxel(0.05, point_to_plane=False)}[args.schedule]
     config = dataclasses.replace(VerifierConfig.indoor(), refinement=dataclasses.replace(
-        refinement, enabled=True, score_margin=float("inf")))  # always computed; policies applied afterwards
+        refinement, enabled=True, score_margin=float("inf"), require_svc=False))  # policies applied afterwards
     pairs = listed_pairs(args.sim, args.max_overlap) if args.sim is not None else real_pairs()
+    if args.max_false_loops >= 0:
+        loops = [pair for pair in pairs if pair.get("false_loop")]
+        pairs = loops[:args.max_false_loops] + [pair for pair in pairs if not pair.get("false_loop")]
     if args.max_pairs:
         pairs = pairs[:args.max_pairs]
     overlaps = ", ".join(f"{pair['overlap']:.2f}" for pair in pairs)
     print(f"{len(pairs)} pairs, overlaps {overlaps}", flush=True)
-    rng = np.random.default_rng(0)
     records = []
+    if args.resume and args.out is not None and args.out.is_file():
+        records = json.loads(args.out.read_text())["records"]
+    done = {record["pair"] for record in records}
     for index, pair in enumerate(pairs):
+        if pair["name"] in done:
+            continue
         began = time.perf_counter()
+        rng = np.random.default_rng([0, index])  # the same hypotheses for a pair whether resumed or not
         records += study_pair(pair, scorer, config, args.near, rng, not args.no_sc2)
         print(f"[{index + 1}/{len(pairs)}] {pair['name']} overlap {pair['overlap']:.2f} "
               f"({time.perf_counter() - began:.1f} s)", flush=True)

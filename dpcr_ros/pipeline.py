@@ -207,7 +207,7 @@ def _refine(source: np.ndarray, target: np.ndarray, selection: Selection, pair_s
     """ICP from the selection, scored by the pair scorer that selected it, published or not by
     refinement.should_publish (score margin, and SVC when it ran)."""
     refinement = refine(source, target, selection.transform, config, pair_scorer)
-    passes_svc = True if svc is None else bool(np.asarray(svc.check(refinement.transform[None])[1])[0])
+    passes_svc = None if svc is None else bool(np.asarray(svc.check(refinement.transform[None])[1])[0])
     refinement.published = should_publish(refinement, selection.score, config, passes_svc)
     return refinement
 

@@ -35,11 +35,16 @@ class RefinementConfig:
     entry per level, coarse first (voxel 0 = the clouds as given, i.e. the verifier's voxelised clouds).
     point_to_plane: point-to-plane ICP (target normals over ``normal_radius_m`` / ``normal_max_neighbours`` at
     each level), else point-to-point. score_margin: the verifier publishes the refined transform when its score is
-    at least the selection's minus this margin (in the scorer's units; inf: always publish it) and it passes SVC
-    when SVC ran.
+    at least the selection's minus this margin (in the scorer's units; inf: any score) and it passes SVC;
+    require_svc: when SVC did not run (no viewpoints), publish it only if this is False.
+
+    Defaults from benchmarks/bench_refinement.py (weights/MODEL_CARD.md, "Refinement"): refinement is off by
+    default because on real low-overlap pairs it let one more false loop and wrong selections through the accept
+    threshold; without SVC's check ICP slides low-overlap clouds into more overlap than they have (it broke 9 of 14
+    correct near hypotheses of the real validation set), hence require_svc; with it, it never broke a correct one.
     """
 
-    enabled: bool = True
+    enabled: bool = False
     voxel_sizes_m: tuple[float, ...] = (0.10, 0.05, 0.0)
     max_correspondence_distances_m: tuple[float, ...] = (0.30, 0.15, 0.075)
     iterations: tuple[int, ...] = (30, 30, 30)
@@ -47,6 +52,7 @@ class RefinementConfig:
     normal_radius_m: float = 0.10
     normal_max_neighbours: int = 30
     score_margin: float = 0.0
+    require_svc: bool = True
 
     def __post_init__(self) -> None:
         self.voxel_sizes_m = tuple(float(v) for v in self.voxel_sizes_m)
@@ -80,14 +86,14 @@ class RefinementConfig:
         return cls(**values)
 
     @classmethod
-    def indoor(cls) -> "RefinementConfig":
+    def indoor(cls, **overrides) -> "RefinementConfig":
         """RGB-D fragments, 5 cm voxel: correspondences within 30, 15, 7.5 cm."""
-        return cls.for_voxel(0.05)
+        return cls.for_voxel(0.05, **overrides)
 
     @classmethod
-    def outdoor(cls) -> "RefinementConfig":
+    def outdoor(cls, **overrides) -> "RefinementConfig":
         """LiDAR scans, 30 cm voxel: correspondences within 1.8, 0.9, 0.45 m."""
-        return cls.for_voxel(0.30)
+        return cls.for_voxel(0.30, **overrides)
 
 
 @dataclass
@@ -151,11 +157,13 @@ def refine(source: np.ndarray, target: np.ndarray, transform: np.ndarray, config
 
 
 def should_publish(refinement: Refinement, unrefined_score: float, config: RefinementConfig,
-                   passes_svc: bool = True) -> bool:
-    """The publishing policy: the refined transform replaces the selection when it passes SVC (when SVC ran: ICP
-    may slide a cloud into the other's free space, and that is not a pose the sensors allow, ALGORITHMS.md
-    section 3) and its score is at least the unrefined one's minus ``config.score_margin``."""
-    return bool(passes_svc and refinement.score >= unrefined_score - config.score_margin)
+                   passes_svc: bool | None) -> bool:
+    """The publishing policy: the refined transform replaces the selection when it passes SVC (``passes_svc``; None
+    when SVC did not run, then only without ``config.require_svc``: ICP may slide a cloud into the other's free
+    space, and that is not a pose the sensors allow, ALGORITHMS.md section 3) and its score is at least the
+    unrefined one's minus ``config.score_margin``."""
+    svc_ok = (not config.require_svc) if passes_svc is None else bool(passes_svc)
+    return bool(svc_ok and refinement.score >= unrefined_score - config.score_margin)
 
 
 def _nearest_rigid(transform: np.ndarray) -> np.ndarray:

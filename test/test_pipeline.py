@@ -8,6 +8,7 @@ from dpcr_ros.errors import DpcrError, InvalidCloudError, NoHypothesesError
 from dpcr_ros.features import FeatureConfig
 from dpcr_ros.geometry import make_transform, perturb_transform, transform_errors
 from dpcr_ros.pipeline import STAGES, Verifier, VerifierConfig
+from dpcr_ros.refinement import RefinementConfig
 from dpcr_ros.selection import ChamferScorer, ICPFitnessScorer, InlierCountScorer
 from dpcr_ros.svc import Viewpoint
 
@@ -91,8 +92,9 @@ def test_bad_viewpoint_and_config_raise(pair):
 
 def test_icp_scorer_verdict_keeps_hypothesis_as_selection_and_publishes_refinement(pair):
     near_gt = perturb_transform(pair.transform_gt, 2.0, 0.04, np.random.default_rng(1))
-    verdict = Verifier(_config(), ICPFitnessScorer(0.10, iterations=10)).verify(pair.source, pair.target,
-                                                                                near_gt[None])
+    refinement = RefinementConfig.indoor(enabled=True, require_svc=False)  # no viewpoints here: SVC does not run
+    verdict = Verifier(_config(refinement=refinement), ICPFitnessScorer(0.10, iterations=10)).verify(
+        pair.source, pair.target, near_gt[None])
     np.testing.assert_array_equal(verdict.selection.transform, near_gt)
     assert verdict.refinement is not None and verdict.refinement.published
     np.testing.assert_array_equal(verdict.transform, verdict.refinement.transform)

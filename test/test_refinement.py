@@ -13,6 +13,7 @@ from dpcr_ros.geometry import perturb_transform, transform_errors
 from dpcr_ros.pipeline import STAGES, Verifier, VerifierConfig, _refine
 from dpcr_ros.refinement import RefinementConfig, refine
 from dpcr_ros.selection import ChamferScorer, ICPFitnessScorer, select_hypothesis
+from dpcr_ros.svc import Viewpoint
 
 
 @pytest.fixture(scope="module")
@@ -26,10 +27,12 @@ def clouds(pair):
 
 
 def _config(**refinement) -> VerifierConfig:
+    """Refinement on; these pairs have no viewpoints, so SVC does not run and require_svc is off unless asked."""
     config = VerifierConfig.indoor()
     config.features = FeatureConfig(max_correspondences=1500)
     config.score_threshold = np.inf  # uncalibrated baseline: score all m, take the best
-    config.refinement = dataclasses.replace(config.refinement, **refinement)
+    config.refinement = dataclasses.replace(config.refinement, **{"enabled": True, "require_svc": False,
+                                                                   **refinement})
     return config
 
 
@@ -93,6 +96,14 @@ def test_accepted_is_decided_on_the_published_score(pair):
     assert not verifier.verify(pair.source, pair.target, off[None]).accepted
 
 
+def test_with_viewpoints_a_refinement_that_passes_svc_is_published(pair):
+    off = perturb_transform(pair.transform_gt, 1.5, 0.03, np.random.default_rng(2))  # SVC passes it
+    verdict = Verifier(_config(require_svc=True), ChamferScorer(0.10)).verify(
+        pair.source, pair.target, off[None], Viewpoint.pinhole(), Viewpoint.pinhole())
+    assert verdict.selection.drop_reasons == [""] and verdict.refinement.published
+    assert transform_errors(verdict.transform, pair.transform_gt)[0] < 1.5
+
+
 def test_disabled_refinement_gives_the_selection_itself(pair):
     off = perturb_transform(pair.transform_gt, 5.0, 0.10, np.random.default_rng(1))
     verdict = Verifier(_config(enabled=False), ChamferScorer(0.10)).verify(pair.source, pair.target, off[None])
@@ -122,9 +133,21 @@ def test_a_refinement_that_fails_svc_is_not_published(pair, clouds):
         def check(self, hypotheses):
             return np.ones(len(hypotheses)), np.zeros(len(hypotheses), dtype=bool)
 
+    class _PassAll(_RejectAll):
+        def check(self, hypotheses):
+            return np.zeros(len(hypotheses)), np.ones(len(hypotheses), dtype=bool)
+
     config = RefinementConfig.indoor()
-    assert _refine(*clouds, selection, pair_scorer, None, config).published
+    assert config.require_svc
+    assert _refine(*clouds, selection, pair_scorer, _PassAll(), config).published
     assert not _refine(*clouds, selection, pair_scorer, _RejectAll(), config).published
+    # without SVC (no viewpoints) the refinement is computed but published only when require_svc is off
+    assert not _refine(*clouds, selection, pair_scorer, None, config).published
+    assert _refine(*clouds, selection, pair_scorer, None, dataclasses.replace(config, require_svc=False)).published
+
+
+def test_refinement_is_off_by_default():
+    assert not VerifierConfig.indoor().refinement.enabled and not VerifierConfig.outdoor().refinement.enabled
 
 
 def test_presets_follow_the_feature_voxel_and_bad_schedules_raise():
