@@ -207,10 +207,12 @@ def summary(records: list[dict]) -> str:
                          f"{_mean(100 * errors[correct, 1], 1)} | {(accepted & correct).sum()} / {correct.sum()} | "
                          f"{(accepted & ~correct).sum()} / {(~correct).sum()} |")
         loops = [r for r in chosen if r.get("false_loop")]
+        margin = RefinementConfig().score_margin
         if loops:
             lines.append(f"\nfalse loops: {len(loops)}; selection accepted before refinement "
-                         f"{sum(r['score_before'] >= ACCEPT for r in loops)}, refined accepted (SVC and margin 0.05) "
-                         f"{sum(_published(r, 0.05) and r['score_after'] >= ACCEPT or not _published(r, 0.05) and r['score_before'] >= ACCEPT for r in loops)}"
+                         f"{sum(r['score_before'] >= ACCEPT for r in loops)}, refined accepted (SVC and margin "
+                         f"{margin:g}, the default) "
+                         f"{sum(r['score_after' if _published(r, margin) else 'score_before'] >= ACCEPT for r in loops)}"
                          f", refined accepted (always published) {sum(r['score_after'] >= ACCEPT for r in loops)}; "
                          f"max score before {max(r['score_before'] for r in loops):.3f}, after "
                          f"{max(r['score_after'] for r in loops):.3f}")

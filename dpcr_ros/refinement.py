@@ -38,10 +38,11 @@ class RefinementConfig:
     at least the selection's minus this margin (in the scorer's units; inf: any score) and it passes SVC;
     require_svc: when SVC did not run (no viewpoints), publish it only if this is False.
 
-    Defaults from benchmarks/bench_refinement.py (weights/MODEL_CARD.md, "Refinement"): refinement is off by
-    default because on real low-overlap pairs it let one more false loop and wrong selections through the accept
-    threshold; without SVC's check ICP slides low-overlap clouds into more overlap than they have (it broke 9 of 14
-    correct near hypotheses of the real validation set), hence require_svc; with it, it never broke a correct one.
+    Defaults from benchmarks/bench_refinement.py (weights/MODEL_CARD.md, "Refinement"): off, because it lifted a
+    false loop over the 0.9 accept threshold on the real validation set (1 of 10, 0.85 -> 0.97) and on simulated
+    scenes (1 of 6, 0.68 -> 0.91); require_svc, because without SVC's check ICP slides low-overlap clouds into more
+    overlap than they have (it broke 14-17 of 26 correct near hypotheses of the real validation set; with the check
+    1); score_margin 0.05, because with 0 a better fit often lost by 1e-5 (simulated: RE 3.4 against 1.2 deg).
     """
 
     enabled: bool = False
@@ -51,7 +52,7 @@ class RefinementConfig:
     point_to_plane: bool = True
     normal_radius_m: float = 0.10
     normal_max_neighbours: int = 30
-    score_margin: float = 0.0
+    score_margin: float = 0.05  # right answers' scores saturate near 1: with 0, a fit better by 2 cm lost by 1e-5
     require_svc: bool = True
 
     def __post_init__(self) -> None:
