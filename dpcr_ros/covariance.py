@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from dpcr_ros.clouds import validate_cloud
+from dpcr_ros.clouds import validate_cloud, voxel_downsample
 from dpcr_ros.geometry import transform_points
 
 MIN_CONFIDENCE = 1e-3  # a NaN or zero confidence still gives a finite (huge) covariance
@@ -61,3 +61,16 @@ def pose_covariance(confidence: float, fit: Fit, floor_m: float) -> np.ndarray:
     sigma_t = max(fit.rmse_m, floor_m) if np.isfinite(fit.rmse_m) else 1e3 * floor_m
     sigma_r = sigma_t / max(fit.lever_arm_m, sigma_t)
     return np.diag([sigma_t ** 2] * 3 + [sigma_r ** 2] * 3) / weight
+
+
+def verdict_covariance(verdict, source: np.ndarray, target: np.ndarray, voxel_m: float,
+                       score_is_probability: bool = True) -> tuple[np.ndarray, Fit]:
+    """(6 x 6 covariance, fit) of a pipeline.Verdict's published transform: the fit on the ``voxel_m`` grid within
+    2 voxels, floored at half a voxel; a baseline's score is not a probability (``score_is_probability`` False),
+    so its covariance is the fit's alone. Raises ValueError when the verdict has no transform."""
+    if verdict.transform is None:
+        raise ValueError("the verdict selected no transform: there is no pose to give a covariance")
+    fit = fit_of(voxel_downsample(source, voxel_m), voxel_downsample(target, voxel_m), verdict.transform,
+                 max_distance_m=2.0 * voxel_m)
+    confidence = verdict.score if score_is_probability else 1.0
+    return pose_covariance(confidence, fit, floor_m=0.5 * voxel_m), fit

@@ -46,7 +46,7 @@ def test_install_tree_has_the_ament_index_marker_and_share_files(install):
         assert (prefix / "share" / "dpcr_ros" / relative).is_file(), relative
 
 
-@pytest.mark.parametrize("executable", ["verifier_node", "bag_replay", "bag_record", "demo"])
+@pytest.mark.parametrize("executable", ["verifier_node", "verifier_lifecycle_node", "bag_replay", "bag_record", "demo"])
 def test_ros_entry_points_are_executables_under_lib(install, executable):
     path = install / "dpcr_ros" / "lib" / "dpcr_ros" / executable
     assert path.is_file() and os.access(path, os.X_OK)

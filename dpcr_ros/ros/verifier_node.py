@@ -7,14 +7,19 @@ maps source points into the target frame; rank order of the front end). The thre
 there is no hypotheses topic and FPFH + SC2 run inside.
 
 Outputs per verified pair: ``selected_transform`` (TransformStamped, frame = target, child = source, stamp of the
-inputs), ``confidence`` (Float32), ``accepted`` (Bool), ``hypothesis_scores`` (Float32MultiArray, one per input
-hypothesis, NaN where not scored), optional ``merged_cloud`` (PointCloud2 with a ``tag`` field) and a status on
-``/diagnostics`` that says why (counts, best score, latency per stage, stamp skew, consecutive rejections, reason).
+inputs), ``selected_pose`` and, when accepted, ``accepted_pose`` (PoseWithCovarianceStamped with the inputs' stamp,
+covariance from the confidence and the fit: covariance.py), ``confidence`` (Float32), ``accepted`` (Bool),
+``hypothesis_scores`` (Float32MultiArray, one per input hypothesis, NaN where not scored), optional ``merged_cloud``
+(PointCloud2 with a ``tag`` field) and a status on ``/diagnostics`` that says why (counts, best score, latency per
+stage, stamp skew, consecutive rejections, reason).
 
 Threading: subscription callbacks only convert stamps and feed the synchroniser; verification runs on a worker
 thread that takes pairs from a bounded queue (oldest dropped when full), so the executor keeps serving messages
 while a pair is verified. Bad input (malformed clouds, broken poses, frame mismatches, stale or unpaired stamps, a
-missing or corrupt model file) costs only the pair it came with: a log line and a diagnostics status each.
+missing or corrupt model file) costs only the pair it came with: a diagnostics status each, and a log line
+throttled per kind of refusal (WarningThrottle). On SIGINT / SIGTERM the running verification is cancelled at its
+next batch and the process exits 0 within about a second (run_node). The same server runs as a lifecycle node in
+verifier_lifecycle_node.py (_VerifierServer is shared).
 
 Model file policy: if the decision model cannot be loaded at start-up, the node logs an ERROR naming the path, keeps
 running, and answers each pair with an ERROR diagnostics status (and no transform); set ``fallback_scorer`` to a
@@ -51,7 +56,7 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Bool, Float32, Float32MultiArray, MultiArrayDimension
 
 from dpcr_ros.clouds import merge_clouds, voxel_downsample
-from dpcr_ros.covariance import Fit, fit_of, pose_covariance
+from dpcr_ros.covariance import verdict_covariance
 from dpcr_ros.errors import DpcrError, VerificationCancelled
 from dpcr_ros.geometry import make_transform, quaternion_to_rotation, transform_points
 from dpcr_ros.ros.conversions import (format_stamp, hypotheses_from_pose_array, ns_to_stamp,
@@ -589,15 +594,6 @@ class _VerifierServer:
 
     # -- outputs -----------------------------------------------------------------------------------------------
 
-    def _covariance(self, verdict, source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, Fit]:
-        """The published transform's covariance from its confidence and its fit on the voxel grid (covariance.py)."""
-        voxel = self._config.features.voxel_m
-        fit = fit_of(voxel_downsample(source, voxel), voxel_downsample(target, voxel), verdict.transform,
-                     max_distance_m=2.0 * voxel)
-        # A baseline's score is not a probability: its covariance is the fit's alone.
-        confidence = verdict.score if self._scorer_name == "decision" else 1.0
-        return pose_covariance(confidence, fit, floor_m=0.5 * voxel), fit
-
     def _publish_verdict(self, match, verdict, source, target, notes, timings_s, started) -> None:
         selection = verdict.selection
         out = self._outputs
@@ -618,7 +614,8 @@ class _VerifierServer:
                 points, tags = merge_clouds(transform_points(verdict.transform, voxel_downsample(source, voxel)),
                                             voxel_downsample(target, voxel))
                 out["merged"].publish(cloud_to_msg(points, target_frame, stamp, tags))
-            covariance, fit = self._covariance(verdict, source, target)
+            covariance, fit = verdict_covariance(verdict, source, target, self._config.features.voxel_m,
+                                                 score_is_probability=self._scorer_name == "decision")
             pose = pose_with_covariance_to_msg(verdict.transform, covariance, target_frame, stamp)
             out["selected_pose"].publish(pose)
             if verdict.accepted:
@@ -667,16 +664,13 @@ class _VerifierServer:
     @staticmethod
     def _refinement_values(verdict) -> dict[str, str]:
         """Diagnostics of the refinement stage, when it ran: the unrefined selection stays visible beside it."""
-        refinement = getattr(verdict, "refinement", None)
-        if refinement is None or verdict.selection.transform is None:
+        refinement = verdict.refinement
+        if refinement is None:
             return {}
-        from dpcr_ros.geometry import transform_errors
-
-        correction_deg, correction_m = transform_errors(verdict.selection.transform, refinement.transform)
-        return {"refined": str(verdict.transform is refinement.transform or
-                               np.array_equal(verdict.transform, refinement.transform)),
-                "refined_score": f"{refinement.score:.6g}", "refinement_correction_deg": f"{correction_deg:.4f}",
-                "refinement_correction_m": f"{correction_m:.5f}"}
+        return {"refined": str(bool(refinement.published)), "refined_score": f"{refinement.score:.6g}",
+                "refinement_correction_deg": f"{refinement.correction_deg:.4f}",
+                "refinement_correction_m": f"{refinement.correction_m:.5f}",
+                "refinement_fitness": f"{refinement.fitness:.4f}"}
 
     def _refuse(self, match: Match, reason: str, kind: str, level: int = _ERROR, log_detail: str = "") -> None:
         """A pair that could not be verified: a diagnostics status (always) and a log line (throttled per kind);
