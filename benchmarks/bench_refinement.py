@@ -186,7 +186,7 @@ def summary(records: list[dict]) -> str:
                   f"score >= {ACCEPT})", "",
                   f"before refinement: {correct_before.sum()} correct, {(~correct_before).sum()} wrong; mean score "
                   f"{_mean(score_before[correct_before])} (correct) / {_mean(score_before[~correct_before])} (wrong); "
-                  f"refined (whatever is published): mean score {_mean(score_refined[correct_refined])} (correct) / "
+                  f"refined transforms: mean score {_mean(score_refined[correct_refined])} (correct) / "
                   f"{_mean(score_refined[~correct_refined])} (wrong); refine {np.mean([r['refine_s'] for r in chosen]):.3f}"
                   f" s per pair (ICP + one scoring)", "",
                   "| published | correct | wrong -> correct | correct -> wrong | RE deg (correct) | TE cm (correct) | "
@@ -196,10 +196,15 @@ def summary(records: list[dict]) -> str:
         policies += [(f"refined if score >= before - {m:g} (SVC not asked)",
                       lambda r, m=m: r["score_after"] >= r["score_before"] - m) for m in MARGINS]
         policies += [(f"refined if SVC and score >= before - {m:g}", lambda r, m=m: _published(r, m)) for m in MARGINS]
+        default = RefinementConfig()
+        policies.append(("**default**: SVC, margin 0.05, accepted only if the unrefined score is too",
+                         lambda r: _published(r, default.score_margin)))
         for label, policy in policies:
             published = np.array([policy(r) for r in chosen])
             errors = np.array([r["errors_after"] if p else r["errors_before"] for r, p in zip(chosen, published)])
             scores = np.where(published, score_refined, score_before)
+            if label.startswith("**default**"):  # lifts_accept False: a published refinement needs both scores
+                scores = np.where(published, np.minimum(score_refined, score_before), score_before)
             correct = (errors[:, 0] < criterion.max_re_deg) & (errors[:, 1] < criterion.max_te_m)
             accepted = scores >= ACCEPT
             lines.append(f"| {label} | {correct.sum()} | {(correct & ~correct_before).sum()} | "
@@ -213,6 +218,8 @@ def summary(records: list[dict]) -> str:
                          f"{sum(r['score_before'] >= ACCEPT for r in loops)}, refined accepted (SVC and margin "
                          f"{margin:g}, the default) "
                          f"{sum(r['score_after' if _published(r, margin) else 'score_before'] >= ACCEPT for r in loops)}"
+                         f" (with the default's accept on both scores: "
+                         f"{sum(r['score_before'] >= ACCEPT and (not _published(r, margin) or r['score_after'] >= ACCEPT) for r in loops)})"
                          f", refined accepted (always published) {sum(r['score_after'] >= ACCEPT for r in loops)}; "
                          f"max score before {max(r['score_before'] for r in loops):.3f}, after "
                          f"{max(r['score_after'] for r in loops):.3f}")

@@ -73,7 +73,8 @@ class Verdict:
     """What ``Verifier.verify`` decided and why: the selection (Algorithm 1's pick among the hypotheses, with
     per-hypothesis scores and drop reasons), the hypotheses it chose from, SC2's inlier counts (None when the
     caller gave the hypotheses), the refinement of the selection (None when refinement is disabled or nothing was
-    selected), ``accepted`` (score >= accept_threshold), seconds per stage (STAGES) and counts ("hypotheses",
+    selected), ``accepted`` (score >= accept_threshold, and unless RefinementConfig.lifts_accept the selection's
+    score too when the refinement is published), seconds per stage (STAGES) and counts ("hypotheses",
     "invalid", "svc_rejected", "after_svc" = kept for scoring, "scored").
 
     ``transform`` / ``score`` are the PUBLISHED ones: the refined transform and its score when the refinement was
@@ -184,6 +185,10 @@ class Verifier:
         verdict = Verdict(selection, hypotheses, inlier_counts, accepted=False, timings_s=timer.seconds,
                           counts=_counts(selection), refinement=refinement)
         verdict.accepted = bool(verdict.score >= config.accept_threshold)  # NaN (nothing kept) -> False
+        if refinement is not None and refinement.published and not config.refinement.lifts_accept:
+            # ICP manufactures agreement (it pulls even a false loop into overlap): refinement may keep or lose an
+            # accept, never win one the selection did not reach (RefinementConfig.lifts_accept)
+            verdict.accepted = verdict.accepted and bool(selection.score >= config.accept_threshold)
         timer.seconds["total"] = time.perf_counter() - started
         return verdict
 

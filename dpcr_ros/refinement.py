@@ -36,16 +36,20 @@ class RefinementConfig:
     point_to_plane: point-to-plane ICP (target normals over ``normal_radius_m`` / ``normal_max_neighbours`` at
     each level), else point-to-point. score_margin: the verifier publishes the refined transform when its score is
     at least the selection's minus this margin (in the scorer's units; inf: any score) and it passes SVC;
-    require_svc: when SVC did not run (no viewpoints), publish it only if this is False.
+    require_svc: when SVC did not run (no viewpoints), publish it only if this is False. lifts_accept: whether a
+    published refinement's score alone may accept a pair; when False (default) the selection's own score must
+    reach the accept threshold too, so refinement never turns a rejection into an accept.
 
-    Defaults from benchmarks/bench_refinement.py (weights/MODEL_CARD.md, "Refinement"): off, because it lifted a
-    false loop over the 0.9 accept threshold on the real validation set (1 of 10, 0.85 -> 0.97) and on simulated
-    scenes (1 of 6, 0.68 -> 0.91); require_svc, because without SVC's check ICP slides low-overlap clouds into more
-    overlap than they have (it broke 14-17 of 26 correct near hypotheses of the real validation set; with the check
-    1); score_margin 0.05, because with 0 a better fit often lost by 1e-5 (simulated: RE 3.4 against 1.2 deg).
+    Defaults from benchmarks/bench_refinement.py (weights/MODEL_CARD.md, "Refinement"): on, with SVC's check
+    (require_svc: without it ICP slides low-overlap clouds into more overlap than they have; it broke 14-17 of 26
+    correct near hypotheses of the real validation set, with the check 1) and without lifts_accept (ICP manufactures
+    agreement: it lifted a false loop over 0.9 on the real validation set, 0.85 -> 0.97, and on simulated scenes,
+    0.68 -> 0.91); score_margin 0.05, because with 0 a better fit often lost by 1e-5 (simulated: RE 3.4 against
+    1.2 deg). So configured, it accepted no pair more than the unrefined selection on any of the three sets
+    measured, and halved to quartered the RE / TE of the correct ones.
     """
 
-    enabled: bool = False
+    enabled: bool = True
     voxel_sizes_m: tuple[float, ...] = (0.10, 0.05, 0.0)
     max_correspondence_distances_m: tuple[float, ...] = (0.30, 0.15, 0.075)
     iterations: tuple[int, ...] = (30, 30, 30)
@@ -54,6 +58,7 @@ class RefinementConfig:
     normal_max_neighbours: int = 30
     score_margin: float = 0.05  # right answers' scores saturate near 1: with 0, a fit better by 2 cm lost by 1e-5
     require_svc: bool = True
+    lifts_accept: bool = False
 
     def __post_init__(self) -> None:
         self.voxel_sizes_m = tuple(float(v) for v in self.voxel_sizes_m)

@@ -83,16 +83,28 @@ def test_verdict_publishes_the_refinement_and_keeps_the_unrefined_selection(pair
     assert verdict.timings_s["total"] >= verdict.timings_s["refine"] + verdict.timings_s["scoring"]
 
 
-def test_accepted_is_decided_on_the_published_score(pair):
+def test_a_refined_score_alone_accepts_only_with_lifts_accept(pair):
     off = perturb_transform(pair.transform_gt, 5.0, 0.10, np.random.default_rng(1))
     # ICP fitness: the unrefined hypothesis' score is its few-step ICP fitness; set the bar between the two
     verifier = Verifier(_config(), ICPFitnessScorer(0.10, iterations=1))
     verdict = verifier.verify(pair.source, pair.target, off[None])
     assert verdict.refinement.published and verdict.refinement.score > verdict.selection.score
-    threshold = (verdict.refinement.score + verdict.selection.score) / 2
-    verifier.config.accept_threshold = threshold
+    verifier.config.accept_threshold = (verdict.refinement.score + verdict.selection.score) / 2
+    refused = verifier.verify(pair.source, pair.target, off[None])
+    assert refused.score >= verifier.config.accept_threshold and not refused.accepted  # lifts_accept off (default)
+    verifier.config.refinement.lifts_accept = True
     assert verifier.verify(pair.source, pair.target, off[None]).accepted
     verifier.config.refinement.enabled = False
+    assert not verifier.verify(pair.source, pair.target, off[None]).accepted
+
+
+def test_accepted_needs_the_published_score(pair):
+    off = perturb_transform(pair.transform_gt, 5.0, 0.10, np.random.default_rng(1))
+    verifier = Verifier(_config(), _PreferScorer(off))  # the refinement scores lower; with an infinite margin,
+    verifier.config.refinement.score_margin = np.inf     # it is published anyway
+    verdict = verifier.verify(pair.source, pair.target, off[None])
+    assert verdict.refinement.published and verdict.refinement.score < verdict.selection.score
+    verifier.config.accept_threshold = (verdict.refinement.score + verdict.selection.score) / 2
     assert not verifier.verify(pair.source, pair.target, off[None]).accepted
 
 
@@ -146,8 +158,9 @@ def test_a_refinement_that_fails_svc_is_not_published(pair, clouds):
     assert _refine(*clouds, selection, pair_scorer, None, dataclasses.replace(config, require_svc=False)).published
 
 
-def test_refinement_is_off_by_default():
-    assert not VerifierConfig.indoor().refinement.enabled and not VerifierConfig.outdoor().refinement.enabled
+def test_refinement_defaults_refine_check_svc_and_never_lift_an_accept():
+    for config in (VerifierConfig.indoor().refinement, VerifierConfig.outdoor().refinement):
+        assert config.enabled and config.require_svc and not config.lifts_accept and config.score_margin == 0.05
 
 
 def test_presets_follow_the_feature_voxel_and_bad_schedules_raise():
