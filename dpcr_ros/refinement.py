@@ -44,9 +44,9 @@ class RefinementConfig:
     (require_svc: without it ICP slides low-overlap clouds into more overlap than they have; it broke 14-17 of 26
     correct near hypotheses of the real validation set, with the check 1) and without lifts_accept (ICP manufactures
     agreement: it lifted a false loop over 0.9 on the real validation set, 0.85 -> 0.97, and on simulated scenes,
-    0.68 -> 0.91); score_margin 0.05, because with 0 a better fit often lost by 1e-5 (simulated: RE 3.4 against
-    1.2 deg). So configured, it accepted no pair more than the unrefined selection on any of the three sets
-    measured, and halved to quartered the RE / TE of the correct ones.
+    0.68 -> 0.91); score_margin 0.05, because with 0 a better fit often lost by 1e-5 (simulated: RE 2.7 against
+    0.8 deg). So configured, it accepted no pair more than the unrefined selection on any of the three sets
+    measured, and lowered the RE / TE of the correct ones 1.6-4.7 times.
     """
 
     enabled: bool = True
@@ -56,7 +56,7 @@ class RefinementConfig:
     point_to_plane: bool = True
     normal_radius_m: float = 0.10
     normal_max_neighbours: int = 30
-    score_margin: float = 0.05  # right answers' scores saturate near 1: with 0, a fit better by 2 cm lost by 1e-5
+    score_margin: float = 0.05  # right answers' scores saturate near 1: with 0, better fits lost by 1e-5
     require_svc: bool = True
     lifts_accept: bool = False
 

@@ -185,7 +185,8 @@ def _refinement_report(refinement) -> dict | None:
 def _decision_text(accepted: bool | None) -> str:
     if accepted is None:
         return "no accept decision (the score of a rule-based scorer is not calibrated)"
-    return "ACCEPTED" if accepted else "REJECTED (score below the accept threshold)"
+    # a published refinement needs the unrefined score to reach the threshold too (RefinementConfig.lifts_accept)
+    return "ACCEPTED" if accepted else "REJECTED (score, or the unrefined score, below the accept threshold)"
 
 
 def _errors_text(part: dict) -> str:
