@@ -472,13 +472,15 @@ def _refine_choice(entry: dict, verdict, capture: _Capturing, hypotheses: np.nda
         source, target = capture.clouds[:2]
         unrefined_score = float(verdict.selection.scores[chosen])
         result = refine(source, target, hypotheses[chosen], refinement, capture.pair_scorer)
-        passes_svc = True
+        passes_svc = None  # SVC did not run
         if use_svc and pair.source_viewpoint is not None and pair.target_viewpoint is not None:
             svc = SightViewConstraint(source, target, pair.source_viewpoint, pair.target_viewpoint,
                                       VerifierConfig.indoor().svc)
             passes_svc = bool(np.asarray(svc.check(result.transform[None])[1])[0])
         published = should_publish(result, unrefined_score, refinement, passes_svc)
         transform, score = (result.transform, result.score) if published else (hypotheses[chosen], unrefined_score)
+        if published and not refinement.lifts_accept:  # the score the Verifier's accept is decided on
+            score = min(score, unrefined_score)
     false_loop = getattr(pair, "false_loop", False)
     entry["transforms"].append(transform)
     entry["seconds"].append(scoring_s + time.perf_counter() - began)

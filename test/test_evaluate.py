@@ -92,3 +92,22 @@ def test_dataset_report_breaks_results_down_by_kind_and_pair_overlap():
     assert false_loop["samples"] == 2 and false_loop["judged_right"] == 0.5 and false_loop["accepted"] == 0.5
     markdown = dataset_markdown(dataset_report(scores, labels, kinds, overlaps), "toy")
     assert "| correct | 0.1 - 0.3 | 2 | 50.0 % | 50.0 % |" in markdown
+
+
+def test_evaluate_pairs_with_refine_reports_the_refined_row_beside_the_unrefined(scene, tmp_path):
+    network = KPCNNConfig(first_cell_m=0.15, widths=(8, 16), head_width=16, blocks_per_level=1,
+                          neighbour_caps=(20, 20))
+    torch.manual_seed(0)
+    save_checkpoint(tmp_path / "model.pt", DecisionModel(DecisionModelConfig(network=network)))
+    out = tmp_path / "report"
+    assert evaluate_main(["--checkpoint", str(tmp_path / "model.pt"), "--pairs", str(scene), "--out", str(out),
+                          "--threads", "1", "--max-kept", "5", "--refine"]) == 0
+    registration = json.loads((out / "report.json").read_text())["registration"]
+    unrefined, refined = registration["scorers"]["decision_kpcnn"], registration["scorers"]["decision_kpcnn + refinement"]
+    for figures in (unrefined, refined):
+        assert 0.0 <= figures["rr"] <= 1.0 and "wrong_selections_accepted" in figures
+    counts = registration["refinement"]
+    assert 0 <= counts["published"] <= 1 and counts["wrong_to_correct"] + counts["correct_to_wrong"] <= 1
+    assert refined["scoring_s_per_pair"] > unrefined["scoring_s_per_pair"]  # the refinement's time is counted
+    text = (out / "report.md").read_text()
+    assert "| decision_kpcnn + refinement |" in text and "Refinement (coarse-to-fine ICP" in text
