@@ -265,7 +265,10 @@ class _VerifierServer:
 
     def _startup_problem(self, level: int, message: str) -> None:
         self._startup_problems.append((level, message))
-        (self.get_logger().error if level == _ERROR else self.get_logger().warning)(message)
+        if level == _ERROR:  # one call site per severity (rclpy)
+            self.get_logger().error(message)
+        else:
+            self.get_logger().warning(message)
 
     def _on_set_parameters(self, parameters) -> SetParametersResult:
         # Ranges (and, on the plain node, read-only flags) are checked by rclpy; run-time ones are read per pair.
@@ -484,7 +487,11 @@ class _VerifierServer:
             return
         if held:
             message += f" [{held} more like this in the last {self._throttle.period_s:g} s, not logged]"
-        (self.get_logger().error if level == _ERROR else self.get_logger().warning)(message)
+        # one call site per severity: rclpy refuses a call site whose severity changes between calls
+        if level == _ERROR:
+            self.get_logger().error(message)
+        else:
+            self.get_logger().warning(message)
 
     # -- worker ------------------------------------------------------------------------------------------------
 
