@@ -46,10 +46,11 @@
 
     refinement:
       # Refine the selected hypothesis (coarse-to-fine point-to-plane ICP), score the refined transform with the
-      # same scorer, publish it with its own score; the unrefined selection stays in the diagnostics.
+      # same scorer, publish it with its own score when SVC checked it (both viewpoints given) and it scores >= the
+      # selection's minus score_margin. It never accepts a pair the selection's score did not (MODEL_CARD.md,
+      # "Refinement"). The unrefined selection stays in the diagnostics.
       enabled: true
-      # The refined transform is published when its score >= the selection's minus this margin.
-      score_margin: 0.0
+      score_margin: 0.05
 
     hypotheses:
       # true: no hypotheses topic; FPFH + SC2 generate them inside the node (a complete global registration node).

@@ -106,9 +106,11 @@ _PARAMETERS: dict[str, tuple[Any, str, Any, bool]] = {
     "scale": (0.0, "Factor applied to the merged cloud before the decision model scores it (paper: 0.4 outdoor); "
               "0 = the checkpoint's own (the scale it was trained at)", _float_range(0.0, 100.0), True),
     "refinement.enabled": (True, "Refine the selected hypothesis (coarse-to-fine point-to-plane ICP, open3d), score "
-                           "the refined transform with the same scorer and publish it with its own score; the "
-                           "unrefined selection stays in the diagnostics", None, True),
-    "refinement.score_margin": (0.0, "The refined transform is published when its score is at least the "
+                           "the refined transform with the same scorer and publish it with its own score when it "
+                           "scores at least the selection's minus score_margin and SVC checked it (so only with both "
+                           "viewpoints); it never accepts a pair the selection's own score did not; the unrefined "
+                           "selection stays in the diagnostics", None, True),
+    "refinement.score_margin": (0.05, "The refined transform is published when its score is at least the "
                                 "selection's minus this (scorer units; the selection is published otherwise)",
                                 _float_range(0.0, 1.0e6), True),
     "svc.enabled": (True, "Run the sight-view constraint (needs both viewpoints; model 'none' switches it off)",
