@@ -26,11 +26,9 @@ import node_process  # noqa: E402
 def _one(signal_number: int, busy: bool, hypotheses: int, lifecycle: bool) -> tuple[int, float, bool]:
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
-    from geometry_msgs.msg import PoseArray
     from lifecycle_msgs.msg import Transition
     from lifecycle_msgs.srv import ChangeState
     from rclpy.qos import QoSProfile
-    from sensor_msgs.msg import PointCloud2
 
     from dpcr_ros.geometry import perturb_transform
     from dpcr_ros.ros.conversions import format_stamp, ns_to_stamp, pose_array_from_hypotheses
@@ -38,15 +36,9 @@ def _one(signal_number: int, busy: bool, hypotheses: int, lifecycle: bool) -> tu
     namespace = f"shutdown_{'busy' if busy else 'idle'}"
     process, lines = node_process.start_node(
         namespace, {"max_kept": hypotheses, "score_threshold": 1.0, "diagnostics_period": 0.2}, lifecycle)
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node("shutdown_probe", namespace=namespace, context=context)
-    executor = rclpy.executors.SingleThreadedExecutor(context=context)
-    executor.add_node(node)
+    context, node, executor, pubs = node_process.sender("shutdown_probe", namespace)
     spin = lambda: executor.spin_once(timeout_sec=0.05)  # noqa: E731
     qos = QoSProfile(depth=10)
-    pubs = [node.create_publisher(PointCloud2, "source_cloud", qos), node.create_publisher(PointCloud2, "target_cloud", qos),
-            node.create_publisher(PoseArray, "hypotheses", qos)]
     verifying: set[str] = set()
     node.create_subscription(DiagnosticArray, "/diagnostics", lambda msg: verifying.update(
         kv.value for s in msg.status for kv in s.values if kv.key == "verifying_stamp"), qos)

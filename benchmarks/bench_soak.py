@@ -23,9 +23,8 @@ import node_process  # noqa: E402
 def main(argv: list[str] | None = None) -> int:
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
-    from geometry_msgs.msg import PoseArray, TransformStamped
+    from geometry_msgs.msg import TransformStamped
     from rclpy.qos import QoSProfile
-    from sensor_msgs.msg import PointCloud2
 
     from dpcr_ros.ros.conversions import ns_to_stamp
 
@@ -40,18 +39,11 @@ def main(argv: list[str] | None = None) -> int:
 
     namespace = "soak"
     process, lines = node_process.start_node(namespace, {"scorer": args.scorer})
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node("soak_sender", namespace=namespace, context=context)
-    executor = rclpy.executors.SingleThreadedExecutor(context=context)
-    executor.add_node(node)
+    context, node, executor, pubs = node_process.sender("soak_sender", namespace)
     spin = lambda: executor.spin_once(timeout_sec=0.0)  # noqa: E731
-    qos = QoSProfile(depth=10)
-    pubs = [node.create_publisher(PointCloud2, "source_cloud", qos), node.create_publisher(PointCloud2, "target_cloud", qos),
-            node.create_publisher(PoseArray, "hypotheses", qos)]
     answered, status = [0], {}
-    node.create_subscription(TransformStamped, "selected_transform", lambda msg: answered.__setitem__(0, answered[0] + 1),
-                             QoSProfile(depth=100))
+    node.create_subscription(TransformStamped, "selected_transform",
+                             lambda msg: answered.__setitem__(0, answered[0] + 1), QoSProfile(depth=100))
 
     def on_diagnostics(msg):
         for s in msg.status:

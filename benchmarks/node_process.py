@@ -27,6 +27,25 @@ def start_node(namespace: str, parameters: dict, lifecycle: bool = False) -> tup
     return process, lines
 
 
+def sender(name: str, namespace: str):
+    """(context, node, executor, [source, target, hypotheses publishers]) of a sender beside the node."""
+    import rclpy
+    from geometry_msgs.msg import PoseArray
+    from rclpy.qos import QoSProfile
+    from sensor_msgs.msg import PointCloud2
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node(name, namespace=namespace, context=context)
+    executor = rclpy.executors.SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    qos = QoSProfile(depth=10)
+    publishers = [node.create_publisher(PointCloud2, "source_cloud", qos),
+                  node.create_publisher(PointCloud2, "target_cloud", qos),
+                  node.create_publisher(PoseArray, "hypotheses", qos)]
+    return context, node, executor, publishers
+
+
 def resident_mib(pid: int) -> float:
     """VmRSS of a process in MiB (NaN once it is gone)."""
     try:

@@ -26,3 +26,14 @@ def shared_manifest(shared_data) -> dict:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(0)
+
+
+@pytest.fixture(scope="module")
+def context():
+    """An rclpy context of the test module's own (the ROS tests: real rclpy and DDS)."""
+    import rclpy
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    yield context
+    rclpy.try_shutdown(context=context)

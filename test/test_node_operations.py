@@ -20,7 +20,6 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
-import rclpy  # noqa: E402
 from lifecycle_msgs.msg import State, Transition  # noqa: E402
 from lifecycle_msgs.srv import ChangeState, GetState  # noqa: E402
 from rcl_interfaces.msg import Parameter as ParameterMsg  # noqa: E402
@@ -38,14 +37,6 @@ ROOT = Path(__file__).resolve().parents[1]
 SECOND = 1_000_000_000
 CHAMFER = {"scorer": "chamfer", "accept_threshold": -0.02}  # chamfer is -(mean truncated distance) in metres
 LIFECYCLE = [sys.executable, "-m", "dpcr_ros.ros.verifier_lifecycle_node"]
-
-
-@pytest.fixture(scope="module")
-def context():
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    yield context
-    rclpy.try_shutdown(context=context)
 
 
 @pytest.fixture(scope="module")
