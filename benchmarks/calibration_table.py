@@ -1,6 +1,6 @@
 """Print the model card's calibration table from `evaluate --pairs` reports (report.json), one block per report:
 the decision model calibrated and uncalibrated (both rows of one evaluate run of a calibrated checkpoint) beside
-SC2's inlier count.
+SC2's inlier count. "correct accepted" per band of overlap: accepted / correct selections of the band's pairs.
 
     python benchmarks/calibration_table.py eval_real_svc eval_real_nosvc eval_sim
 """
@@ -30,7 +30,7 @@ def table(report_dir: Path) -> str:
             continue
         if "accepted_by_band" in f:
             bands = [f["accepted_by_band"][b] for b in (">= 0.25", "0.10 - 0.25", "< 0.10")]
-            accepts = ([f"{b['correct_accepted']} / {b['correct_selected']}" for b in bands]
+            accepts = ([f"{b['correct_accepted']} / {b['correct_selected']} of {b['pairs']}" for b in bands]
                        + [f"{f['wrong_selections_accepted']} / {real}",
                           f"{f['false_loops_accepted']} / {report.get('false_loops', 0)}"])
             threshold, ece = f"{f['accept_threshold']:.3f}", f"{f['ece']:.3f}"
