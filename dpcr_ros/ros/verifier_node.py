@@ -641,6 +641,10 @@ class _VerifierServer:
             level, message = _WARN, ("rejected: no hypothesis left to score "
                                      f"({verdict.counts.get('svc_rejected', 0)} removed by SVC, "
                                      f"{verdict.counts.get('invalid', 0)} invalid)")
+        elif verdict.score >= float(self._param("accept_threshold")):
+            # a published refinement never wins an accept its selection did not reach (RefinementConfig.lifts_accept)
+            level, message = _WARN, (f"rejected: refined score {verdict.score:.4g} but the selection's own score "
+                                     f"{selection.score:.4g} < accept_threshold {self._param('accept_threshold')}")
         else:
             level, message = _WARN, (f"rejected: best score {verdict.score:.4g} < accept_threshold "
                                      f"{self._param('accept_threshold')}")
