@@ -51,6 +51,11 @@
       # "Refinement"). The unrefined selection stays in the diagnostics.
       enabled: true
       score_margin: 0.05
+      # false: publish a refinement also when SVC did not run (no viewpoints); ICP then may slide low-overlap clouds
+      # into more overlap than they have.
+      require_svc: true
+      # true: a published refinement's score alone may accept a pair (ICP pulls even false loops into agreement).
+      lifts_accept: false
 
     hypotheses:
       # true: no hypotheses topic; FPFH + SC2 generate them inside the node (a complete global registration node).

@@ -113,6 +113,12 @@ _PARAMETERS: dict[str, tuple[Any, str, Any, bool]] = {
     "refinement.score_margin": (0.05, "The refined transform is published when its score is at least the "
                                 "selection's minus this (scorer units; the selection is published otherwise)",
                                 _float_range(0.0, 1.0e6), True),
+    "refinement.require_svc": (True, "Publish a refinement only when SVC checked it (false: also without viewpoints; "
+                               "at low overlap ICP then tends to slide the clouds into more overlap than they have)",
+                               None, True),
+    "refinement.lifts_accept": (False, "Let a published refinement's score alone accept a pair (false: the "
+                                "selection's own score must reach accept_threshold too; ICP pulls even false loops "
+                                "into agreement)", None, True),
     "svc.enabled": (True, "Run the sight-view constraint (needs both viewpoints; model 'none' switches it off)",
                     None, True),
     "hypotheses.generate": (False, "No hypotheses topic: generate hypotheses with FPFH + SC2 inside the node",
@@ -324,7 +330,9 @@ class _VerifierServer:
             refinement = RefinementConfig.for_voxel(voxel)
         config = dataclasses.replace(config, refinement=dataclasses.replace(
             refinement, enabled=bool(self._param("refinement.enabled")),
-            score_margin=float(self._param("refinement.score_margin"))))
+            score_margin=float(self._param("refinement.score_margin")),
+            require_svc=bool(self._param("refinement.require_svc")),
+            lifts_accept=bool(self._param("refinement.lifts_accept"))))
         device = self._choice("device", ("cpu", "cuda"))
         if device == "cuda":
             import torch
