@@ -224,3 +224,13 @@ def test_simulate_writes_self_similar_loops_only_against_each_other(tmp_path):
 
     loops = json.loads((folder / "scene.json").read_text())["self_similar_loops"]
     assert [loop["place"] for loop in loops] == ["twin_room", "room_halves"]
+
+
+def test_twin_room_copy_leaves_out_parts_of_the_room(indoor_scene):
+    # with every part but floor and ceiling left out, the copy's scan sees only those two planes
+    loop = simulator.make_self_similar_pair(indoor_scene, "twin_room", np.random.default_rng(4), _FAST,
+                                            twin_changes=1.0)
+    in_original_room = transform_points(loop.target.pose @ loop.look_alike_transform, loop.source.points)
+    height = indoor_scene.params["height_m"]
+    on_planes = (np.abs(in_original_room[:, 2]) < 0.05) | (np.abs(in_original_room[:, 2] - height) < 0.05)
+    assert on_planes.mean() > 0.99

@@ -10,7 +10,8 @@ written atomically and ``scene.json`` last, so an interrupted run resumes at the
 The same loaders read it as real 3DMatch data (``dpcr_ros.data.benchmarks.ThreeDMatchScene``).
 
 ``--self-similar-loops K`` adds K false loop closures per indoor scene that look like true ones
-(simulator.make_self_similar_pair, alternating twin_room / room_halves): two more fragments each, listed in gt.log
+(simulator.make_self_similar_pair, alternating twin_room / room_halves; ``--twin-changes``: how much a twin room
+differs): two more fragments each, listed in gt.log
 only against each other (overlap 0 under the ground truth); scene.json's ``self_similar_loops`` names them with
 their place and the look-alike transform. With ``--fragments-per-scene 0`` a benchmark holds only such pairs
 (``build_dataset --non-overlap-share 1`` turns every one into false-loop samples). The ordinary fragments do not
@@ -29,7 +30,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")  # before open3d: its TSDF integra
 
 
 def write_scene(out: Path, index: int, kind: str, fragments_per_scene: int, seed: int, fmt: str = "npy",
-                config=None, min_overlap: float = 0.0, self_similar_loops: int = 0) -> Path:
+                config=None, min_overlap: float = 0.0, self_similar_loops: int = 0,
+                twin_changes: float = 0.3) -> Path:
     """Simulate scene ``index`` of a benchmark with base ``seed`` and write it under ``out``; returns its folder.
 
     ``config`` is a simulator.FragmentConfig (default: its defaults); ``self_similar_loops`` false loop pairs that
@@ -51,7 +53,7 @@ def write_scene(out: Path, index: int, kind: str, fragments_per_scene: int, seed
     loops = []
     for k in range(self_similar_loops):
         place = simulator.SELF_SIMILAR_PLACES[(index + k) % len(simulator.SELF_SIMILAR_PLACES)]
-        pair = simulator.make_self_similar_pair(scene, place, loop_rng, config)
+        pair = simulator.make_self_similar_pair(scene, place, loop_rng, config, twin_changes=twin_changes)
         pair.target.name, pair.source.name = f"cloud_bin_{len(fragments)}", f"cloud_bin_{len(fragments) + 1}"
         loops.append({"target": pair.target.name, "source": pair.source.name, "place": place,
                       "target_index": len(fragments), "source_index": len(fragments) + 1,
@@ -128,6 +130,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--self-similar-loops", type=int, default=0,
                         help="indoor: false loop closures that look alike (twin rooms, halves of a room placed "
                              "apart) added per scene, two fragments each (default 0)")
+    parser.add_argument("--twin-changes", type=float, default=0.3,
+                        help="twin rooms: share of the room's parts (furniture, clutter, wall pieces) left out of "
+                             "the copy (default 0.3; 0: an exact copy, which no merged cloud tells from a revisit)")
     parser.add_argument("--beams", type=int, default=64, help="outdoor LiDAR beams (default 64)")
     parser.add_argument("--min-overlap", type=float, default=0.0,
                         help="list only pairs with at least this overlap in gt.log (default 0: all pairs, so that "
@@ -139,6 +144,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("need at least 1 scene and --self-similar-loops >= 0")
     if args.fragments_per_scene < 2 and not (args.fragments_per_scene == 0 and args.self_similar_loops > 0):
         parser.error("need at least 2 fragments per scene (or 0 with --self-similar-loops)")
+    if not 0.0 <= args.twin_changes <= 1.0:
+        parser.error("--twin-changes must be in [0, 1]")
     if args.self_similar_loops and args.kind != "indoor":
         parser.error("--self-similar-loops is for indoor scenes")
     if args.workers < 1:
@@ -156,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     todo = [i for i in range(args.scenes) if not (args.out / f"scene_{i:04d}" / "scene.json").is_file()]
     done = args.scenes - len(todo)
     task = (args.kind, args.fragments_per_scene, args.seed, args.format, config, args.min_overlap,
-            args.self_similar_loops)
+            args.self_similar_loops, args.twin_changes)
     with tqdm(total=args.scenes, initial=done, desc="scenes", unit="scene") as bar:
         if args.workers == 1:
             for index in todo:

@@ -1077,14 +1077,19 @@ def twin_room_placement(scene: Scene, rng: np.random.Generator) -> np.ndarray:
 
 
 def make_self_similar_pair(scene: Scene, place: str, rng: np.random.Generator,
-                           config: FragmentConfig = FragmentConfig(), half_gap_deg: float = 16.0) -> SimulatedPair:
+                           config: FragmentConfig = FragmentConfig(), half_gap_deg: float = 16.0,
+                           twin_changes: float = 0.3) -> SimulatedPair:
     """A false loop closure of ``scene`` that looks like a true one (``place`` in SELF_SIMILAR_PLACES).
 
-    ``twin_room``: the target is scanned in the room, the source a little further along the camera path in an
-    identical copy of the room placed apart (twin_room_placement). Scanning the copy from a pose gives the points
-    of scanning the room from that pose, so the source is scanned in the room and only its pose moves into the
-    copy. The ground truth puts the clouds in different rooms (overlap 0), while ``look_alike_transform`` (the
-    source's pose in the original room) overlays them as well as any true pair.
+    ``twin_room``: the target is scanned in the room, the source a little further along the camera path in a copy
+    of the room placed apart (twin_room_placement): same layout and furniture, but each part other than floor and
+    ceiling (a wall piece, a piece of furniture, an item of clutter) is left out of the copy with probability
+    ``twin_changes``, as two offices of one building differ. With ``twin_changes`` 0 the copy is exact, and no
+    merged cloud can tell its false loop from a true revisit (a measure of what gets through, not something a
+    classifier can learn). Scanning the copy from a pose gives the points of scanning the room (less the parts
+    left out) from that pose, so only the source's pose moves into the copy. The ground truth puts the clouds in
+    different rooms (overlap 0), while ``look_alike_transform`` (the source's pose in the original room) overlays
+    them as well as a true pair.
 
     ``room_halves``: one fragment split by bearing (the angle about the first camera's vertical axis) into a left
     and a right part, a wedge of ``half_gap_deg`` between them dropped so that they share no point; the source
@@ -1099,8 +1104,11 @@ def make_self_similar_pair(scene: Scene, place: str, rng: np.random.Generator,
     stretch = float(rng.uniform(config.stretch_min, config.stretch_max))
     if place == "twin_room":
         target = scan_fragment(scene, start, rng, config, stretch)
+        kept = [part for k, part in enumerate(scene.parts) if k < 2 or rng.random() >= twin_changes]
+        twin = Scene(kind=scene.kind, parts=kept, path_samples=scene.path_samples, seed=scene.seed,
+                     params=scene.params)
         # a little further on (up to half the longest step between fragments), as a revisit would see it
-        source = scan_fragment(scene, (start + rng.uniform(0.0, 0.5 * config.step_max)) % 1.0, rng, config, stretch)
+        source = scan_fragment(twin, (start + rng.uniform(0.0, 0.5 * config.step_max)) % 1.0, rng, config, stretch)
     else:
         whole = scan_fragment(scene, start, rng, config, 2.0 * stretch)  # wider, so each part is a fragment's size
         bearing = np.arctan2(whole.points[:, 0], whole.points[:, 2])
