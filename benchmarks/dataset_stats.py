@@ -167,14 +167,15 @@ def main(argv: list[str] | None = None) -> int:
         from dpcr_ros.evaluate import load_pairs
 
         real = benchmarks.PairList([pair for pair in load_pairs(manifest, args.min_overlap)])
-        columns[f"real {manifest.parent.name}"] = describe(collect(real, args.max_pairs, args.seed, manifest.parent.name,
-                                                                   args.min_overlap))
+        label = manifest.parent.name
+        columns[f"real {label}"] = describe(collect(real, args.max_pairs, args.seed, label, args.min_overlap))
     keys = list(next(iter(columns.values())).keys())
     width = max(len(k) for k in keys) + 2
     print(f"{'':<{width}}" + "".join(f"{name:>24}" for name in columns))
     for key in keys:
         print(f"{key:<{width}}" + "".join(f"{column.get(key, '-'):>24}" for column in columns.values()))
-    print(f"(simulated: {', '.join(map(str, sim_roots))}; RR criterion RE < 15 deg, TE < 30 cm; inliers: residual < 10 cm)")
+    print(f"(simulated: {', '.join(map(str, sim_roots))}; RR criterion RE < 15 deg, TE < 30 cm; inliers: "
+          "residual < 10 cm)")
     return 0
 
 
