@@ -177,9 +177,7 @@ class Verifier:
         selection = select_hypothesis(hypotheses, pair_scorer, svc, config.max_kept, config.score_threshold,
                                       cancel=cancel)
         refinement = None
-        # Without SVC a refinement that needs SVC's check (require_svc) could never be published: skip its ICP.
-        if (config.refinement.enabled and selection.transform is not None
-                and (svc is not None or not config.refinement.require_svc)):
+        if config.refinement.enabled and selection.transform is not None:
             raise_if_cancelled(cancel)
             with timer("refine"):
                 refinement = _refine(source, target, selection, pair_scorer.inner,

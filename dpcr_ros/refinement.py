@@ -36,8 +36,7 @@ class RefinementConfig:
     point_to_plane: point-to-plane ICP (target normals over ``normal_radius_m`` / ``normal_max_neighbours`` at
     each level), else point-to-point. score_margin: the verifier publishes the refined transform when its score is
     at least the selection's minus this margin (in the scorer's units; inf: any score) and it passes SVC;
-    require_svc: when SVC did not run (no viewpoints), publish it only if this is False (and with it True, the
-    verifier skips the ICP altogether then). lifts_accept: whether a
+    require_svc: when SVC did not run (no viewpoints), publish it only if this is False. lifts_accept: whether a
     published refinement's score alone may accept a pair; when False (default) the selection's own score must
     reach the accept threshold too, so refinement never turns a rejection into an accept.
 

@@ -284,9 +284,10 @@ def test_selected_pose_covariance_is_wider_for_a_worse_fit(context, pair):
                                               "refinement.enabled": False})
     try:
         assert remote.discovered(), "node process not discovered"
-        remote.probe.publish_pair(pair, 70 * SECOND, hypotheses=pair.transform_gt[None])
-        remote.probe.publish_pair(pair, 71 * SECOND, hypotheses=slightly_off)
-        assert spin_until(remote.executor, lambda: len(remote.probe.out.accepted_poses) == 2, 30.0)
+        for count, (stamp, hypotheses) in enumerate(((70, pair.transform_gt[None]), (71, slightly_off)), 1):
+            # one pair at a time: the node's sensor-data subscriptions keep 5 messages
+            remote.probe.publish_pair(pair, stamp * SECOND, hypotheses=hypotheses)
+            assert spin_until(remote.executor, lambda: len(remote.probe.out.accepted_poses) == count, 30.0)
     finally:
         remote.close()
     by_stamp = {pose.header.stamp.sec: np.asarray(pose.pose.covariance).reshape(6, 6)

@@ -298,6 +298,12 @@ class _VerifierServer:
         self._preset = self._choice("preset", ("indoor", "outdoor"))
         self._config = self._make_config()
         self._source_viewpoint, self._target_viewpoint = self._viewpoint("source"), self._viewpoint("target")
+        refinement = self._config.refinement
+        if refinement.enabled and refinement.require_svc and not self._svc_active():
+            # its result could never be published without SVC's check: spare the pair its ICP (0.3-4 s)
+            self._config = dataclasses.replace(self._config, refinement=dataclasses.replace(refinement, enabled=False))
+            self.get_logger().info("refinement off: it needs SVC (both viewpoints) unless refinement.require_svc is "
+                                   "false")
         self._scorer, self._scorer_name, self._scorer_error = self._make_scorer()
         self._generate = bool(self._param("hypotheses.generate"))
         self._max_poses = int(self._param("hypotheses.max_count"))
@@ -312,7 +318,8 @@ class _VerifierServer:
     def _summary(self) -> str:
         mode = "generating hypotheses (FPFH + SC2)" if self._generate else "verifying hypotheses from 'hypotheses'"
         return (f"scorer {self._scorer_name}, preset {self._preset}, voxel {self._config.features.voxel_m} m, "
-                f"m = {self._config.max_kept}, SVC {'on' if self._svc_active() else 'off'}, {mode}, "
+                f"m = {self._config.max_kept}, SVC {'on' if self._svc_active() else 'off'}, "
+                f"refinement {'on' if self._config.refinement.enabled else 'off'}, {mode}, "
                 f"target {'latched' if self._sync.latched else 'synchronised'}")
 
     def _make_config(self):
