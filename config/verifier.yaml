@@ -22,10 +22,10 @@
     score_threshold: 0.6
     # accepted = selected score >= this: a probability for the decision model; for baselines their own units
     # (inlier count, ICP fitness in [0, 1], chamfer = -mean distance in m). (run time)
-    # 0.9 for the shipped model: on its validation split 69 % of correct / 3.1 % of wrong merged clouds score >= 0.9,
-    # on 10 unseen simulated scenes 81 % / 3.1 % (dpcr_ros/weights/MODEL_CARD.md). Lower it to accept more, at more
-    # risk; about 0.96-0.985 gives 1 % false accepts.
-    accept_threshold: 0.9
+    # 0.958 for the shipped model: the threshold that accepts at most 1 % of the wrong merged clouds of 12 held-out
+    # simulated scenes (52 % of the correct ones kept); on the real validation set it accepted the same selections
+    # as 0.9 (dpcr_ros/weights/MODEL_CARD.md, "Calibration"). Lower it to accept more, at more risk.
+    accept_threshold: 0.958
     # Voxel grid edge in metres (features, SVC, scoring); 0 = the preset's (0.05 indoor, 0.30 outdoor).
     voxel_size: 0.0
     # Merged-cloud scale for the decision model; 0 = the checkpoint's own (paper: 0.4 outdoor).

@@ -47,7 +47,7 @@ class VerifierConfig:
     use_svc: bool = True
     max_kept: int = 100
     score_threshold: float = 0.6
-    accept_threshold: float = 0.9  # shipped model: ~1-4 % false accepts (weights/MODEL_CARD.md)
+    accept_threshold: float = 0.958  # shipped model: <= 1 % false accepts on held-out simulated scenes (MODEL_CARD.md)
     device: str = "cpu"
     refinement: RefinementConfig = field(default_factory=RefinementConfig.indoor)
 

@@ -224,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
                                                                 "chamfer"))
     parser.add_argument("--model-path", type=Path, default=None, help="decision model (default: the shipped one)")
     parser.add_argument("--fallback-scorer", default="", help="baseline to use if the model cannot be loaded")
-    parser.add_argument("--accept-threshold", type=float, default=0.9)
+    parser.add_argument("--accept-threshold", type=float, default=0.958)
     parser.add_argument("--no-svc", action="store_true", help="ignore the viewpoints stored in the bag")
     parser.add_argument("--rate", type=float, default=1.0, help="replay speed (0 = as fast as possible)")
     parser.add_argument("--timeout", type=float, default=600.0, help="seconds to wait for all answers")

@@ -98,7 +98,7 @@ _PARAMETERS: dict[str, tuple[Any, str, Any, bool]] = {
                  _int_range(0, 10000), False),
     "score_threshold": (0.6, "Algorithm 1's early stop for the decision model (probability); baselines always "
                         "score all m", _float_range(0.0, 1.0), False),
-    "accept_threshold": (0.9, "A pair is accepted when the selected score >= this: a probability for the decision "
+    "accept_threshold": (0.958, "A pair is accepted when the selected score >= this: a probability for the decision "
                          "model; the baseline's own units otherwise (inlier count, ICP fitness, -chamfer m)",
                          _float_range(-1.0e6, 1.0e6), False),
     "voxel_size": (0.0, "Voxel grid edge in metres for features, SVC and scoring; 0 = the preset's (0.05 indoor, "
