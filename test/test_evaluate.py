@@ -78,11 +78,11 @@ def test_dataset_report_breaks_results_down_by_kind_and_pair_overlap():
     from dpcr_ros.evaluate import dataset_markdown, dataset_report
 
     # correct clouds of a 3DMatch-like pair (two right), of a 3DLoMatch-like pair (one of two right); two wrong
-    # large-overlap / large-error clouds of a false loop closure, one scored high enough to be accepted at 0.9
+    # large-overlap / large-error clouds of a false loop closure, one scored high enough to be accepted
     labels = np.array([1, 1, 1, 1, 0, 0])
     kinds = np.array([0, 0, 0, 0, 1, 1], np.uint8)
     overlaps = np.array([0.6, 0.5, 0.2, 0.15, 0.0, 0.0], np.float32)
-    scores = np.array([0.95, 0.7, 0.92, 0.3, 0.93, 0.1])
+    scores = np.array([0.97, 0.7, 0.96, 0.3, 0.99, 0.1])  # accepted: 0.96 and above (default threshold 0.958)
     rows = dataset_report(scores, labels, kinds, overlaps)["by_kind"]
     table = {(row["kind"], row["pair_overlap"]): row for row in rows}
     assert set(table) == {("correct", ">= 0.3"), ("correct", "0.1 - 0.3"), ("wrong_large_overlap_large_error", "< 0.1")}

@@ -284,12 +284,17 @@ def test_selected_pose_covariance_is_wider_for_a_worse_fit(context, pair):
                                               "refinement.enabled": False})
     try:
         assert remote.discovered(), "node process not discovered"
-        for count, (stamp, hypotheses) in enumerate(((70, pair.transform_gt[None]), (71, slightly_off)), 1):
-            # one pair at a time: the node's sensor-data subscriptions keep 5 messages
-            remote.probe.publish_pair(pair, stamp * SECOND, hypotheses=hypotheses)
-            assert spin_until(remote.executor, lambda: len(remote.probe.out.accepted_poses) == count, 30.0)
+        answered = lambda stamp: any(p.header.stamp.sec == stamp for p in remote.probe.out.accepted_poses)  # noqa
+        for stamp, hypotheses in ((70, pair.transform_gt[None]), (71, slightly_off)):
+            # one pair at a time (the node's sensor-data subscriptions keep 5 messages), sent again if the first
+            # send raced the node's side of discovery
+            for _ in range(3):
+                remote.probe.publish_pair(pair, stamp * SECOND, hypotheses=hypotheses)
+                if spin_until(remote.executor, lambda: answered(stamp), 15.0):
+                    break
     finally:
-        remote.close()
+        output = remote.close()
+    assert answered(70) and answered(71), output[-3000:]
     by_stamp = {pose.header.stamp.sec: np.asarray(pose.pose.covariance).reshape(6, 6)
                 for pose in remote.probe.out.accepted_poses}
     assert np.all(np.diag(by_stamp[71]) > np.diag(by_stamp[70]))
