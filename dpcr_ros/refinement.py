@@ -23,7 +23,7 @@ import numpy as np
 
 from dpcr_ros.clouds import validate_cloud
 from dpcr_ros.errors import DpcrError
-from dpcr_ros.geometry import transform_errors, validate_transform
+from dpcr_ros.geometry import make_transform, project_to_rotation, transform_errors, validate_transform
 
 
 @dataclass
@@ -152,7 +152,8 @@ def refine(source: np.ndarray, target: np.ndarray, transform: np.ndarray, config
                                                 registration.ICPConvergenceCriteria(max_iteration=iterations))
         if result.fitness > 0:  # no correspondence within reach: ICP returns its input; keep the last good one
             current = np.asarray(result.transformation, dtype=np.float64).copy()
-    current = _nearest_rigid(current)
+    # ICP's products drift off SO(3) by ~1e-12 per step
+    current = make_transform(project_to_rotation(current[:3, :3]), current[:3, 3])
     score = float("nan")
     if pair_scorer is not None:
         score = float(np.asarray(pair_scorer.score(current[None]), dtype=np.float64).reshape(-1)[0])
@@ -170,16 +171,3 @@ def should_publish(refinement: Refinement, unrefined_score: float, config: Refin
     unrefined one's minus ``config.score_margin``."""
     svc_ok = (not config.require_svc) if passes_svc is None else bool(passes_svc)
     return bool(svc_ok and refinement.score >= unrefined_score - config.score_margin)
-
-
-def _nearest_rigid(transform: np.ndarray) -> np.ndarray:
-    """``transform`` with its rotation projected back onto SO(3) (ICP's products drift by ~1e-12 per step)."""
-    u, _, vt = np.linalg.svd(transform[:3, :3])
-    rotation = u @ vt
-    if np.linalg.det(rotation) < 0:
-        u[:, -1] *= -1
-        rotation = u @ vt
-    out = transform.copy()
-    out[:3, :3] = rotation
-    out[3] = (0.0, 0.0, 0.0, 1.0)
-    return out
