@@ -30,11 +30,11 @@ from dpcr_ros.errors import CheckpointError, DatasetError, DpcrError
 def calibration_figures(margins: np.ndarray, labels: np.ndarray, calibration) -> dict:
     """NLL, ECE (metrics.CALIBRATION_BINS equal-width bins) and ROC-AUC of the scores ``calibration`` gives."""
     from dpcr_ros import metrics
+    from dpcr_ros.model import temperature_nll
 
     scores = calibration.scores(margins)
     correct = labels == 1
-    signed = np.where(correct, margins, -margins) / calibration.temperature
-    return {"nll": float(np.mean(np.logaddexp(0.0, -signed))),
+    return {"nll": temperature_nll(margins, correct, calibration.temperature),
             "ece": metrics.expected_calibration_error(scores, correct),
             "ece_bins": metrics.CALIBRATION_BINS, "roc_auc": metrics.roc_auc(scores, correct)}
 

@@ -28,7 +28,7 @@ import torch
 
 from dpcr_ros.errors import CheckpointError, DatasetError, DpcrError
 from dpcr_ros.metrics import CALIBRATION_BINS
-from dpcr_ros.model import DecisionScorer, load_checkpoint
+from dpcr_ros.model import DecisionScorer, TemperatureCalibration, load_checkpoint
 
 THRESHOLD = 0.5  # the paper's decision threshold for Table 1 and the confusion matrix (Sec. 4.6)
 ACCEPT_THRESHOLDS = (0.5, 0.8, 0.9, 0.95, 0.98)  # rows of the accept-threshold table of a dataset report
@@ -394,7 +394,8 @@ def evaluate_pairs(decision: DecisionScorer, pairs: list, max_kept: int, use_svc
             selection = verdict.selection
             scores = np.full(len(selection.scores), np.nan)
             scored = np.isfinite(selection.scores)
-            scores[scored] = 1.0 / (1.0 + np.exp(-decision.model.calibration.margins(selection.scores[scored])))
+            margins = decision.model.calibration.margins(selection.scores[scored])
+            scores[scored] = TemperatureCalibration().scores(margins)
             selections[uncalibrated] = (dataclasses.replace(selection, scores=scores), selections[decision.name][1])
         if refined_name is not None:
             _refine_choice(results[refined_name], verdict, capture, hypotheses, pair, refinement, criterion,
@@ -614,7 +615,7 @@ def main(argv: list[str] | None = None) -> int:
             margins, labels, kinds, overlaps = dataset_margins(model, payload, args.data, args.split, args.batch_size,
                                                                args.num_workers, args.device)
             scores = model.calibration.scores(margins)
-            uncalibrated = None if model.calibration.is_identity else 1.0 / (1.0 + np.exp(-margins))
+            uncalibrated = None if model.calibration.is_identity else TemperatureCalibration().scores(margins)
             paths = [str(Path(d).resolve()) for d in args.data]
             report["dataset"] = {"path": paths[0] if len(paths) == 1 else paths, "split": args.split, **dataset_report(
                 scores, labels, kinds, overlaps, uncalibrated), "seconds": time.perf_counter() - began}

@@ -108,6 +108,13 @@ class TemperatureCalibration:
         return cls(float(values["temperature"]))
 
 
+def temperature_nll(margins: np.ndarray, labels: np.ndarray, temperature: float) -> float:
+    """Mean negative log-likelihood of ``labels`` (True / 1 = correct) under sigmoid(margin / temperature)."""
+    margins = np.asarray(margins, dtype=np.float64).reshape(-1)
+    signed = np.where(np.asarray(labels).reshape(-1) == 1, margins, -margins)
+    return float(np.mean(np.logaddexp(0.0, -signed / temperature)))
+
+
 def fit_temperature(margins: np.ndarray, labels: np.ndarray) -> TemperatureCalibration:
     """The temperature that minimises the negative log-likelihood of ``labels`` (1 = correct) under
     sigmoid(margin / T): a one-dimensional convex problem in 1 / T, solved over log T in [1e-2, 1e2]."""
@@ -119,13 +126,8 @@ def fit_temperature(margins: np.ndarray, labels: np.ndarray) -> TemperatureCalib
         raise ValueError("fit_temperature needs finite margins, one per label")
     if labels.all() or not labels.any():
         raise ValueError("fit_temperature needs both correct and wrong samples")
-    signed = np.where(labels, margins, -margins)  # NLL = mean log(1 + exp(-signed / T))
-
-    def nll(log_temperature: float) -> float:
-        return float(np.mean(np.logaddexp(0.0, -signed / np.exp(log_temperature))))
-
-    result = minimize_scalar(nll, bounds=(np.log(1e-2), np.log(1e2)), method="bounded",
-                             options={"xatol": 1e-6})
+    result = minimize_scalar(lambda log_t: temperature_nll(margins, labels, np.exp(log_t)),
+                             bounds=(np.log(1e-2), np.log(1e2)), method="bounded", options={"xatol": 1e-6})
     return TemperatureCalibration(float(np.exp(result.x)))
 
 
