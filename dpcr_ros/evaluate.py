@@ -461,9 +461,9 @@ def evaluate_pairs(decision: DecisionScorer, pairs: list, max_kept: int, use_svc
 def _refine_choice(entry: dict, verdict, capture: _Capturing, hypotheses: np.ndarray, pair, refinement, criterion,
                    scoring_s: float, use_svc: bool) -> None:
     """The decision model's Algorithm 1 choice, refined and re-scored by its own pair scorer and published or not
-    by the Verifier's policy (refinement.should_publish, SVC included when it runs), appended to ``entry``."""
+    by the Verifier's policy (refinement.refine_and_check, SVC included when it runs), appended to ``entry``."""
     from dpcr_ros.pipeline import VerifierConfig
-    from dpcr_ros.refinement import refine, should_publish
+    from dpcr_ros.refinement import refine_and_check
     from dpcr_ros.svc import SightViewConstraint
 
     began = time.perf_counter()
@@ -472,13 +472,12 @@ def _refine_choice(entry: dict, verdict, capture: _Capturing, hypotheses: np.nda
     if chosen is not None:
         source, target = capture.clouds[:2]
         unrefined_score = float(verdict.selection.scores[chosen])
-        result = refine(source, target, hypotheses[chosen], refinement, capture.pair_scorer)
-        passes_svc = None  # SVC did not run
-        if use_svc and pair.source_viewpoint is not None and pair.target_viewpoint is not None:
-            svc = SightViewConstraint(source, target, pair.source_viewpoint, pair.target_viewpoint,
-                                      VerifierConfig.indoor().svc)
-            passes_svc = bool(np.asarray(svc.check(result.transform[None])[1])[0])
-        published = should_publish(result, unrefined_score, refinement, passes_svc)
+        svc = (SightViewConstraint(source, target, pair.source_viewpoint, pair.target_viewpoint,
+                                   VerifierConfig.indoor().svc)
+               if use_svc and pair.source_viewpoint is not None and pair.target_viewpoint is not None else None)
+        result = refine_and_check(source, target, hypotheses[chosen], unrefined_score, refinement,
+                                  capture.pair_scorer, svc)
+        published = result.published
         transform, score = (result.transform, result.score) if published else (hypotheses[chosen], unrefined_score)
         if published and not refinement.lifts_accept:  # the score the Verifier's accept is decided on
             score = min(score, unrefined_score)

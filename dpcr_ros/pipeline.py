@@ -22,7 +22,7 @@ import numpy as np
 from dpcr_ros.clouds import validate_cloud, voxel_downsample
 from dpcr_ros.errors import DpcrError
 from dpcr_ros.features import Correspondences, FeatureConfig, find_correspondences
-from dpcr_ros.refinement import Refinement, RefinementConfig, refine, should_publish
+from dpcr_ros.refinement import Refinement, RefinementConfig, refine_and_check
 from dpcr_ros.sc2 import HypothesisSet, SC2Config, generate_hypotheses
 from dpcr_ros.selection import (DROPPED_BY_SVC, INVALID, SCORED, Scorer, Selection, check_hypotheses,
                                 raise_if_cancelled, select_hypothesis)
@@ -145,7 +145,7 @@ class Verifier:
         FPFH matches. SVC runs when both viewpoints are given and ``config.use_svc``. ``cancel`` (anything with
         ``is_set()``, e.g. a threading.Event) is checked between stages and between Algorithm 1's batches; once it
         is set, errors.VerificationCancelled is raised. With ``config.refinement.enabled``, the selection is then
-        refined and re-scored (``_refine``)."""
+        refined and re-scored (refinement.refine_and_check)."""
         config, timer = self.config, _StageTimer()
         started = time.perf_counter()
         _check_viewpoints(source_viewpoint, target_viewpoint)
@@ -180,8 +180,8 @@ class Verifier:
         if config.refinement.enabled and selection.transform is not None:
             raise_if_cancelled(cancel)
             with timer("refine"):
-                refinement = _refine(source, target, selection, pair_scorer.inner,
-                                     None if svc is None else svc.inner, config.refinement)
+                refinement = refine_and_check(source, target, selection.transform, selection.score,
+                                              config.refinement, pair_scorer.inner, None if svc is None else svc.inner)
         verdict = Verdict(selection, hypotheses, inlier_counts, accepted=False, timings_s=timer.seconds,
                           counts=_counts(selection), refinement=refinement)
         verdict.accepted = bool(verdict.score >= config.accept_threshold)  # NaN (nothing kept) -> False
@@ -205,16 +205,6 @@ def fpfh_sc2_hypotheses(source: np.ndarray, target: np.ndarray, features: Featur
     with timer("sc2"):
         generated = generate_hypotheses(correspondences, sc2, device)
     return correspondences, generated
-
-
-def _refine(source: np.ndarray, target: np.ndarray, selection: Selection, pair_scorer, svc,
-            config: RefinementConfig) -> Refinement:
-    """ICP from the selection, scored by the pair scorer that selected it, published or not by
-    refinement.should_publish (score margin, and SVC when it ran)."""
-    refinement = refine(source, target, selection.transform, config, pair_scorer)
-    passes_svc = None if svc is None else bool(np.asarray(svc.check(refinement.transform[None])[1])[0])
-    refinement.published = should_publish(refinement, selection.score, config, passes_svc)
-    return refinement
 
 
 def _check_viewpoints(*viewpoints) -> None:

@@ -163,6 +163,18 @@ def refine(source: np.ndarray, target: np.ndarray, transform: np.ndarray, config
                       correction_m=float(correction_m), seconds=time.perf_counter() - started)
 
 
+def refine_and_check(source: np.ndarray, target: np.ndarray, transform: np.ndarray, unrefined_score: float,
+                     config: RefinementConfig, pair_scorer, svc=None) -> Refinement:
+    """``refine`` from ``transform`` (a selection whose score was ``unrefined_score``), then its ``published`` flag
+    set by ``should_publish``, SVC's check of the refined transform included when ``svc`` (a
+    svc.SightViewConstraint of this pair, or None when SVC did not run) is given. What pipeline.Verifier and
+    ``evaluate --pairs --refine`` both do."""
+    refinement = refine(source, target, transform, config, pair_scorer)
+    passes_svc = None if svc is None else bool(np.asarray(svc.check(refinement.transform[None])[1])[0])
+    refinement.published = should_publish(refinement, unrefined_score, config, passes_svc)
+    return refinement
+
+
 def should_publish(refinement: Refinement, unrefined_score: float, config: RefinementConfig,
                    passes_svc: bool | None) -> bool:
     """The publishing policy: the refined transform replaces the selection when it passes SVC (``passes_svc``; None

@@ -10,8 +10,8 @@ from dpcr_ros.clouds import voxel_downsample
 from dpcr_ros.errors import DpcrError
 from dpcr_ros.features import FeatureConfig
 from dpcr_ros.geometry import perturb_transform, transform_errors
-from dpcr_ros.pipeline import STAGES, Verifier, VerifierConfig, _refine
-from dpcr_ros.refinement import RefinementConfig, refine
+from dpcr_ros.pipeline import STAGES, Verifier, VerifierConfig
+from dpcr_ros.refinement import RefinementConfig, refine, refine_and_check
 from dpcr_ros.selection import ChamferScorer, ICPFitnessScorer, select_hypothesis
 from dpcr_ros.svc import Viewpoint
 
@@ -149,13 +149,16 @@ def test_a_refinement_that_fails_svc_is_not_published(pair, clouds):
         def check(self, hypotheses):
             return np.zeros(len(hypotheses)), np.ones(len(hypotheses), dtype=bool)
 
+    def refined(svc, config):
+        return refine_and_check(*clouds, selection.transform, selection.score, config, pair_scorer, svc)
+
     config = RefinementConfig.indoor()
     assert config.require_svc
-    assert _refine(*clouds, selection, pair_scorer, _PassAll(), config).published
-    assert not _refine(*clouds, selection, pair_scorer, _RejectAll(), config).published
+    assert refined(_PassAll(), config).published
+    assert not refined(_RejectAll(), config).published
     # without SVC (no viewpoints) the refinement is computed but published only when require_svc is off
-    assert not _refine(*clouds, selection, pair_scorer, None, config).published
-    assert _refine(*clouds, selection, pair_scorer, None, dataclasses.replace(config, require_svc=False)).published
+    assert not refined(None, config).published
+    assert refined(None, dataclasses.replace(config, require_svc=False)).published
 
 
 def test_refinement_defaults_refine_check_svc_and_never_lift_an_accept():
