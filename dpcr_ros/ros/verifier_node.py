@@ -232,8 +232,7 @@ class _VerifierServer:
         self._outputs: dict[str, Any] = {}
         self._status_timer = None
         self._configured = False
-        self._reset_counters()
-        self._throttle = WarningThrottle(float(self._param("log.throttle_period")))
+        self._reset_counters()  # the throttle comes with the configuration (_configure)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
     def _reset_counters(self) -> None:
