@@ -34,6 +34,7 @@ from dpcr_ros.errors import DpcrError
 from dpcr_ros.geometry import invert_transform, transform_points
 
 SCENE_KINDS = ("indoor", "outdoor")
+OUTDOOR_LANE_OFFSET_M = 3.5  # a drive the other way is one lane over
 
 
 # ----------------------------------------------------------------------------------------------------------- sensors
@@ -74,6 +75,19 @@ class SpinningLidar:
         return {"model": "spherical", "beams": self.beams, "azimuth_steps": self.azimuth_steps,
                 "elevation_min_deg": self.elevation_min_deg, "elevation_max_deg": self.elevation_max_deg,
                 "min_range_m": self.min_range_m, "max_range_m": self.max_range_m}
+
+
+# Spinning LiDARs that ROS users drive with (vertical field of view and azimuth resolution at 10 Hz from the
+# makers' data sheets): Velodyne VLP-16, HDL-32E, HDL-64E (KITTI) and a 128-beam Ouster OS1-128.
+LIDAR_MODELS = {
+    "vlp16": SpinningLidar(beams=16, azimuth_steps=1800, elevation_min_deg=-15.0, elevation_max_deg=15.0,
+                           min_range_m=1.0, max_range_m=100.0),
+    "hdl32": SpinningLidar(beams=32, azimuth_steps=2170, elevation_min_deg=-30.67, elevation_max_deg=10.67,
+                           min_range_m=1.0, max_range_m=100.0),
+    "hdl64": SpinningLidar(),
+    "os128": SpinningLidar(beams=128, azimuth_steps=1024, elevation_min_deg=-22.5, elevation_max_deg=22.5,
+                           min_range_m=0.8, max_range_m=120.0),
+}
 
 
 @dataclass(frozen=True)
@@ -607,9 +621,27 @@ def _indoor_camera_poses(scene: Scene, u: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------------- outdoor scenes
-def make_outdoor_scene(seed: int) -> Scene:
-    """A road through rolling ground with buildings, trees, bushes, poles and parked cars beside it."""
+# Places a LiDAR drives through, as the share of roadside segments that are buildings / trees / open ground /
+# car parks, and the buildings' frontage, setback and height ranges (m).
+OUTDOOR_STYLES = {
+    "street": {"segments": (0.5, 0.35, 0.15, 0.0), "frontage": (8, 25), "setback": (3, 12), "height": (4, 20)},
+    "suburb": {"segments": (0.45, 0.45, 0.1, 0.0), "frontage": (8, 14), "setback": (6, 16), "height": (3, 8)},
+    "campus": {"segments": (0.35, 0.3, 0.25, 0.1), "frontage": (20, 45), "setback": (12, 30), "height": (8, 25)},
+    "parking": {"segments": (0.2, 0.15, 0.15, 0.5), "frontage": (15, 40), "setback": (20, 35), "height": (4, 12)},
+}
+
+
+def make_outdoor_scene(seed: int, style: str | None = None) -> Scene:
+    """A road through rolling ground with buildings, trees, bushes, poles and parked cars beside it.
+
+    ``style`` (one of OUTDOOR_STYLES; default drawn from the seed) sets what lines the road: a city street, a
+    suburb of small houses, a campus of large buildings with lawns, or car parks with rows of parked cars."""
     rng = np.random.default_rng([seed, 2])
+    if style is None:
+        style = str(np.random.default_rng([seed, 5]).choice(list(OUTDOOR_STYLES)))
+    if style not in OUTDOOR_STYLES:
+        raise DpcrError(f"unknown outdoor style {style!r} (use one of {tuple(OUTDOOR_STYLES)})")
+    look = OUTDOOR_STYLES[style]
     length = rng.uniform(80.0, 160.0)
     amplitude, wavelength, phase = rng.uniform(0, 12), rng.uniform(100, 250), rng.uniform(0, 2 * np.pi)
     slope = rng.uniform(-0.03, 0.03)
@@ -642,10 +674,12 @@ def make_outdoor_scene(seed: int) -> Scene:
         x = -length / 2 - 50
         while x < length / 2 + 50:
             segment = rng.uniform(10, 40)
-            style = rng.choice(["buildings", "trees", "open"], p=[0.5, 0.35, 0.15])
-            if style == "buildings":
-                _building_row(mesh, rng, x, x + segment, side, road_y, ground, road_half_width)
-            elif style == "trees":
+            use = rng.choice(["buildings", "trees", "open", "parking"], p=look["segments"])
+            if use == "buildings":
+                _building_row(mesh, rng, x, x + segment, side, road_y, ground, road_half_width, look)
+            elif use == "parking":
+                _car_park(mesh, rng, x, x + segment, side, road_y, ground, road_half_width)
+            elif use == "trees":
                 for _ in range(int(segment / rng.uniform(3, 8))):
                     tx = rng.uniform(x, x + segment)
                     ty = road_y(tx) + side * rng.uniform(road_half_width + 2, road_half_width + 25)
@@ -673,19 +707,19 @@ def make_outdoor_scene(seed: int) -> Scene:
                       dropout=rng.uniform(0.1, 0.4))
     variation = {"noise_scale": float(rng.uniform(0.5, 1.5)), "dropout": float(rng.uniform(0.02, 0.1)),
                  "step_scale": 1.0, "grazing_start_deg": float(rng.uniform(75.0, 85.0))}
-    params = {"kind": "outdoor", "sensor_variation": variation, "length_m": length, "road_amplitude_m": amplitude, "road_wavelength_m": wavelength,
-              "road_phase_rad": phase, "ground_slope": slope, "bumps": bumps, "sensor_height_m": 1.73}
+    params = {"kind": "outdoor", "style": style, "sensor_variation": variation, "length_m": length,
+              "road_amplitude_m": amplitude, "road_wavelength_m": wavelength, "road_phase_rad": phase, "ground_slope": slope, "bumps": bumps, "sensor_height_m": 1.73}
     path_x = np.linspace(-length / 2, length / 2, 100)
     samples = np.stack([path_x, road_y(path_x), ground(path_x, road_y(path_x)) + 1.73], axis=1)
     return Scene(kind="outdoor", parts=mesh.parts, path_samples=samples, seed=seed, params=params)
 
 
-def _building_row(mesh: _MeshBuilder, rng, x0, x1, side, road_y, ground, road_half_width) -> None:
+def _building_row(mesh: _MeshBuilder, rng, x0, x1, side, road_y, ground, road_half_width, look: dict) -> None:
     x = x0
     while x < x1:
-        frontage = rng.uniform(8, 25)
-        setback = rng.uniform(road_half_width + 3, road_half_width + 12)
-        depth, height = rng.uniform(8, 20), rng.uniform(4, 20)
+        frontage = rng.uniform(*look["frontage"])
+        setback = road_half_width + rng.uniform(*look["setback"])
+        depth, height = rng.uniform(8, 20), rng.uniform(*look["height"])
         cx = x + frontage / 2
         yaw = math.atan2(road_y(cx + 1) - road_y(cx), 1.0)
         cy = road_y(cx) + side * (setback + depth / 2)
@@ -716,6 +750,24 @@ def _building_row(mesh: _MeshBuilder, rng, x0, x1, side, road_y, ground, road_ha
         x += frontage + rng.uniform(0, 8)
 
 
+def _car_park(mesh: _MeshBuilder, rng, x0, x1, side, road_y, ground, road_half_width) -> None:
+    """Rows of parked cars beside the road (2.5 m bays, 5 m deep, an aisle between rows), some bays empty, a light
+    pole at the end of each row: the repeated structure that makes false loops."""
+    rows = int(rng.integers(1, 4))
+    occupancy = rng.uniform(0.5, 0.95)
+    for row in range(rows):
+        offset = road_half_width + 4.0 + row * 11.0
+        for bx in np.arange(x0 + 1.5, x1 - 1.5, 2.5):
+            for facing in (0.0, 5.5):  # two rows of bays back to back
+                if rng.random() > occupancy:
+                    continue
+                cy = road_y(bx) + side * (offset + facing)
+                heading = math.atan2(road_y(bx + 1) - road_y(bx), 1.0) + math.pi / 2 + rng.normal(0, 0.05)
+                _car(mesh, rng, [bx + rng.normal(0, 0.15), cy, ground(bx, cy)], heading)
+        py = road_y(x1) + side * (offset + 2.75)
+        mesh.cylinder([x1 - 1.0, py, ground(x1 - 1.0, py)], 0.12, rng.uniform(6, 10), segments=10)
+
+
 def _tree(mesh: _MeshBuilder, rng, base) -> None:
     trunk = rng.uniform(2.0, 5.0)
     mesh.cylinder(base, rng.uniform(0.1, 0.4), trunk, segments=10)
@@ -738,8 +790,9 @@ def _car(mesh: _MeshBuilder, rng, base, yaw: float) -> None:
             mesh.box([base[0] + wheel[0], base[1] + wheel[1], base[2] + 0.3], [0.6, 0.22, 0.6], yaw, dropout=0.3)
 
 
-def _outdoor_sensor_pose(scene: Scene, u: float) -> np.ndarray:
-    """LiDAR -> scene pose (x forward, y left, z up) at path parameter u in [0, 1] along the road."""
+def _outdoor_sensor_pose(scene: Scene, u: float, reverse: bool = False, lane_m: float = 0.0) -> np.ndarray:
+    """LiDAR -> scene pose (x forward, y left, z up) at path parameter u in [0, 1] along the road, driving in the
+    road's direction or, with ``reverse``, against it; ``lane_m`` to the left of the road's centre line."""
     p = scene.params
     x = (u - 0.5) * p["length_m"]
 
@@ -750,11 +803,14 @@ def _outdoor_sensor_pose(scene: Scene, u: float) -> np.ndarray:
         return p["ground_slope"] * gx  # the road itself is flat apart from the slope (see make_outdoor_scene)
 
     heading = math.atan2(road_y(x + 1.0) - road_y(x - 1.0), 2.0)
+    y = road_y(x) + lane_m / math.cos(heading)
+    if reverse:
+        heading += math.pi
     pose = np.eye(4)
     pitch = -math.atan(p["ground_slope"] * math.cos(heading))
     c, s = math.cos(pitch), math.sin(pitch)
     pose[:3, :3] = _yaw_matrix(heading) @ np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-    pose[:3, 3] = [x, road_y(x), ground(x, road_y(x)) + p["sensor_height_m"]]
+    pose[:3, 3] = [x, y, ground(x, y) + p["sensor_height_m"]]
     return pose
 
 
@@ -912,6 +968,7 @@ class FragmentConfig:
     step_min: float = 0.015    # indoor: path step between fragments, laps (outdoor: x 100 m)
     step_max: float = 0.09
     revisit_probability: float = 0.2
+    reverse_probability: float = 0.5  # outdoor: a revisit drives the other way (in the other lane) this often
 
 
 def make_scene(kind: str, seed: int) -> Scene:
@@ -924,8 +981,9 @@ def make_scene(kind: str, seed: int) -> Scene:
 
 
 def scan_fragment(scene: Scene, u: float, rng: np.random.Generator, config: FragmentConfig = FragmentConfig(),
-                  stretch: float | None = None) -> Fragment:
-    """The fragment that starts at path parameter ``u`` (indoor: a lap = 1; outdoor: road start 0 to end 1)."""
+                  stretch: float | None = None, reverse: bool = False) -> Fragment:
+    """The fragment that starts at path parameter ``u`` (indoor: a lap = 1; outdoor: road start 0 to end 1).
+    Outdoor, ``reverse`` drives against the road's direction, in the other lane (a revisit the other way)."""
     if scene.kind == "indoor":
         if stretch is None:
             stretch = rng.uniform(config.stretch_min, config.stretch_max)
@@ -936,7 +994,8 @@ def scan_fragment(scene: Scene, u: float, rng: np.random.Generator, config: Frag
         effects = _scene_effects(scene, config.camera_effects) if config.vary_sensor else config.camera_effects
         return scan_rgbd(scene, poses, rng, config.camera, effects, config.resolution_m, config.fusion)
     effects = _scene_effects(scene, config.lidar_effects) if config.vary_sensor else config.lidar_effects
-    return scan_lidar(scene, _outdoor_sensor_pose(scene, u), rng, config.lidar, effects)
+    lane_m = -OUTDOOR_LANE_OFFSET_M if reverse else 0.0
+    return scan_lidar(scene, _outdoor_sensor_pose(scene, u, reverse, lane_m), rng, config.lidar, effects)
 
 
 def scene_fragments(scene: Scene, count: int, rng: np.random.Generator,
@@ -950,19 +1009,23 @@ def scene_fragments(scene: Scene, count: int, rng: np.random.Generator,
     if count < 1:
         raise DpcrError(f"a scene needs at least one fragment, got {count}")
     starts = [float(rng.uniform(0.0, 1.0)) if scene.kind == "indoor" else float(rng.uniform(0.0, 0.1))]
+    reverse = [False]
     road = scene.params.get("length_m", 1.0)
     for _ in range(count - 1):
+        turned = False
         if rng.random() < config.revisit_probability and len(starts) > 2:  # revisit an earlier place
             start = starts[int(rng.integers(len(starts) - 1))] + float(rng.normal(0.0, 0.02 if scene.kind ==
                                                                                    "indoor" else 3.0 / road))
+            turned = scene.kind == "outdoor" and rng.random() < config.reverse_probability
         elif scene.kind == "indoor":
             start = starts[-1] + float(rng.uniform(config.step_min, config.step_max))
         else:
             start = starts[-1] + float(rng.uniform(config.step_min, config.step_max)) * 100.0 / road
         starts.append(start % 1.0 if scene.kind == "indoor" else float(np.clip(start, 0.0, 1.0)))
+        reverse.append(turned)
     fragments = []
-    for k, u in enumerate(starts):
-        fragment = scan_fragment(scene, u, rng, config)
+    for k, (u, turned) in enumerate(zip(starts, reverse)):
+        fragment = scan_fragment(scene, u, rng, config, reverse=turned)
         fragment.name = f"cloud_bin_{k}"
         fragments.append(fragment)
     return fragments
@@ -995,8 +1058,9 @@ class SimulatedPair:
 
 def make_pair_with_overlap(scene: Scene, overlap: float, rng: np.random.Generator,
                            config: FragmentConfig = FragmentConfig(), tolerance: float = 0.04,
-                           max_scans: int = 10) -> SimulatedPair:
+                           max_scans: int = 10, reverse: bool = False) -> SimulatedPair:
     """A fragment pair of ``scene`` whose overlap is close to the requested one (0 gives non-overlapping pairs).
+    Outdoor, ``reverse`` scans the source driving the other way (a revisit in the opposite direction).
 
     The source starts further along the sensor path than the target; the gap is bisected (each trial scans the
     source again; the target is scanned once) until the overlap is within ``tolerance`` or ``max_scans`` is spent.
@@ -1014,7 +1078,7 @@ def make_pair_with_overlap(scene: Scene, overlap: float, rng: np.random.Generato
     for _ in range(max_scans):
         gap = 0.5 * (low + high)
         source = scan_fragment(scene, (start + gap) if scene.kind == "outdoor" else (start + gap) % 1.0, rng,
-                               config, stretch)
+                               config, stretch, reverse=reverse)
         measured = fragment_overlap(source, target, distance)
         if best is None or abs(measured - overlap) < abs(best.overlap - overlap):
             best = SimulatedPair(source, target, relative_transform(source, target), measured, overlap)
@@ -1055,6 +1119,15 @@ def make_sample_pairs(seed: int = 0, overlaps: tuple = (0.7, 0.35, 0.15, 0.0), k
 # False loop closures a verifier must refuse although the two clouds look alike (ALGORITHMS.md section 1): scans of
 # two identical rooms (repeated offices: same layout and furniture), and two halves of one scan placed apart.
 SELF_SIMILAR_PLACES = ("twin_room", "room_halves")
+# Outdoors: a parallel street lined like this one (repeated facades, the same rows of parked cars), and a street
+# of another scene of the same style (another place that looks alike).
+OUTDOOR_SELF_SIMILAR_PLACES = ("twin_street", "other_street")
+OUTDOOR_TWIN_OFFSET_M = 300.0  # beyond a LiDAR's range from the original street
+
+
+def self_similar_places(kind: str) -> tuple:
+    """The self-similar false-loop places simulated for a scene kind."""
+    return SELF_SIMILAR_PLACES if kind == "indoor" else OUTDOOR_SELF_SIMILAR_PLACES
 
 
 def twin_room_placement(scene: Scene, rng: np.random.Generator) -> np.ndarray:
@@ -1091,14 +1164,21 @@ def make_self_similar_pair(scene: Scene, place: str, rng: np.random.Generator,
     different rooms (overlap 0), while ``look_alike_transform`` (the source's pose in the original room) overlays
     them as well as a true pair.
 
+    Outdoor places (OUTDOOR_SELF_SIMILAR_PLACES): ``twin_street`` scans a copy of the street placed
+    OUTDOOR_TWIN_OFFSET_M to the side (a parallel street: same buildings, car parks and trees, each part other than
+    the ground left out with probability ``twin_changes``); ``other_street`` scans another scene of the same style,
+    placed as far. Either way the source is a revisit-like scan a few metres from the target's place, possibly
+    driving the other way.
+
     ``room_halves``: one fragment split by bearing (the angle about the first camera's vertical axis) into a left
     and a right part, a wedge of ``half_gap_deg`` between them dropped so that they share no point; the source
     (right part) is then placed apart like a twin room. ``look_alike_transform`` is where the part really was.
     """
-    if place not in SELF_SIMILAR_PLACES:
-        raise DpcrError(f"unknown self-similar place {place!r} (use one of {SELF_SIMILAR_PLACES})")
-    if scene.kind != "indoor":
-        raise DpcrError("self-similar false loops are simulated for indoor scenes only")
+    if place not in self_similar_places(scene.kind):
+        raise DpcrError(f"unknown {scene.kind} self-similar place {place!r} (use one of "
+                        f"{self_similar_places(scene.kind)})")
+    if scene.kind == "outdoor":
+        return _outdoor_self_similar_pair(scene, place, rng, config, twin_changes)
     placement = twin_room_placement(scene, rng)
     start = float(rng.uniform(0.0, 1.0))
     stretch = float(rng.uniform(config.stretch_min, config.stretch_max))
@@ -1123,3 +1203,73 @@ def make_self_similar_pair(scene: Scene, place: str, rng: np.random.Generator,
     overlap = fragment_overlap(source, target, overlap_distance_m(scene.kind))
     return SimulatedPair(source, target, transform_gt, overlap, requested_overlap=0.0,
                          look_alike_transform=look_alike, place=place)
+
+
+def _outdoor_self_similar_pair(scene: Scene, place: str, rng: np.random.Generator, config: FragmentConfig,
+                               twin_changes: float) -> SimulatedPair:
+    """make_self_similar_pair for an outdoor scene (its docstring)."""
+    start = float(rng.uniform(0.05, 0.95))
+    target = scan_fragment(scene, start, rng, config)
+    if place == "twin_street":
+        kept = [part for k, part in enumerate(scene.parts) if k == 0 or rng.random() >= twin_changes]
+        other = Scene(kind=scene.kind, parts=kept, path_samples=scene.path_samples, seed=scene.seed,
+                      params=scene.params)
+    else:
+        other = make_outdoor_scene(int(rng.integers(2**31)), style=scene.params.get("style"))
+    along = float(np.clip(start + rng.normal(0.0, 4.0) / scene.params["length_m"], 0.0, 1.0))
+    source = scan_fragment(other, along, rng, config, reverse=bool(rng.random() < config.reverse_probability))
+    look_alike = relative_transform(source, target)
+    placement = np.eye(4)
+    placement[1, 3] = OUTDOOR_TWIN_OFFSET_M * (1 if rng.random() < 0.5 else -1)
+    source.pose = placement @ source.pose
+    overlap = fragment_overlap(source, target, overlap_distance_m(scene.kind))
+    return SimulatedPair(source, target, relative_transform(source, target), overlap, requested_overlap=0.0,
+                         look_alike_transform=look_alike, place=place)
+
+
+# ------------------------------------------------------------------------------------------ low-overlap plane cuts
+def make_plane_cut_pair(scene: Scene, overlap: float, rng: np.random.Generator,
+                        config: FragmentConfig = FragmentConfig(), tolerance: float = 0.03) -> SimulatedPair:
+    """A low-overlap pair cut from two nearby scans by a vertical plane (how low-overlap LiDAR benchmarks are cut):
+    the target keeps the points on one side of the plane, the source those on the other side, and both keep a
+    slab of half-width w about it; w is bisected until the overlap is within ``tolerance`` of ``overlap``.
+
+    The plane passes between the two sensors' positions with a random horizontal normal, so each cut scan keeps
+    its own sensor position on its side or near it (its viewpoint stays physical for SVC)."""
+    if not 0.0 < overlap < 1.0:
+        raise DpcrError(f"a plane cut needs an overlap in (0, 1), got {overlap}")
+    if scene.kind != "outdoor":
+        raise DpcrError("plane cuts are made of outdoor scans")
+    start = float(rng.uniform(0.05, 0.9))
+    target = scan_fragment(scene, start, rng, config)
+    along = float(np.clip(start + rng.uniform(2.0, 15.0) / scene.params["length_m"], 0.0, 1.0))
+    source = scan_fragment(scene, along, rng, config, reverse=bool(rng.random() < config.reverse_probability))
+    transform_gt = relative_transform(source, target)
+    source_in_target = transform_points(transform_gt, source.points)
+    bearing = rng.uniform(0.0, 2 * np.pi)
+    normal = np.array([math.cos(bearing), math.sin(bearing), 0.0])
+    middle = 0.5 * (transform_gt[:3, 3] + 0.0)  # halfway between the two sensors, in the target frame
+    target_side = (target.points - middle) @ normal
+    source_side = (source_in_target - middle) @ normal
+    distance = overlap_distance_m(scene.kind)
+    low, high, best = 0.0, 60.0, None
+    for _ in range(12):
+        width = 0.5 * (low + high)
+        cut_target, cut_source = target.points[target_side < width], source.points[source_side > -width]
+        if len(cut_target) < 100 or len(cut_source) < 100:
+            low = width
+            continue
+        measured = overlap_ratio(cut_source, cut_target, transform_gt, distance)
+        if best is None or abs(measured - overlap) < abs(best[0] - overlap):
+            best = (measured, cut_source, cut_target)
+        if abs(measured - overlap) <= tolerance:
+            break
+        if measured > overlap:
+            high = width
+        else:
+            low = width
+    if best is None:
+        raise DpcrError("the plane cut left too few points (check the scene and sensor)")
+    measured, cut_source, cut_target = best
+    return SimulatedPair(replace(source, points=cut_source), replace(target, points=cut_target), transform_gt,
+                         measured, requested_overlap=overlap, place="plane_cut")
