@@ -35,8 +35,9 @@ import dpcr_ros
 from dpcr_ros.clouds import validate_cloud
 from dpcr_ros.errors import CheckpointError, InvalidTransformError
 from dpcr_ros.kpconv import ops
-from dpcr_ros.kpconv.kpcnn import (KPCNN, KPCNNBatch, KPCNNConfig, PreparedCloud, cloud_pyramid, collate,
-                                   collate_merged)
+from dpcr_ros.kpconv.kpcnn import (KPCNN, KPCNNBatch, KPCNNConfig, PreparedCloud, budgeted_pyramids,
+                                   cloud_pyramid, collate, collate_merged)
+from dpcr_ros.point_budget import PointBudget
 
 CHECKPOINT_FORMAT = "dpcr-decision-model"
 CHECKPOINT_VERSION = 1
@@ -51,6 +52,7 @@ class DecisionModelConfig:
     network: KPCNNConfig = field(default_factory=KPCNNConfig)
     scale: float = 1.0                      # merged cloud multiplied by this before scoring (paper: 0.4 on ETH)
     input_features: tuple[str, ...] = INPUT_FEATURES
+    budget: PointBudget = field(default_factory=PointBudget)  # what the merged cloud is limited to (point_budget.py)
 
     def __post_init__(self):
         if not self.scale > 0:
@@ -60,12 +62,14 @@ class DecisionModelConfig:
 
     def to_dict(self) -> dict:
         return {"network": self.network.to_dict(), "scale": float(self.scale),
-                "input_features": list(self.input_features)}
+                "input_features": list(self.input_features), "point_budget": self.budget.to_dict()}
 
     @classmethod
     def from_dict(cls, values: dict) -> "DecisionModelConfig":
+        # checkpoints written before the point budget have none (an inactive budget)
         return cls(network=KPCNNConfig.from_dict(dict(values["network"])), scale=float(values["scale"]),
-                   input_features=tuple(values["input_features"]))
+                   input_features=tuple(values["input_features"]),
+                   budget=PointBudget.from_dict(values.get("point_budget")))
 
 
 @dataclass(frozen=True)
@@ -379,7 +383,9 @@ class MergedPairScorer(_BatchedPairScorer):
 
     What does not depend on the hypothesis is done once per pair: the target's pyramid (the target never moves).
     The neighbours of a whole batch are searched at once (kpcnn.collate_merged), which measured faster on a 2-core CPU
-    than DecisionPairScorer's reuse (benchmarks/bench_scoring.py), whose source grid lies in the source frame."""
+    than DecisionPairScorer's reuse (benchmarks/bench_scoring.py), whose source grid lies in the source frame.
+    With a point budget (the model's ``budget``) each hypothesis's merged cloud is limited by it, as in training;
+    the target's pyramid then depends on the hypothesis, its first level does not."""
 
     def __init__(self, model: DecisionModel, source: np.ndarray, target: np.ndarray, batch_size: int = 16,
                  device: str | torch.device = "cpu"):
@@ -387,24 +393,30 @@ class MergedPairScorer(_BatchedPairScorer):
         self.source = validate_cloud(source, "source")
         self.target = validate_cloud(target, "target")
         self.target_levels = cloud_pyramid(self._as_stored(self.target), model.config.network)
+        self.budget = model.config.budget if model.config.budget.active else None
         self.timings = {"neighbours_s": 0.0, "network_s": 0.0}
 
     def _as_stored(self, points: np.ndarray) -> np.ndarray:
         """Points as a merged cloud of the dataset holds them (float32), then scaled, in float64."""
         return np.asarray(points, np.float32).astype(np.float64) * self.model.config.scale
 
-    def _source_levels(self, transform: np.ndarray) -> list[np.ndarray]:
-        moved = self.source @ transform[:3, :3].T + transform[:3, 3]
-        return cloud_pyramid(self._as_stored(moved), self.model.config.network)
+    def _parts(self, transform: np.ndarray) -> list[list[np.ndarray]]:
+        """The pyramids of the moved source and of the target for one hypothesis."""
+        moved = self._as_stored(self.source @ transform[:3, :3].T + transform[:3, 3])
+        if self.budget is None:
+            return [cloud_pyramid(moved, self.model.config.network), self.target_levels]
+        return budgeted_pyramids(moved, None, self.model.config.network, self.budget,
+                                 target_level0=self.target_levels[0])
 
     def prepare_batch(self, transforms: np.ndarray) -> KPCNNBatch:
-        return collate_merged([[self._source_levels(transform), self.target_levels] for transform in transforms],
-                              [1, 0], self.model.config.network)
+        return collate_merged([self._parts(transform) for transform in transforms], [1, 0],
+                              self.model.config.network)
 
 
 class DecisionScorer:
     """The decision model as a selection.Scorer: ``for_pair(source, target)`` -> MergedPairScorer (default, the
-    training path) or, with ``reuse_per_pair``, DecisionPairScorer."""
+    training path) or, with ``reuse_per_pair``, DecisionPairScorer (not for a model with a point budget, whose
+    merged clouds it cannot build: that model always scores through MergedPairScorer)."""
 
     name = "decision_kpcnn"
     needs_correspondences = False  # the model looks only at the merged cloud
@@ -419,7 +431,7 @@ class DecisionScorer:
     def for_pair(self, source: np.ndarray, target: np.ndarray, correspondences=None) -> DecisionPairScorer:
         """Per-pair precomputation; correspondences are not used (the model looks only at the merged cloud)."""
         del correspondences
-        if self.reuse_per_pair:
+        if self.reuse_per_pair and not self.model.config.budget.active:
             return DecisionPairScorer(self.model, source, target, self.batch_size, self.device)
         return MergedPairScorer(self.model, source, target, self.batch_size, self.device)
 

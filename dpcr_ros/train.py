@@ -34,6 +34,7 @@ from dpcr_ros.data.shards import MergedCloudDataset
 from dpcr_ros.errors import CheckpointError, DatasetError
 from dpcr_ros.kpconv import ops
 from dpcr_ros.kpconv.kpcnn import KPCNNConfig, PreparedCloud, collate, prepare_tagged
+from dpcr_ros.point_budget import PointBudget
 from dpcr_ros.metrics import roc_auc
 from dpcr_ros.model import DecisionModel, DecisionModelConfig, class_targets, read_checkpoint, save_checkpoint
 
@@ -146,8 +147,10 @@ def _held_out(pair_ids: np.ndarray, group_of_pair: dict, fraction: float, seed: 
 
 
 def augment(points: np.ndarray, config: TrainConfig, rng: np.random.Generator) -> np.ndarray:
-    """Random rotation of the whole merged cloud about its centroid, small scaling, jitter (model units)."""
-    centre = points.mean(axis=0)
+    """Random rotation of the whole merged cloud about the target frame's origin, small scaling about it, jitter
+    (model units). About the origin, a rotation about z keeps every point's horizontal distance from the target's
+    sensor, which the point budget's radius measures; the network does not see translations."""
+    centre = np.zeros(3)
     if config.rotation == "z":
         angle = rng.uniform(0.0, 2.0 * np.pi)
         c, s = np.cos(angle), np.sin(angle)
@@ -169,8 +172,9 @@ class PreparedDataset(torch.utils.data.Dataset):
     """Merged clouds -> network inputs (scaled, augmented when training); runs in DataLoader workers."""
 
     def __init__(self, dataset: MergedCloudDataset, network: KPCNNConfig, scale: float, config: TrainConfig,
-                 training: bool):
+                 training: bool, budget: PointBudget | None = None):
         self.dataset, self.network, self.scale, self.config, self.training = dataset, network, scale, config, training
+        self.budget = budget
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -179,10 +183,12 @@ class PreparedDataset(torch.utils.data.Dataset):
     def __getitem__(self, index: int) -> PreparedCloud:
         sample = self.dataset[index]
         points = np.asarray(sample.points, dtype=np.float64) * self.scale
+        rng = None  # validation: the point budget's subset drawn as at scoring time
         if self.training:
             # a pure function of (seed, epoch, sample): resumed runs see the same augmentation
-            points = augment(points, self.config, np.random.default_rng([self.config.seed, self.epoch, index]))
-        return prepare_tagged(points, sample.tags, self.network, label=sample.label)
+            rng = np.random.default_rng([self.config.seed, self.epoch, index])
+            points = augment(points, self.config, rng)
+        return prepare_tagged(points, sample.tags, self.network, label=sample.label, budget=self.budget, rng=rng)
 
 
 def worker_context(num_workers: int) -> str | None:
@@ -210,7 +216,7 @@ def epoch_batches(indices: np.ndarray, labels: np.ndarray, config: TrainConfig, 
 
 
 def calibrate_caps(dataset: MergedCloudDataset, indices: np.ndarray, network: KPCNNConfig, scale: float,
-                   config: TrainConfig) -> tuple[int, ...]:
+                   config: TrainConfig, budget: PointBudget | None = None) -> tuple[int, ...]:
     """Neighbour caps per level: the ``cap_percentile``-th percentile of neighbour counts on training samples."""
     generous = KPCNNConfig.from_dict({**network.to_dict(), "neighbour_caps": [256] * network.num_levels})
     rng = np.random.default_rng(config.seed)
@@ -218,7 +224,8 @@ def calibrate_caps(dataset: MergedCloudDataset, indices: np.ndarray, network: KP
     counts: list[list[np.ndarray]] = [[] for _ in range(network.num_levels)]
     for index in chosen:
         sample = dataset[int(index)]
-        prepared = prepare_tagged(np.asarray(sample.points, np.float64) * scale, sample.tags, generous)
+        prepared = prepare_tagged(np.asarray(sample.points, np.float64) * scale, sample.tags, generous,
+                                  budget=budget)
         for level, lists in enumerate(prepared.neighbours):
             counts[level].append((lists != ops.MISSING).sum(axis=1))
     return tuple(ops.calibrate_cap(np.concatenate(c), config.cap_percentile) for c in counts)
@@ -327,12 +334,13 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
             print(f"train: fine-tuning {config.init_from}: its network, caps {caps} and scale {model_config.scale} "
                   "(the config's model settings are not used)", file=sys.stderr)
     else:
-        network = KPCNNConfig.from_dict({k: v for k, v in config.model.items() if k != "scale"} |
-                                        {"neighbour_caps": [40] * len(config.model["widths"])})
+        network = KPCNNConfig.from_dict({k: v for k, v in config.model.items() if k not in ("scale", "point_budget")}
+                                        | {"neighbour_caps": [40] * len(config.model["widths"])})
         scale = float(config.model.get("scale", 1.0))
+        budget = PointBudget.from_dict(config.model.get("point_budget"))
         network = KPCNNConfig.from_dict({**network.to_dict(), "neighbour_caps": list(
-            calibrate_caps(dataset, train_indices, network, scale, config))})
-        model_config = DecisionModelConfig(network=network, scale=scale)
+            calibrate_caps(dataset, train_indices, network, scale, config, budget))})
+        model_config = DecisionModelConfig(network=network, scale=scale, budget=budget)
     torch.manual_seed(config.seed)
     model = DecisionModel(model_config)
     if start is not None:
@@ -362,8 +370,11 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
     counts = np.array([(train_labels == 1).sum(), (train_labels == 0).sum()], np.float64)  # classes (correct, wrong)
     class_weights = (torch.tensor(counts.sum() / (2.0 * np.maximum(counts, 1)), dtype=torch.float32, device=device)
                      if config.balance == "weighted_loss" else None)
-    training_set = PreparedDataset(dataset, model_config.network, model_config.scale, config, training=True)
-    validation_set = PreparedDataset(dataset, model_config.network, model_config.scale, config, training=False)
+    budget = model_config.budget if model_config.budget.active else None
+    training_set = PreparedDataset(dataset, model_config.network, model_config.scale, config, training=True,
+                                   budget=budget)
+    validation_set = PreparedDataset(dataset, model_config.network, model_config.scale, config, training=False,
+                                     budget=budget)
     validation_batches = [validation_indices[s:s + config.batch_size].tolist()
                           for s in range(0, len(validation_indices), config.batch_size)][rank::world]
     loader_options = {"collate_fn": collate, "num_workers": config.num_workers, "persistent_workers": False,

@@ -95,6 +95,7 @@ class BuilderConfig:
     duplicate_re_deg: float = 1.0      # two hypotheses closer than this and duplicate_te_m are one
     duplicate_te_m: float = 0.02
     preset: str = "indoor"
+    max_correspondences: int = 0       # FPFH correspondences for SC2 (0: the preset's, FeatureConfig)
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -119,9 +120,10 @@ class BuilderConfig:
 
     @classmethod
     def outdoor(cls, **overrides) -> "BuilderConfig":
-        """KITTI: 30 cm voxel, RE 5 deg / TE 60 cm, overlap within 45 cm."""
+        """KITTI: 30 cm voxel, RE 5 deg / TE 60 cm, overlap within 45 cm; 2000 correspondences (SC2's
+        compatibility graph grows with their square: 2000 took 5 s on a LiDAR pair, 4000 took 132 s, 1 core)."""
         values = dict(voxel_m=0.30, re_threshold_deg=5.0, te_threshold_m=0.60, overlap_distance_m=0.45,
-                      duplicate_te_m=0.1, preset="outdoor")
+                      duplicate_te_m=0.1, preset="outdoor", max_correspondences=2000)
         values.update(overrides)
         return cls(**values)
 
@@ -189,8 +191,9 @@ def build_pair(pair, pair_id: int, config: BuilderConfig, false_loop: bool = Fal
     transform_gt = np.asarray(pair.transform_gt, dtype=np.float64)
     gt_overlap = overlap_ratio(source, target, transform_gt, config.overlap_distance_m, target_tree)
     feature_config = FeatureConfig.indoor() if config.preset == "indoor" else FeatureConfig.outdoor()
-    if feature_config.voxel_m != config.voxel_m:
-        feature_config = FeatureConfig.for_voxel(config.voxel_m)
+    if feature_config.voxel_m != config.voxel_m or config.max_correspondences:
+        feature_config = FeatureConfig.for_voxel(config.voxel_m, config.max_correspondences
+                                                 or feature_config.max_correspondences)
     sc2_config = SC2Config.indoor() if config.preset == "indoor" else SC2Config.outdoor()
     torch.set_num_threads(1)
     try:

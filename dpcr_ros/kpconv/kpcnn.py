@@ -30,6 +30,7 @@ from torch import nn
 
 from dpcr_ros.kpconv import ops
 from dpcr_ros.kpconv.layers import ResnetBottleneckBlock, SimpleBlock, UnaryBlock, global_average
+from dpcr_ros.point_budget import PointBudget, apply_budget
 
 
 @dataclass(frozen=True)
@@ -133,12 +134,29 @@ def prepare_merged(part_pyramids: list[list[np.ndarray]], part_tags: list[int], 
     return PreparedCloud([p.astype(np.float32) for p in points], neighbours, pools, tags, label)
 
 
-def prepare_tagged(points: np.ndarray, tags: np.ndarray, config: KPCNNConfig, label: int = -1) -> PreparedCloud:
-    """Inputs of a stored merged cloud (points + tags, as in a dataset shard): split by tag, subsample each part."""
+def budgeted_pyramids(source: np.ndarray, target: np.ndarray, config: KPCNNConfig, budget: PointBudget | None,
+                      rng: np.random.Generator | None = None,
+                      target_level0: np.ndarray | None = None) -> list[list[np.ndarray]]:
+    """The pyramids of a merged cloud's two parts (moved source, target; model units, target frame), the parts
+    limited by ``budget`` (point_budget.apply_budget) on the first level's grid before the other levels are built.
+    ``target_level0``: the target's first level when already known (it does not depend on the hypothesis)."""
+    if budget is None or not budget.active:
+        return [cloud_pyramid(source, config), cloud_pyramid(target, config)]
+    cell = config.cell_m(0)
+    if target_level0 is None:
+        target_level0 = ops.grid_subsample(target, cell)[0]
+    parts = apply_budget(ops.grid_subsample(source, cell)[0], target_level0, budget, rng)
+    return [cloud_pyramid(part, config) for part in parts]  # level 0 is already on the grid: it stays as it is
+
+
+def prepare_tagged(points: np.ndarray, tags: np.ndarray, config: KPCNNConfig, label: int = -1,
+                   budget: PointBudget | None = None, rng: np.random.Generator | None = None) -> PreparedCloud:
+    """Inputs of a stored merged cloud (points + tags, as in a dataset shard): split by tag, limit the parts by
+    ``budget`` (None: no limit; ``rng`` draws its random subset), subsample each part."""
     points = np.asarray(points, dtype=np.float64)
     tags = np.asarray(tags)
     part_tags = [1, 0]  # source first, as in model.py's fast path
-    pyramids = [cloud_pyramid(points[tags == tag], config) for tag in part_tags]
+    pyramids = budgeted_pyramids(points[tags == 1], points[tags == 0], config, budget, rng)
     return prepare_merged(pyramids, part_tags, config, label)
 
 
@@ -272,4 +290,4 @@ def count_parameters(module: nn.Module) -> int:
 
 
 __all__ = ["KPCNNConfig", "KPCNN", "KPCNNBatch", "PreparedCloud", "cloud_pyramid", "prepare_merged",
-           "prepare_tagged", "collate", "collate_merged", "count_parameters"]
+           "prepare_tagged", "budgeted_pyramids", "collate", "collate_merged", "count_parameters"]

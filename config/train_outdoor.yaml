@@ -1,0 +1,60 @@
+# Training config of the OUTDOOR (LiDAR) decision model: train_default.yaml with the network's cells and the point
+# budget set for spinning-LiDAR scans (issue 11). Build its data with the outdoor preset (30 cm voxel, 5 deg / 60 cm):
+#   simulate --kind outdoor --lidar mixed --plane-cuts 4 --self-similar-loops 2 ... --out sim_outdoor
+#   build_dataset --data sim_outdoor --preset outdoor ... --out data_outdoor
+#   train --config config/train_outdoor.yaml --data data_outdoor --out run_outdoor
+
+# data and split
+seed: 0                      # fixes the 80 / 20 split (by source pair), batch order and augmentation
+validation_fraction: 0.2
+
+# schedule: epochs over the training split, optionally capped by a number of optimiser steps (0 = no cap)
+epochs: 4
+max_iterations: 0
+max_minutes: 0               # end the run (validate + checkpoint) after this long; 0 = no limit
+batch_size: 8
+learning_rate: 0.002         # AdamW, decayed exponentially to final_learning_rate_fraction over the run
+final_learning_rate_fraction: 0.05
+weight_decay: 0.0001
+grad_clip: 10.0
+
+# class balance (the paper's set is 1 : 3.7 correct : wrong): weighted_loss | sampler | none
+balance: weighted_loss
+
+# augmentation of the whole merged cloud: rotation z | so3 | none, scale in [1 - scaling, 1 + scaling], jitter (m)
+rotation: z
+scaling: 0.05
+jitter_m: 0.02   # LiDAR range noise is ~2 cm
+
+# resumable checkpoints (RUN/last.pt) every N optimiser steps; best.pt by best_metric on the validation split
+checkpoint_every: 50
+best_metric: roc_auc        # threshold-free; or average_accuracy (the paper's "average"), balanced_accuracy, ...
+
+# fine-tuning: start from this checkpoint's network, caps, scale and weights (fresh optimiser and schedule), e.g.
+# init_from: dpcr_ros/weights/decision_kpcnn.pt
+init_from: ""
+
+# machine
+num_workers: 1               # DataLoader workers computing subsampling + neighbours
+threads: 2                   # torch threads per process
+device: auto                 # auto | cpu | cuda | cuda:N
+
+# neighbour caps per level, calibrated on training samples (KPConv keeps ~90 % of neighbourhoods untouched)
+calibration_samples: 100
+cap_percentile: 90.0
+
+# network (KPCNN) for LiDAR: 1 m first cell (a 64-beam scan within 35 m is ~2.6k cells), the shipped indoor
+# network's widths; scale 1 (cells in metres). The point budget (dpcr_ros/point_budget.py) keeps the merged cloud
+# within 35 m of the target's sensor, where the two scans meet (2 m columns), and at most 2,000 points: what a
+# 2-core CPU scores at ~25 ms per hypothesis (bench_scoring.py --outdoor).
+model:
+  first_cell_m: 1.0
+  widths: [32, 64, 128, 256]
+  head_width: 256
+  blocks_per_level: 2
+  scale: 1.0
+  point_budget:
+    radius_m: 35.0
+    meeting_cell_m: 2.0
+    max_points: 2000
+    min_points: 200
