@@ -5,14 +5,16 @@
   ros__parameters:
     # Base configuration of FPFH / SC2 / SVC: indoor (RGB-D fragments, 5 cm voxel) or outdoor (LiDAR, 30 cm).
     preset: indoor
-    # decision (the KPConv decision model) | inlier_count | icp_fitness | chamfer.
+    # decision (the KPConv decision model) | inlier_count | icp_fitness | chamfer | lio_sam_fitness |
+    # kiss_slam_overlap (the loop checks of LIO-SAM and KISS-SLAM, ICP first: slow, for comparison).
     # inlier_count scores FPFH correspondences; with given hypotheses the node computes them for it (adds the
     # FPFH time to latency_features_s / latency_matching_s).
     scorer: decision
-    # Decision model checkpoint; empty = the model shipped in the package (dpcr_ros/weights/decision_kpcnn.pt).
+    # Decision model checkpoint; empty = the preset's model shipped in the package (dpcr_ros/weights/:
+    # decision_kpcnn.pt indoor, decision_kpcnn_outdoor.pt outdoor; MODEL_CARD.md).
     model_path: ""
     # If the model cannot be loaded: empty = the node runs and refuses every pair with an ERROR status naming the
-    # path; or a baseline (inlier_count | icp_fitness | chamfer) to verify with instead (WARN status).
+    # path; or a baseline (one of the scorers above) to verify with instead (WARN status).
     fallback_scorer: ""
     # cpu | cuda (falls back to cpu, with a warning, when torch sees no GPU).
     device: cpu
@@ -21,14 +23,15 @@
     # Algorithm 1's early stop (decision model only; baselines score all m). (run time)
     score_threshold: 0.6
     # accepted = selected score >= this: a probability for the decision model; for baselines their own units
-    # (inlier count, ICP fitness in [0, 1], chamfer = -mean distance in m). (run time)
-    # 0.958 for the shipped model: the threshold that accepts at most 1 % of the wrong merged clouds of 12 held-out
-    # simulated scenes (52 % of the correct ones kept); on the real validation set it accepted the same selections
-    # as 0.9 (dpcr_ros/weights/MODEL_CARD.md, "Calibration"). Lower it to accept more, at more risk.
-    accept_threshold: 0.958
+    # (inlier count, ICP fitness in [0, 1], chamfer = -mean distance in m, -LIO-SAM fitness m^2, KISS-SLAM overlap).
+    # 0 = the scorer's own: the model checkpoint's accept_threshold, else 0.958 (the shipped indoor model: at most
+    # 1 % of the wrong merged clouds of 12 held-out simulated scenes accepted; MODEL_CARD.md, "Calibration");
+    # LIO-SAM's gate -0.3 (fitness <= 0.3 m^2), KISS-SLAM's 0.4. Set a value to accept more or less. (run time)
+    accept_threshold: 0.0
     # Voxel grid edge in metres (features, SVC, scoring); 0 = the preset's (0.05 indoor, 0.30 outdoor).
     voxel_size: 0.0
-    # Merged-cloud scale for the decision model; 0 = the checkpoint's own (paper: 0.4 outdoor).
+    # Merged-cloud scale for the decision model; 0 = the checkpoint's own (leave it: each shipped model is trained
+    # at its scale, the outdoor one for LiDAR).
     scale: 0.0
     # Publish merged_cloud (selected transform applied; tag 1 = source, 0 = target) for RViz. (run time)
     publish_merged_cloud: false

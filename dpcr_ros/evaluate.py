@@ -345,29 +345,47 @@ class _Capturing:
         return self.pair_scorer
 
 
+# what a stack's gate looks at: its own ICP from the front end's first hypothesis (issue 11)
+STACK_CANDIDATES = 1
+
+
 def evaluate_pairs(decision: DecisionScorer, pairs: list, max_kept: int, use_svc: bool, device: str,
-                   refinement=None) -> dict:
+                   refinement=None, preset: str = "indoor") -> dict:
     """Every scorer selects from the same SC2 hypotheses of each pair; returns per-scorer figures. With
     ``refinement`` (a refinement.RefinementConfig), the decision model's Algorithm 1 choice is also refined and
     re-scored by the same pair scorer, as pipeline.Verifier does, and reported as its own row
-    ("<model> + refinement": the published transform and score) beside the unrefined one."""
+    ("<model> + refinement": the published transform and score) beside the unrefined one.
+
+    ``preset`` outdoor: the outdoor front end (30 cm voxel), KITTI's criterion (5 deg / 60 cm), and as baselines
+    the LiDAR SLAM stacks' own checks (selection.LioSamFitnessScorer, KissSlamOverlapScorer), twice each: as
+    scorers ranking the m hypotheses, and as the stacks run them ("... gate" rows): ICP from the front end's first
+    hypothesis, the refined pose published, accepted by the stack's own rule."""
     from dpcr_ros import metrics
     from dpcr_ros.pipeline import Verifier, VerifierConfig
-    from dpcr_ros.selection import ChamferScorer, ICPFitnessScorer, InlierCountScorer, select_hypothesis
+    from dpcr_ros.selection import (ChamferScorer, ICPFitnessScorer, InlierCountScorer, KissSlamOverlapScorer,
+                                    LioSamFitnessScorer, select_hypothesis)
     from dpcr_ros.svc import SightViewConstraint
 
-    config = dataclasses.replace(VerifierConfig.indoor(), max_kept=max_kept, use_svc=use_svc, device=device,
+    base = VerifierConfig.outdoor() if preset == "outdoor" else VerifierConfig.indoor()
+    config = dataclasses.replace(base, max_kept=max_kept, use_svc=use_svc, device=device,
                                  score_threshold=float("inf"),  # score all m; Algorithm 1 replayed below
-                                 refinement=dataclasses.replace(VerifierConfig.indoor().refinement, enabled=False))
+                                 refinement=dataclasses.replace(base.refinement, enabled=False))
     refined_name = f"{decision.name} + refinement" if refinement is not None else None
-    scorers = [decision, InlierCountScorer(), ICPFitnessScorer(), ChamferScorer()]
-    criterion = metrics.RegistrationCriterion()
+    if preset == "outdoor":
+        gates = [LioSamFitnessScorer(), KissSlamOverlapScorer()]
+        scorers = [decision, InlierCountScorer(config.sc2.inlier_threshold), *gates]
+        criterion = metrics.RegistrationCriterion.kitti()
+    else:
+        gates = []
+        scorers = [decision, InlierCountScorer(), ICPFitnessScorer(), ChamferScorer()]
+        criterion = metrics.RegistrationCriterion()
+    gate_names = {f"{gate.name} gate": gate for gate in gates}
     # a calibrated model is also reported as it was before calibration, from the same scores (no second scoring)
     calibrated = not decision.model.calibration.is_identity
     uncalibrated = f"{decision.name} (uncalibrated)" if calibrated else None
     decision_names = {decision.name, uncalibrated} - {None}
     names = ([scorer.name for scorer in scorers] + ([uncalibrated] if calibrated else [])
-             + ([refined_name] if refined_name else []))
+             + ([refined_name] if refined_name else []) + list(gate_names))
     results = {name: {"transforms": [], "seconds": [], "scores": [], "labels": [], "selected": []} for name in names}
     hypotheses_per_pair, front_end_s = [], []
     from tqdm import tqdm
@@ -399,7 +417,9 @@ def evaluate_pairs(decision: DecisionScorer, pairs: list, max_kept: int, use_svc
             selections[uncalibrated] = (dataclasses.replace(selection, scores=scores), selections[decision.name][1])
         if refined_name is not None:
             _refine_choice(results[refined_name], verdict, capture, hypotheses, pair, refinement, criterion,
-                           selections[decision.name][1], config.use_svc)
+                           selections[decision.name][1], config.use_svc, config.svc)
+        for name, gate in gate_names.items():
+            _stack_gate(results[name], gate, capture, hypotheses, pair, criterion)
         for name, (selection, seconds) in selections.items():
             chosen = (_algorithm1(selection, VerifierConfig.indoor().score_threshold) if name in decision_names
                       else selection.index)
@@ -429,6 +449,7 @@ def evaluate_pairs(decision: DecisionScorer, pairs: list, max_kept: int, use_svc
               "front_end_s_per_pair": float(np.mean(front_end_s)), "scorers": {}}
     accept_thresholds = {decision.name: float(decision.metadata.get("accept_threshold") or
                                               VerifierConfig().accept_threshold)}
+    accept_thresholds.update({name: float("nan") for name in gate_names})  # the gates decide themselves
     if calibrated:
         accept_thresholds[uncalibrated] = VerifierConfig().accept_threshold
     if refined_name is not None:
@@ -459,7 +480,7 @@ def evaluate_pairs(decision: DecisionScorer, pairs: list, max_kept: int, use_svc
 
 
 def _refine_choice(entry: dict, verdict, capture: _Capturing, hypotheses: np.ndarray, pair, refinement, criterion,
-                   scoring_s: float, use_svc: bool) -> None:
+                   scoring_s: float, use_svc: bool, svc_config) -> None:
     """The decision model's Algorithm 1 choice, refined and re-scored by its own pair scorer and published or not
     by the Verifier's policy (refinement.refine_and_check, SVC included when it runs), appended to ``entry``."""
     from dpcr_ros.pipeline import VerifierConfig
@@ -472,8 +493,7 @@ def _refine_choice(entry: dict, verdict, capture: _Capturing, hypotheses: np.nda
     if chosen is not None:
         source, target = capture.clouds[:2]
         unrefined_score = float(verdict.selection.scores[chosen])
-        svc = (SightViewConstraint(source, target, pair.source_viewpoint, pair.target_viewpoint,
-                                   VerifierConfig.indoor().svc)
+        svc = (SightViewConstraint(source, target, pair.source_viewpoint, pair.target_viewpoint, svc_config)
                if use_svc and pair.source_viewpoint is not None and pair.target_viewpoint is not None else None)
         result = refine_and_check(source, target, hypotheses[chosen], unrefined_score, refinement,
                                   capture.pair_scorer, svc)
@@ -492,6 +512,28 @@ def _refine_choice(entry: dict, verdict, capture: _Capturing, hypotheses: np.nda
                               and not false_loop and bool(criterion.labels(transform[None], pair.transform_gt)[0])})
 
 
+def _stack_gate(entry: dict, gate, capture: _Capturing, hypotheses: np.ndarray, pair, criterion) -> None:
+    """A LiDAR SLAM stack's loop check on the pair, as the stack runs it: ICP from the front end's first
+    hypothesis (the stack's candidate), that refined pose published, accepted by the stack's own rule; appended to
+    ``entry``. Pooled figures: the gate's score of the refined pose of each of the first m hypotheses is not
+    computed here (that is the scorer row); this row pools its one candidate."""
+    began = time.perf_counter()
+    false_loop = getattr(pair, "false_loop", False)
+    transform, score, accepted = None, float("nan"), False
+    if len(hypotheses):
+        pair_scorer = gate.for_pair(*capture.clouds[:2])
+        transform = pair_scorer.refined(hypotheses[0])
+        score = float(pair_scorer.score(hypotheses[:STACK_CANDIDATES])[0])
+        accepted = gate.accepts(score)
+    correct = transform is not None and not false_loop and bool(criterion.labels(transform[None],
+                                                                                  pair.transform_gt)[0])
+    entry["transforms"].append(transform)
+    entry["seconds"].append(time.perf_counter() - began)
+    entry["scores"].append(np.array([score]) if transform is not None else np.zeros(0))
+    entry["labels"].append(np.array([correct]) if transform is not None else np.zeros(0, bool))
+    entry["selected"].append({"score": score, "accepted": accepted, "correct": correct})
+
+
 def _refinement_counts(unrefined: dict, refined: dict, refinement) -> dict:
     """Pairs whose selection refinement turned correct / wrong, and how often the refined transform was published."""
     before = np.array([s["correct"] for s in unrefined["selected"]], bool)
@@ -508,7 +550,8 @@ def _accept_figures(entry: dict, real: list[int], overlaps: np.ndarray, threshol
     """What one accept threshold lets through, per pair's selected hypothesis: correct selections accepted by band
     of overlap, wrong selections accepted (share of all pairs), false loops accepted."""
     selected = entry["selected"]
-    accepted = np.array([s["score"] >= threshold for s in selected])  # NaN (nothing selected) is never accepted
+    # NaN (nothing selected) is never accepted; a stack's gate says itself ("accepted")
+    accepted = np.array([s["accepted"] if "accepted" in s else s["score"] >= threshold for s in selected])
     correct = np.array([s["correct"] for s in selected])
     is_real = np.zeros(len(selected), bool)
     is_real[real] = True
@@ -531,7 +574,9 @@ def pairs_markdown(report: dict) -> str:
              f"(FPFH + SC2) {report['front_end_s_per_pair']:.2f} s per pair. Mean RE / TE over successful pairs.",
              f"RR over the {report['pairs'] - report.get('false_loops', 0)} overlapping pairs; the "
              f"{report.get('false_loops', 0)} false loops count only as all-wrong hypotheses in the pooled figures.",
-             "The decision model selects by Algorithm 1 (threshold 0.6); baselines take the best of all m.", "",
+             "The decision model selects by Algorithm 1 (threshold 0.6); baselines take the best of all m; a "
+             "\"gate\" row is a SLAM stack's own check as the stack runs it (ICP from SC2's first hypothesis, that "
+             "pose published, accepted by the stack's rule).", "",
              "| scorer | RR % | RE deg | TE cm | scoring s / pair | pooled ROC-AUC | accepted at 1 % false accepts |",
              "|---|---|---|---|---|---|---|"]
     for name, f in report["scorers"].items():
@@ -557,7 +602,8 @@ def pairs_markdown(report: dict) -> str:
         for name, f in accepting.items():
             cells = [f"{f['accepted_by_band'][b]['correct_accepted']} / {f['accepted_by_band'][b]['correct_selected']}"
                      for b in bands]
-            lines.append(f"| {name} | {f.get('ece', float('nan')):.3f} | {f['accept_threshold']:.4f} | "
+            threshold = "its own rule" if np.isnan(f["accept_threshold"]) else f"{f['accept_threshold']:.4f}"
+            lines.append(f"| {name} | {f.get('ece', float('nan')):.3f} | {threshold} | "
                          + " | ".join(cells) + f" | {f['wrong_selections_accepted']} / "
                          f"{report['pairs'] - report.get('false_loops', 0)} | {f['false_loops_accepted']} / "
                          f"{report.get('false_loops', 0)} |")
@@ -590,6 +636,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--num-workers", type=int, default=1)
     parser.add_argument("--max-kept", type=int, default=100, help="Algorithm 1's m")
+    parser.add_argument("--preset", choices=("indoor", "outdoor"), default="indoor",
+                        help="front end, criterion and baselines of --pairs: indoor (5 cm, 15 deg / 30 cm; inlier "
+                             "count, ICP fitness, chamfer) or outdoor (30 cm, 5 deg / 60 cm; inlier count and the "
+                             "LIO-SAM / KISS-SLAM loop checks)")
     parser.add_argument("--no-svc", action="store_true")
     parser.add_argument("--refine", action="store_true",
                         help="with --pairs: also refine the decision model's choice (RefinementConfig.indoor(), "
@@ -631,12 +681,13 @@ def main(argv: list[str] | None = None) -> int:
             scorer.warm_up()  # so the first pair's time per pair is not the process's lazy initialisation
             from dpcr_ros.refinement import RefinementConfig
 
-            refinement = dataclasses.replace(RefinementConfig.indoor(), enabled=True) if args.refine else None
+            refinement = dataclasses.replace(RefinementConfig.outdoor() if args.preset == "outdoor" else
+                                             RefinementConfig.indoor(), enabled=True) if args.refine else None
             pairs = load_pairs(args.pairs, args.min_overlap)
             if 0 < args.max_pairs < len(pairs):
                 pairs = [pairs[int(k)] for k in np.linspace(0, len(pairs) - 1, args.max_pairs).round()]
             report["registration"] = evaluate_pairs(scorer, pairs, args.max_kept, not args.no_svc, args.device,
-                                                    refinement)
+                                                    refinement, args.preset)
             curves = {}
             for name, figures in report["registration"]["scorers"].items():
                 pooled = figures.pop("pooled", None)  # arrays: drawn, not written to report.json

@@ -61,8 +61,10 @@ class FeatureConfig:
 
     @classmethod
     def outdoor(cls) -> "FeatureConfig":
-        """KITTI-like LiDAR scans: 30 cm voxel, normals 60 cm, FPFH 1.5 m."""
-        return cls.for_voxel(0.30)
+        """KITTI-like LiDAR scans: 30 cm voxel, normals 60 cm, FPFH 1.5 m; 2000 correspondences. SC2's cost grows
+        faster than their square: on a simulated 64-beam pair (18k points at 30 cm, 1 core) SC2 took 5 s with 2000
+        and 132 s with 4000, so the 8000 of the reference figures (../shared/data README) are out of reach here."""
+        return cls.for_voxel(0.30, max_correspondences=2000)
 
 
 def compute_fpfh(points: np.ndarray, config: FeatureConfig, viewpoint: np.ndarray | None = None) -> np.ndarray:

@@ -33,7 +33,7 @@ from torch import nn
 
 import dpcr_ros
 from dpcr_ros.clouds import validate_cloud
-from dpcr_ros.errors import CheckpointError, InvalidTransformError
+from dpcr_ros.errors import CheckpointError, DpcrError, InvalidTransformError
 from dpcr_ros.kpconv import ops
 from dpcr_ros.kpconv.kpcnn import (KPCNN, KPCNNBatch, KPCNNConfig, PreparedCloud, budgeted_pyramids,
                                    cloud_pyramid, collate, collate_merged)
@@ -169,9 +169,15 @@ class DecisionModel(nn.Module):
 # Checkpoints
 
 
-def default_model_path() -> Path:
-    """The shipped model inside the installed package: dpcr_ros/weights/decision_kpcnn.pt."""
-    return Path(dpcr_ros.__file__).resolve().parent / "weights" / "decision_kpcnn.pt"
+# the shipped model of each preset, in dpcr_ros/weights (MODEL_CARD.md)
+SHIPPED_MODELS = {"indoor": "decision_kpcnn.pt", "outdoor": "decision_kpcnn_outdoor.pt"}
+
+
+def default_model_path(preset: str = "indoor") -> Path:
+    """The shipped model of a preset inside the installed package (SHIPPED_MODELS)."""
+    if preset not in SHIPPED_MODELS:
+        raise DpcrError(f"no shipped model for preset {preset!r} (use one of {tuple(SHIPPED_MODELS)})")
+    return Path(dpcr_ros.__file__).resolve().parent / "weights" / SHIPPED_MODELS[preset]
 
 
 def save_checkpoint(path: str | os.PathLike, model: DecisionModel, training_data: dict | None = None,

@@ -120,10 +120,9 @@ class BuilderConfig:
 
     @classmethod
     def outdoor(cls, **overrides) -> "BuilderConfig":
-        """KITTI: 30 cm voxel, RE 5 deg / TE 60 cm, overlap within 45 cm; 2000 correspondences (SC2's
-        compatibility graph grows with their square: 2000 took 5 s on a LiDAR pair, 4000 took 132 s, 1 core)."""
+        """KITTI: 30 cm voxel, RE 5 deg / TE 60 cm, overlap within 45 cm (correspondences: FeatureConfig.outdoor)."""
         values = dict(voxel_m=0.30, re_threshold_deg=5.0, te_threshold_m=0.60, overlap_distance_m=0.45,
-                      duplicate_te_m=0.1, preset="outdoor", max_correspondences=2000)
+                      duplicate_te_m=0.1, preset="outdoor")
         values.update(overrides)
         return cls(**values)
 

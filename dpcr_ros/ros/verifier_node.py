@@ -65,8 +65,9 @@ from dpcr_ros.ros.pointcloud2 import cloud_from_msg, cloud_to_msg
 from dpcr_ros.ros.sync import Drop, Match, StampSynchronizer
 
 NODE_NAME = "verifier_node"
-SCORERS = ("decision", "inlier_count", "icp_fitness", "chamfer")
+SCORERS = ("decision", "inlier_count", "icp_fitness", "chamfer", "lio_sam_fitness", "kiss_slam_overlap")
 BASELINES = SCORERS[1:]
+DEFAULT_ACCEPT_THRESHOLD = 0.958  # the shipped indoor model: <= 1 % false accepts on held-out simulated scenes
 VIEWPOINT_MODELS = ("none", "pinhole", "spherical")
 SOURCE, TARGET, HYPOTHESES = "source", "target", "hypotheses"
 
@@ -88,23 +89,28 @@ _PARAMETERS: dict[str, tuple[Any, str, Any, bool]] = {
     "preset": ("indoor", "Base configuration of features / SC2 / SVC: 'indoor' (RGB-D, 5 cm voxel) or 'outdoor' "
                "(LiDAR, 30 cm voxel)", None, True),
     "scorer": ("decision", "Hypothesis scorer: decision (the KPConv decision model) | inlier_count | icp_fitness | "
-               "chamfer", None, True),
-    "model_path": ("", "Decision model checkpoint (.pt); empty = the model shipped with the package", None, True),
+               "chamfer | lio_sam_fitness | kiss_slam_overlap (the LIO-SAM / KISS-SLAM loop checks)", None, True),
+    "model_path": ("", "Decision model checkpoint (.pt); empty = the model shipped with the package for the preset "
+                   "(indoor: decision_kpcnn.pt, outdoor: decision_kpcnn_outdoor.pt)", None, True),
     "fallback_scorer": ("", "Baseline used when the decision model cannot be loaded (inlier_count | icp_fitness | "
-                        "chamfer); empty = report the error on every pair instead", None, True),
+                        "chamfer | lio_sam_fitness | kiss_slam_overlap); empty = report the error on every pair "
+                        "instead", None, True),
     "device": ("cpu", "Torch device for SC2 and the decision model: cpu | cuda (cuda falls back to cpu with a "
                "warning when absent)", None, True),
     "max_kept": (0, "Algorithm 1's m: hypotheses kept after SVC and scored; 0 = the preset's (100)",
                  _int_range(0, 10000), False),
     "score_threshold": (0.6, "Algorithm 1's early stop for the decision model (probability); baselines always "
                         "score all m", _float_range(0.0, 1.0), False),
-    "accept_threshold": (0.958, "A pair is accepted when the selected score >= this: a probability for the decision "
-                         "model; the baseline's own units otherwise (inlier count, ICP fitness, -chamfer m)",
-                         _float_range(-1.0e6, 1.0e6), False),
+    "accept_threshold": (0.0, "A pair is accepted when the selected score >= this: a probability for the decision "
+                         "model; the baseline's own units otherwise (inlier count, ICP fitness, -chamfer m, -LIO-SAM "
+                         "fitness m^2, KISS-SLAM overlap); 0 = the scorer's own: the model checkpoint's "
+                         "accept_threshold (0.958 for one without), the stack's gate for lio_sam_fitness (-0.3) and "
+                         "kiss_slam_overlap (0.4), 0.958 otherwise", _float_range(-1.0e6, 1.0e6), False),
     "voxel_size": (0.0, "Voxel grid edge in metres for features, SVC and scoring; 0 = the preset's (0.05 indoor, "
                    "0.30 outdoor)", _float_range(0.0, 10.0), True),
-    "scale": (0.0, "Factor applied to the merged cloud before the decision model scores it (paper: 0.4 outdoor); "
-              "0 = the checkpoint's own (the scale it was trained at)", _float_range(0.0, 100.0), True),
+    "scale": (0.0, "Factor applied to the merged cloud before the decision model scores it; 0 = the checkpoint's "
+              "own (the scale it was trained at: leave it, the shipped outdoor model is trained for LiDAR)",
+              _float_range(0.0, 100.0), True),
     "refinement.enabled": (True, "Refine the selected hypothesis (coarse-to-fine point-to-plane ICP, open3d), score "
                            "the refined transform with the same scorer and publish it with its own score when it "
                            "scores at least the selection's minus score_margin and SVC checked it (so only with both "
@@ -379,7 +385,7 @@ class _VerifierServer:
             return self._baseline(name), name, None
         from dpcr_ros.model import default_model_path, load_decision_model
 
-        path = str(self._param("model_path")) or str(default_model_path())
+        path = str(self._param("model_path")) or str(default_model_path(self._preset))
         try:
             scorer = load_decision_model(path, self._config.device)
             scale = float(self._param("scale"))
@@ -403,14 +409,29 @@ class _VerifierServer:
             return None, "decision", message
 
     def _baseline(self, name: str):
-        from dpcr_ros.selection import ChamferScorer, ICPFitnessScorer, InlierCountScorer
+        from dpcr_ros.selection import (ChamferScorer, ICPFitnessScorer, InlierCountScorer, KissSlamOverlapScorer,
+                                        LioSamFitnessScorer)
 
         voxel = self._config.features.voxel_m
+        if name == "lio_sam_fitness":
+            return LioSamFitnessScorer()
+        if name == "kiss_slam_overlap":
+            return KissSlamOverlapScorer()
         if name == "inlier_count":
             return InlierCountScorer(inlier_threshold_m=self._config.sc2.inlier_threshold)
         if name == "icp_fitness":
             return ICPFitnessScorer(max_correspondence_m=2.0 * voxel)
         return ChamferScorer(truncation_m=2.0 * voxel)
+
+    def _accept_threshold(self) -> float:
+        """The accept_threshold parameter, or with 0 the scorer's own (the parameter's description)."""
+        value = float(self._param("accept_threshold"))
+        if value != 0.0:
+            return value
+        own = getattr(self._scorer, "accept_threshold", None)  # the SLAM stacks' gates
+        if own is None and self._scorer_name == "decision" and self._scorer is not None:
+            own = self._scorer.metadata.get("accept_threshold")
+        return float(own) if own is not None else DEFAULT_ACCEPT_THRESHOLD
 
     # -- start / stop ------------------------------------------------------------------------------------------
 
@@ -602,7 +623,7 @@ class _VerifierServer:
             max_kept = int(self._param("max_kept")) or self._config.max_kept
             baseline = self._scorer_name != "decision"
             config = dataclasses.replace(
-                self._config, max_kept=max_kept, accept_threshold=float(self._param("accept_threshold")),
+                self._config, max_kept=max_kept, accept_threshold=self._accept_threshold(),
                 # Baseline scores are not probabilities: Algorithm 1's early stop is off for them (selection.py).
                 score_threshold=math.inf if baseline else float(self._param("score_threshold")))
             verdict = Verifier(config, self._scorer).verify(source, target, hypotheses, self._source_viewpoint,
@@ -655,13 +676,13 @@ class _VerifierServer:
             level, message = _WARN, ("rejected: no hypothesis left to score "
                                      f"({verdict.counts.get('svc_rejected', 0)} removed by SVC, "
                                      f"{verdict.counts.get('invalid', 0)} invalid)")
-        elif verdict.score >= float(self._param("accept_threshold")):
+        elif verdict.score >= self._accept_threshold():
             # a published refinement never wins an accept its selection did not reach (RefinementConfig.lifts_accept)
             level, message = _WARN, (f"rejected: refined score {verdict.score:.4g} but the selection's own score "
-                                     f"{selection.score:.4g} < accept_threshold {self._param('accept_threshold')}")
+                                     f"{selection.score:.4g} < accept_threshold {self._accept_threshold():.4g}")
         else:
             level, message = _WARN, (f"rejected: best score {verdict.score:.4g} < accept_threshold "
-                                     f"{self._param('accept_threshold')}")
+                                     f"{self._accept_threshold():.4g}")
         if self._scorer_name.endswith("(fallback)"):
             level = max(level, _WARN)
             message += f" [scorer {self._scorer_name}: the decision model did not load]"
@@ -672,7 +693,7 @@ class _VerifierServer:
             "scorer": self._scorer_name, "accepted": str(bool(verdict.accepted)),
             "selected_index": str(selection.index), "best_score": f"{verdict.score:.6g}",
             "selection_score": f"{selection.score:.6g}",
-            "accept_threshold": str(self._param("accept_threshold")), "early_stopped": str(selection.early_stopped),
+            "accept_threshold": str(self._accept_threshold()), "early_stopped": str(selection.early_stopped),
             "source_points": str(len(source)), "target_points": str(len(target)),
             "stamp_skew_s": f"{match.skew_ns / 1e9:.9f}", "consecutive_rejections": str(rejections),
             "rejection_reason": "" if verdict.accepted else message,
