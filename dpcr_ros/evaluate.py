@@ -300,7 +300,8 @@ def load_pairs(path: str | os.PathLike, min_overlap: float = 0.0) -> list:
             root = manifest_path.parent
             pairs = []
             for entry in manifest["pairs"]:
-                overlap = float(entry.get("overlap_gt", {}).get("5cm", np.nan))
+                recorded = entry.get("overlap_gt", {})  # at 5 cm (RGB-D) or 45 cm (LiDAR: real_lidar_validation)
+                overlap = float(recorded.get("5cm", recorded.get("45cm", np.nan)))
                 if (np.isnan(overlap) and min_overlap > 0) or overlap < min_overlap:
                     continue
                 try:
@@ -345,8 +346,10 @@ class _Capturing:
         return self.pair_scorer
 
 
-# what a stack's gate looks at: its own ICP from the front end's first hypothesis (issue 11)
+# what a stack's gate looks at: its own ICP from the front end's first hypothesis (issue 11); as scorers, the stacks'
+# checks (ICP first: ~0.4-0.7 s a hypothesis on a LiDAR pair) rank only the first GATE_RANKED kept hypotheses
 STACK_CANDIDATES = 1
+GATE_RANKED = 10
 
 
 def evaluate_pairs(decision: DecisionScorer, pairs: list, max_kept: int, use_svc: bool, device: str,
@@ -359,7 +362,8 @@ def evaluate_pairs(decision: DecisionScorer, pairs: list, max_kept: int, use_svc
     ``preset`` outdoor: the outdoor front end (30 cm voxel), KITTI's criterion (5 deg / 60 cm), and as baselines
     the LiDAR SLAM stacks' own checks (selection.LioSamFitnessScorer, KissSlamOverlapScorer), twice each: as
     scorers ranking the m hypotheses, and as the stacks run them ("... gate" rows): ICP from the front end's first
-    hypothesis, the refined pose published, accepted by the stack's own rule."""
+    hypothesis, the refined pose published, accepted by the stack's own rule. As scorers they rank only the first
+    GATE_RANKED hypotheses SVC keeps (their ICP makes them slow)."""
     from dpcr_ros import metrics
     from dpcr_ros.pipeline import Verifier, VerifierConfig
     from dpcr_ros.selection import (ChamferScorer, ICPFitnessScorer, InlierCountScorer, KissSlamOverlapScorer,
@@ -405,8 +409,8 @@ def evaluate_pairs(decision: DecisionScorer, pairs: list, max_kept: int, use_svc
             svc = (SightViewConstraint(*capture.clouds[:2], pair.source_viewpoint, pair.target_viewpoint,
                                        config.svc) if config.use_svc and pair.source_viewpoint is not None
                    and pair.target_viewpoint is not None else None)
-            selection = select_hypothesis(hypotheses, scorer.for_pair(*capture.clouds), svc, max_kept,
-                                          float("inf"))
+            kept = min(max_kept, GATE_RANKED) if scorer in gates else max_kept
+            selection = select_hypothesis(hypotheses, scorer.for_pair(*capture.clouds), svc, kept, float("inf"))
             selections[scorer.name] = (selection, time.perf_counter() - began)
         if uncalibrated is not None:  # the same model's scores before its calibration (monotone: same ranking)
             selection = verdict.selection

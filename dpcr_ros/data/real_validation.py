@@ -378,6 +378,12 @@ def write_real_validation(pairs: list[RealValidationPair], out: str | os.PathLik
             "target_viewpoint": viewpoint_to_dict(pair.target_viewpoint),
             "offset": np.asarray(pair.offset).tolist()})
     (temporary / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    replace_folder(temporary, out)
+    return out / "manifest.json"
+
+
+def replace_folder(temporary: Path, out: Path) -> None:
+    """Move a complete folder into place; an existing ``out`` is replaced only once the new one is there."""
     if out.exists():
         old = out.with_name(f".{out.name}.old")
         if old.exists():
@@ -387,7 +393,6 @@ def write_real_validation(pairs: list[RealValidationPair], out: str | os.PathLik
         shutil.rmtree(old)
     else:
         os.replace(temporary, out)
-    return out / "manifest.json"
 
 
 def summary(pairs: list[RealValidationPair], bands=((0.0, 0.10), (0.10, 0.25), (0.25, 1.01))) -> str:
