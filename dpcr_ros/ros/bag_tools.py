@@ -6,7 +6,8 @@ sample bag. Bags are read and written with the pure-Python ``rosbags`` package, 
   ``use_sim_time`` follow the bag. Waits for subscribers first, so the first pair is not lost to discovery.
 * ``bag_record BAG [--storage mcap|sqlite3] [--topics ...]``: subscribes the node's outputs raw and writes them.
 * :func:`write_sample_bag`: a small bag of simulated pairs (source / target clouds, SC2 hypotheses as a PoseArray,
-  ground truth as a TransformStamped on ``ground_truth``, a JSON ``sample_info`` with the sensor models).
+  ground truth as a TransformStamped on ``ground_truth``, a JSON ``sample_info`` with the sensor models, the preset
+  and its correctness criterion); :func:`make_sample_bag` makes the demo's indoor (RGB-D) or outdoor (LiDAR) one.
 
 Topics in a sample bag (absolute, stamps equal per pair): /source_cloud, /target_cloud, /hypotheses, /ground_truth,
 /sample_info.
@@ -36,6 +37,10 @@ _OUTPUT_TYPES = {"selected_transform": "geometry_msgs/msg/TransformStamped", "co
                  "accepted": "std_msgs/msg/Bool", "hypothesis_scores": "std_msgs/msg/Float32MultiArray",
                  "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray", "merged_cloud": "sensor_msgs/msg/PointCloud2"}
 STORAGES = ("mcap", "sqlite3")
+SAMPLE_KINDS = ("indoor", "outdoor")  # = the node's presets
+# per kind: the bundled sample's seed, the voxel (m) its clouds are stored and its front end runs at, and the SC2
+# hypotheses kept per pair
+_SAMPLE_DEFAULTS = {"indoor": (0, 0.05, 200), "outdoor": (101, 0.30, 100)}
 
 
 def _typestore():
@@ -80,12 +85,14 @@ class BagPair:
 def write_sample_bag(path: str | os.PathLike, pairs: Sequence, storage: str = "mcap", voxel_m: float = 0.05,
                      hypotheses: Sequence[np.ndarray] | None = None, max_hypotheses: int = 200,
                      start_ns: int = 1_000_000_000, period_s: float = 1.0, source_frame: str = "camera",
-                     target_frame: str = "map", overwrite: bool = False) -> Path:
+                     target_frame: str = "map", overwrite: bool = False, preset: str = "indoor") -> Path:
     """Write simulated pairs (objects with ``source``, ``target``, ``transform_gt`` and optionally ``name``,
     ``overlap``, ``source_viewpoint``, ``target_viewpoint``: data.benchmarks.RegistrationPair) as a bag.
 
     Clouds are voxelised at ``voxel_m`` (keeps the bag small). Hypotheses: ``hypotheses[k]`` (K, 4, 4) when given,
-    else FPFH + SC2 on the voxelised clouds (indoor preset), the first ``max_hypotheses`` in SC2's rank order.
+    else FPFH + SC2 on the voxelised clouds with the ``preset``'s front end (indoor or outdoor, at ``voxel_m``), the
+    first ``max_hypotheses`` in SC2's rank order. ``sample_info`` records the preset and its correctness criterion
+    (indoor 15 deg / 30 cm, outdoor KITTI's 5 deg / 60 cm), so a player can configure the node and judge answers.
     Pair k is stamped ``start_ns + k * period_s``; all its messages carry that stamp (and that bag time).
     Written to a temporary folder and renamed, so a crash leaves no half bag.
     """
@@ -96,6 +103,10 @@ def write_sample_bag(path: str | os.PathLike, pairs: Sequence, storage: str = "m
     from dpcr_ros.ros.pointcloud2 import cloud_to_msg
     from std_msgs.msg import String
 
+    from dpcr_ros.metrics import RegistrationCriterion
+
+    if preset not in SAMPLE_KINDS:
+        raise ValueError(f"preset must be one of {SAMPLE_KINDS}, got {preset!r}")
     path = Path(path)
     if path.exists():
         if not overwrite:
@@ -107,7 +118,9 @@ def write_sample_bag(path: str | os.PathLike, pairs: Sequence, storage: str = "m
     staging.mkdir(parents=True)
     temporary = staging / path.name
     typestore = _typestore()
-    info = {"pairs": [], "voxel_m": voxel_m, "source_frame": source_frame, "target_frame": target_frame}
+    criterion = RegistrationCriterion.kitti() if preset == "outdoor" else RegistrationCriterion()
+    info = {"pairs": [], "voxel_m": voxel_m, "source_frame": source_frame, "target_frame": target_frame,
+            "preset": preset, "criterion": {"max_re_deg": criterion.max_re_deg, "max_te_m": criterion.max_te_m}}
     with Writer(temporary, version=9, storage_plugin=_storage_plugin(storage)) as writer:
         connections = {topic: writer.add_connection(topic, msgtype, typestore=typestore) for topic, msgtype in (
             (INFO_TOPIC, "std_msgs/msg/String"), (TARGET_TOPIC, "sensor_msgs/msg/PointCloud2"),
@@ -117,8 +130,9 @@ def write_sample_bag(path: str | os.PathLike, pairs: Sequence, storage: str = "m
         for k, pair in enumerate(pairs):
             stamp_ns = int(start_ns + round(k * period_s * 1e9))
             source, target = voxel_downsample(pair.source, voxel_m), voxel_downsample(pair.target, voxel_m)
-            stack = np.asarray(hypotheses[k]) if hypotheses is not None else _sc2_hypotheses(source, target, voxel_m,
-                                                                                          max_hypotheses)
+            stack = np.asarray(hypotheses[k]) if hypotheses is not None else _sc2_hypotheses(
+                source, target, voxel_m, max_hypotheses, preset, _origin(getattr(pair, "source_viewpoint", None)),
+                _origin(getattr(pair, "target_viewpoint", None)))
             stamp = ns_to_stamp(stamp_ns)
             records.append((stamp_ns, [
                 (TARGET_TOPIC, cloud_to_msg(target, target_frame, stamp)),
@@ -140,25 +154,85 @@ def write_sample_bag(path: str | os.PathLike, pairs: Sequence, storage: str = "m
     return path
 
 
-def make_sample_bag(path: str | os.PathLike, seed: int = 0, storage: str = "mcap", voxel_m: float = 0.05,
-                    max_hypotheses: int = 200, overwrite: bool = False) -> Path:
-    """The demo's sample bag: data.simulator.make_sample_pairs(seed) (indoor: a 3DMatch-like, two 3DLoMatch-like
-    and one non-overlapping pair, each with its pinhole viewpoints), voxelised at ``voxel_m``, with SC2's
-    hypotheses (at most ``max_hypotheses`` each). A few minutes on 2 CPU cores (SC2 dominates)."""
-    from dpcr_ros.data.simulator import make_sample_pairs
+def make_sample_bag(path: str | os.PathLike, seed: int | None = None, kind: str = "indoor", storage: str = "mcap",
+                    voxel_m: float | None = None, max_hypotheses: int | None = None,
+                    overwrite: bool = False) -> Path:
+    """The demo's sample bag of four pairs of one simulated scene, with SC2's hypotheses and the sensors' viewpoints.
 
-    return write_sample_bag(path, make_sample_pairs(seed), storage=storage, voxel_m=voxel_m,
-                            max_hypotheses=max_hypotheses, overwrite=overwrite)
+    ``kind`` indoor: data.simulator.make_sample_pairs(seed) (a 3DMatch-like, two 3DLoMatch-like and one
+    non-overlapping pair of RGB-D fragments, pinhole viewpoints), at 5 cm, at most 200 hypotheses each.
+    ``kind`` outdoor: :func:`outdoor_sample_pairs` (LiDAR loop closures: a revisit the same way, one the other way,
+    a low-overlap plane cut and a false loop in a look-alike street, spherical viewpoints), at 30 cm with the
+    outdoor front end, at most 100 hypotheses each. ``seed`` / ``voxel_m`` / ``max_hypotheses`` None = the kind's
+    (the bundled samples: indoor seed 0, outdoor seed 101).
+    A few minutes on 2 CPU cores (SC2 dominates)."""
+    if kind not in SAMPLE_KINDS:
+        raise ValueError(f"kind must be one of {SAMPLE_KINDS}, got {kind!r}")
+    default_seed, default_voxel_m, default_max = _SAMPLE_DEFAULTS[kind]
+    seed = default_seed if seed is None else seed
+    if kind == "indoor":
+        from dpcr_ros.data.simulator import make_sample_pairs
+
+        pairs = make_sample_pairs(seed)
+    else:
+        pairs = outdoor_sample_pairs(seed)
+    return write_sample_bag(path, pairs, storage=storage, voxel_m=default_voxel_m if voxel_m is None else voxel_m,
+                            max_hypotheses=default_max if max_hypotheses is None else max_hypotheses,
+                            overwrite=overwrite, preset=kind, source_frame="lidar" if kind == "outdoor" else "camera")
 
 
-def _sc2_hypotheses(source: np.ndarray, target: np.ndarray, voxel_m: float, max_hypotheses: int) -> np.ndarray:
-    """SC2's best ``max_hypotheses`` for two voxelised clouds: the pipeline's own front end at ``voxel_m``."""
+def outdoor_sample_pairs(seed: int = 101, lidar: str = "hdl32", style: str = "street") -> list:
+    """Four LiDAR loop-closure candidates (data.benchmarks.RegistrationPair) of one simulated drive through
+    ``make_outdoor_scene(seed, style)``, scanned by LIDAR_MODELS[``lidar``]:
+
+    * ``loop_same_direction``: the place revisited driving the same way (high overlap, ~0.7 asked);
+    * ``loop_other_direction``: revisited driving the other way, one lane over (~0.5 asked);
+    * ``plane_cut``: two nearby scans cut apart by a vertical plane (low overlap, ~0.2 asked);
+    * ``false_loop_twin_street``: a scan of a look-alike parallel street; the ground truth puts it 300 m away
+      (overlap 0), so any transform a verifier accepts is a false loop closure.
+
+    Training scenes come from SeedSequence-drawn seeds, so a small seed passed straight to the scene is not one of
+    them. Overlaps are measured (source points within the outdoor overlap distance of the target)."""
+    from dpcr_ros.data.benchmarks import RegistrationPair
+    from dpcr_ros.data.simulator import (LIDAR_MODELS, FragmentConfig, make_outdoor_scene, make_pair_with_overlap,
+                                         make_plane_cut_pair, make_self_similar_pair)
+
+    scene = make_outdoor_scene(seed, style)
+    config = FragmentConfig(lidar=LIDAR_MODELS[lidar])
+    rng = np.random.default_rng([seed, 3])
+    simulated = [("loop_same_direction", make_pair_with_overlap(scene, 0.7, rng, config)),
+                 ("loop_other_direction", make_pair_with_overlap(scene, 0.5, rng, config, reverse=True)),
+                 ("plane_cut", make_plane_cut_pair(scene, 0.2, rng, config)),
+                 ("false_loop_twin_street", make_self_similar_pair(scene, "twin_street", rng, config))]
+    return [RegistrationPair(name=name, source=pair.source.points, target=pair.target.points,
+                             transform_gt=pair.transform_gt, overlap=pair.overlap,
+                             source_viewpoint=pair.source.viewpoint(), target_viewpoint=pair.target.viewpoint(),
+                             false_loop=name.startswith("false_loop"))
+            for name, pair in simulated]
+
+
+def _sc2_hypotheses(source: np.ndarray, target: np.ndarray, voxel_m: float, max_hypotheses: int,
+                    preset: str = "indoor", source_origin: np.ndarray | None = None,
+                    target_origin: np.ndarray | None = None) -> np.ndarray:
+    """SC2's best ``max_hypotheses`` for two voxelised clouds: the pipeline's own front end of ``preset`` at
+    ``voxel_m`` (outdoor: the outdoor correspondence count and SC2 thresholds), normals oriented to the sensors."""
     from dpcr_ros.features import FeatureConfig
     from dpcr_ros.pipeline import fpfh_sc2_hypotheses
     from dpcr_ros.sc2 import SC2Config
 
-    _, generated = fpfh_sc2_hypotheses(source, target, FeatureConfig.for_voxel(voxel_m), SC2Config.indoor())
+    if preset == "outdoor":
+        features = FeatureConfig.for_voxel(voxel_m, FeatureConfig.outdoor().max_correspondences)
+        sc2 = SC2Config.outdoor()
+    else:
+        features, sc2 = FeatureConfig.for_voxel(voxel_m), SC2Config.indoor()
+    _, generated = fpfh_sc2_hypotheses(source, target, features, sc2, source_origin=source_origin,
+                                       target_origin=target_origin)
     return generated.hypotheses[:max_hypotheses]
+
+
+def _origin(viewpoint) -> np.ndarray | None:
+    """A viewpoint's sensor position in its cloud's frame (orients the normals as the node's pipeline does)."""
+    return None if viewpoint is None else np.asarray(viewpoint.pose)[:3, 3]
 
 
 def _viewpoint_dict(viewpoint) -> dict | None:

@@ -1,13 +1,15 @@
-"""``demo``: the sample bag through verifier_node with the shipped decision model, as a table.
+"""``demo``: a sample bag through verifier_node with the shipped decision model, as a table.
 
 Plays the bag (bag_tools.BagPlayer, with /clock) into a verifier_node (in this process, or with ``--subprocess`` a
 process of its own) that follows the bag's clock, collects its answers by stamp from /diagnostics and
 selected_transform, and prints per pair the selected hypothesis, its confidence, whether it was accepted, and its
-RE / TE against the ground truth stored in the bag.
+RE / TE against the ground truth stored in the bag, judged by the preset's criterion (indoor: 15 deg / 30 cm;
+outdoor: KITTI's 5 deg / 60 cm). The node's preset is the bag's (``sample_info``), or outdoor with ``--outdoor``.
 
-    demo                          # the bundled sample bag, the shipped model
+    demo                          # the bundled indoor sample (RGB-D), the shipped indoor model
+    demo --outdoor                # the bundled LiDAR loop-closure sample, the shipped outdoor model
     demo --scorer chamfer         # the same with a rule-based baseline
-    demo --bag my_bag --svc-from-bag
+    demo --bag my_bag --no-svc
 """
 
 from __future__ import annotations
@@ -25,25 +27,45 @@ from pathlib import Path
 import numpy as np
 
 from dpcr_ros.geometry import transform_errors
+from dpcr_ros.metrics import RegistrationCriterion
 from dpcr_ros.ros.conversions import hypotheses_from_pose_array
 
-# Correct = RE < 15 deg and TE < 30 cm (ALGORITHMS.md section 1, indoor criterion).
-CORRECT_RE_DEG, CORRECT_TE_M = 15.0, 0.30
 NAMESPACE = "dpcr_demo"
+PRESETS = ("indoor", "outdoor")
+# The correctness criterion per preset (ALGORITHMS.md section 1): 3DMatch's indoors, KITTI's outdoors.
+CRITERIA = {"indoor": RegistrationCriterion(), "outdoor": RegistrationCriterion.kitti()}
 
 
-def default_sample_bag() -> Path | None:
-    """The sample bag shipped in dpcr_ros/samples/ (the first bag folder there), or None."""
-    samples = Path(__file__).resolve().parents[1] / "samples"
-    if not samples.is_dir():
-        return None
-    bags = sorted(p for p in samples.iterdir() if (p / "metadata.yaml").is_file())
-    return bags[0] if bags else None
+def default_sample_bag(preset: str = "indoor") -> Path | None:
+    """The sample bag of ``preset`` shipped in dpcr_ros/samples/ (sample_indoor, sample_outdoor), or None."""
+    if preset not in PRESETS:
+        raise ValueError(f"preset must be one of {PRESETS}, got {preset!r}")
+    bag = Path(__file__).resolve().parents[1] / "samples" / f"sample_{preset}"
+    return bag if (bag / "metadata.yaml").is_file() else None
+
+
+def bag_preset(info: dict | None, outdoor: bool = False) -> str:
+    """The node preset for a bag: outdoor when asked, else the one its ``sample_info`` records (indoor without)."""
+    if outdoor:
+        return "outdoor"
+    preset = (info or {}).get("preset", "indoor")
+    if preset not in PRESETS:
+        raise SystemExit(f"demo: the bag's sample_info names an unknown preset {preset!r} (use one of {PRESETS})")
+    return preset
+
+
+def _criterion(info: dict | None, preset: str) -> RegistrationCriterion:
+    """The bag's own criterion when its sample_info records one, else the preset's."""
+    stored = (info or {}).get("criterion")
+    if stored:
+        return RegistrationCriterion(float(stored["max_re_deg"]), float(stored["max_te_m"]))
+    return CRITERIA[preset]
 
 
 def _node_parameters(args, info: dict | None, pair_count: int) -> dict:
     parameters = {"scorer": args.scorer, "use_sim_time": True, "sync.queue_size": max(5, pair_count),
-                  "pending_queue_size": max(2, pair_count), "accept_threshold": args.accept_threshold}
+                  "pending_queue_size": max(2, pair_count), "accept_threshold": args.accept_threshold,
+                  "preset": bag_preset(info, getattr(args, "outdoor", False))}
     if args.model_path:
         parameters["model_path"] = str(args.model_path)
     if args.fallback_scorer:
@@ -94,7 +116,7 @@ class _Collector:
                                  QoSProfile(depth=100))
 
 
-def _table(bag_pairs, info, collector) -> tuple[list[dict], str]:
+def _table(bag_pairs, info, collector, criterion: RegistrationCriterion) -> tuple[list[dict], str]:
     names = {p["stamp_ns"]: p for p in (info or {}).get("pairs", [])}
     rows = []
     for pair in bag_pairs:
@@ -106,16 +128,15 @@ def _table(bag_pairs, info, collector) -> tuple[list[dict], str]:
                "selected": values.get("selected_index", ""), "confidence": values.get("best_score", ""),
                "accepted": values.get("accepted", ""), "latency_s": values.get("latency_total_s", ""),
                "re_deg": None, "te_m": None, "correct": None, "correct_in_list": None, "decision": "",
-               "message": message}
+               "criterion": criterion.describe(), "message": message}
         if pair.transform_gt is not None and pair.hypotheses is not None and len(pair.hypotheses.poses):
             stack = hypotheses_from_pose_array(pair.hypotheses).hypotheses
             valid = np.all(np.isfinite(stack), axis=(1, 2))
             all_re, all_te = transform_errors(stack[valid], pair.transform_gt)
-            row["correct_in_list"] = int(np.sum((all_re < CORRECT_RE_DEG) & (all_te < CORRECT_TE_M)))
+            row["correct_in_list"] = int(np.sum(criterion.is_correct(all_re, all_te)))
         if transform is not None and pair.transform_gt is not None:
             re_deg, te_m = transform_errors(transform, pair.transform_gt)
-            row.update(re_deg=float(re_deg), te_m=float(te_m),
-                       correct=bool(re_deg < CORRECT_RE_DEG and te_m < CORRECT_TE_M))
+            row.update(re_deg=float(re_deg), te_m=float(te_m), correct=bool(criterion.is_correct(re_deg, te_m)))
             # What a loop-closure stack cares about: was the accept / reject decision right?
             accepted = row["accepted"] == "True"
             row["decision"] = ("true accept" if accepted and row["correct"] else "FALSE ACCEPT" if accepted else
@@ -123,7 +144,7 @@ def _table(bag_pairs, info, collector) -> tuple[list[dict], str]:
         rows.append(row)
     header = ("| pair | overlap | hypotheses (correct) | after SVC | selected | confidence | accepted | RE deg | "
               "TE cm | decision | verify s |")
-    lines = [header, "|" + "---|" * (header.count("|") - 1)]
+    lines = [f"Correct = {criterion.describe()}", "", header, "|" + "---|" * (header.count("|") - 1)]
     for row in rows:
         overlap = "" if row["overlap"] is None else f"{row['overlap']:.2f}"
         errors = ("-", "-", "-") if row["re_deg"] is None else (
@@ -147,7 +168,8 @@ def _table(bag_pairs, info, collector) -> tuple[list[dict], str]:
 
 
 def run_demo(args) -> tuple[list[dict], str, list[str]]:
-    """Play the bag through a node; returns (rows, table text, problems reported by the node)."""
+    """Play the bag through a node; returns (rows, table text, problems reported by the node). Each row carries
+    the criterion it was judged by (``criterion``: the bag's, else its preset's)."""
     import rclpy
     from rclpy.executors import MultiThreadedExecutor
     from rclpy.parameter import Parameter
@@ -159,6 +181,7 @@ def run_demo(args) -> tuple[list[dict], str, list[str]]:
         raise SystemExit(f"demo: {args.bag} holds no source/target pairs")
     info = bag_tools.read_info(args.bag)
     parameters = _node_parameters(args, info, len(bag_pairs))
+    criterion = _criterion(info, parameters["preset"])
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     context = rclpy.Context()
     rclpy.init(context=context)
@@ -193,7 +216,7 @@ def run_demo(args) -> tuple[list[dict], str, list[str]]:
             time.sleep(0.1)
         player.close()
         problems = sorted({message for level, message, _ in collector.statuses.values() if level == 2})
-        rows, table = _table(bag_pairs, info, collector)
+        rows, table = _table(bag_pairs, info, collector, criterion)
         executor.shutdown()
         if node is not None:
             node.destroy_node()
@@ -217,38 +240,61 @@ def stop_node_process(process: subprocess.Popen | None, timeout_s: float = 10.0)
 
 def main(argv: list[str] | None = None) -> int:
     """Console script ``demo``."""
+    from dpcr_ros.ros.verifier_node import SCORERS
+
     parser = argparse.ArgumentParser(prog="demo", description="Play the sample bag through verifier_node and print "
                                      "the selected transforms, confidences and their error against ground truth.")
-    parser.add_argument("--bag", type=Path, default=None, help="bag folder (default: the bundled sample bag)")
-    parser.add_argument("--scorer", default="decision", choices=("decision", "inlier_count", "icp_fitness",
-                                                                "chamfer"))
-    parser.add_argument("--model-path", type=Path, default=None, help="decision model (default: the shipped one)")
+    parser.add_argument("--bag", type=Path, default=None,
+                        help="bag folder (default: the bundled sample bag of the preset); its sample_info's preset "
+                             "configures the node")
+    parser.add_argument("--outdoor", action="store_true",
+                        help="the LiDAR loop-closure sample (sample_outdoor) with the node's outdoor preset and "
+                             "model; with --bag: force the outdoor preset; with --make-sample: make an outdoor one")
+    parser.add_argument("--scorer", default="decision", choices=SCORERS)
+    parser.add_argument("--model-path", type=Path, default=None,
+                        help="decision model (default: the shipped one of the preset)")
     parser.add_argument("--fallback-scorer", default="", help="baseline to use if the model cannot be loaded")
-    parser.add_argument("--accept-threshold", type=float, default=0.958)
+    parser.add_argument("--accept-threshold", type=float, default=0.0,
+                        help="accept when the selected score >= this; 0 = the scorer's own (the checkpoint's, the "
+                             "stack's gate, else 0.958)")
     parser.add_argument("--no-svc", action="store_true", help="ignore the viewpoints stored in the bag")
     parser.add_argument("--rate", type=float, default=1.0, help="replay speed (0 = as fast as possible)")
     parser.add_argument("--timeout", type=float, default=600.0, help="seconds to wait for all answers")
     parser.add_argument("--subprocess", action="store_true", help="run verifier_node as a separate process")
     parser.add_argument("--json", type=Path, default=None, help="also write the rows as JSON here")
     parser.add_argument("--make-sample", type=Path, default=None, metavar="BAG",
-                        help="write a fresh sample bag from the simulator to BAG first (minutes) and play it")
+                        help="write a fresh sample bag from the simulator to BAG first (minutes) and play it "
+                             "(outdoor with --outdoor)")
     args = parser.parse_args(argv)
+    preset = "outdoor" if args.outdoor else "indoor"
     if args.make_sample is not None:
         from dpcr_ros.ros.bag_tools import make_sample_bag
 
-        print(f"demo: writing a sample bag to {args.make_sample} (FPFH + SC2 on simulated pairs) ...", flush=True)
-        args.bag = make_sample_bag(args.make_sample)
+        print(f"demo: writing an {preset} sample bag to {args.make_sample} (FPFH + SC2 on simulated pairs) ...",
+              flush=True)
+        args.bag = make_sample_bag(args.make_sample, kind=preset)
     if args.bag is None:
-        args.bag = default_sample_bag()
+        args.bag = default_sample_bag(preset)
         if args.bag is None:
-            print("demo: no sample bag in dpcr_ros/samples/; pass --bag BAG or --make-sample BAG", file=sys.stderr)
+            print(f"demo: no sample_{preset} bag in dpcr_ros/samples/; pass --bag BAG or --make-sample BAG",
+                  file=sys.stderr)
             return 2
     if not (Path(args.bag) / "metadata.yaml").is_file():
         print(f"demo: {args.bag} is not a rosbag2 bag folder (no metadata.yaml)", file=sys.stderr)
         return 2
+    from dpcr_ros.ros.bag_tools import read_info
+
+    preset = bag_preset(read_info(args.bag), args.outdoor)
+    if args.scorer == "decision" and args.model_path is None and not args.fallback_scorer:
+        from dpcr_ros.model import default_model_path
+
+        if not default_model_path(preset).is_file():  # say so now rather than after the node's start-up
+            print(f"demo: the shipped {preset} model {default_model_path(preset)} is not installed; pass "
+                  "--model-path MODEL.pt or a baseline --scorer", file=sys.stderr)
+            return 2
     if "ROS_DOMAIN_ID" not in os.environ:  # keep the demo's traffic apart from anything else on the machine
         os.environ["ROS_DOMAIN_ID"] = str(random.randint(100, 199))
-    print(f"demo: {args.bag} through verifier_node (scorer {args.scorer}"
+    print(f"demo: {args.bag} through verifier_node (preset {preset}, scorer {args.scorer}"
           f"{', ' + str(args.model_path) if args.model_path else ''})", flush=True)
     rows, table, problems = run_demo(args)
     print(table)
@@ -257,8 +303,9 @@ def main(argv: list[str] | None = None) -> int:
     right = sum(r["decision"] in ("true accept", "true reject") for r in answered)
     print(f"\n{len(answered)} of {len(rows)} pairs answered; {len(accepted)} accepted, of which "
           f"{sum(r['correct'] for r in accepted)} correct; {sum(r['correct'] for r in answered)} selected transforms "
-          f"correct; {right} of {len(answered)} accept / reject decisions right. Correct = RE < {CORRECT_RE_DEG:g} "
-          f"deg and TE < {100 * CORRECT_TE_M:g} cm; 'hypotheses (correct)' counts the correct ones in the list.")
+          f"correct; {right} of {len(answered)} accept / reject decisions right. Correct = "
+          f"{rows[0]['criterion'] if rows else ''} (preset {preset}); 'hypotheses (correct)' counts the correct ones "
+          "in the list.")
     for problem in problems:
         print(f"node error: {problem}", file=sys.stderr)
     if args.json is not None:
