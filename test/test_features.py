@@ -3,16 +3,16 @@
 import numpy as np
 import pytest
 
+from dpcr_ros.data.simulator.analytic import room_corner_pair
 from dpcr_ros.errors import DegenerateCorrespondencesError, InvalidCloudError
 from dpcr_ros.features import (Correspondences, FeatureConfig, compute_fpfh, find_correspondences,
                                match_features)
 from dpcr_ros.geometry import make_transform, random_rotation, transform_points
-from synthetic_scene import make_pair
 
 
 @pytest.fixture(scope="module")
 def pair():
-    return make_pair(0, voxel_m=0.08)
+    return room_corner_pair(0, voxel_m=0.08)
 
 
 def _config() -> FeatureConfig:

@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
-from rendered_views import indoor_frame_pair
 
+from dpcr_ros.data import simulator
 from dpcr_ros.errors import DpcrError, InvalidCloudError, NoHypothesesError
 from dpcr_ros.features import FeatureConfig
 from dpcr_ros.geometry import make_transform, perturb_transform, transform_errors
@@ -15,7 +15,8 @@ from dpcr_ros.svc import Viewpoint
 
 @pytest.fixture(scope="module")
 def pair():
-    return indoor_frame_pair(seed=2)
+    # a 3DMatch-like simulated pair: two fused RGB-D fragments of one room, about 60 % overlap, with viewpoints
+    return simulator.make_sample_pairs(0, overlaps=(0.6,))[0]
 
 
 def _config(**overrides) -> VerifierConfig:
@@ -30,7 +31,7 @@ def _config(**overrides) -> VerifierConfig:
 
 def test_end_to_end_recovers_the_ground_truth_with_inlier_count(pair):
     verdict = Verifier(_config(accept_threshold=20.0), InlierCountScorer(0.10)).verify(
-        pair.source, pair.target, source_viewpoint=Viewpoint.pinhole(), target_viewpoint=Viewpoint.pinhole())
+        pair.source, pair.target, source_viewpoint=pair.source_viewpoint, target_viewpoint=pair.target_viewpoint)
     re_deg, te_m = transform_errors(verdict.transform, pair.transform_gt)
     assert re_deg < 5.0 and te_m < 0.10
     assert verdict.accepted and verdict.score >= 20.0
@@ -50,11 +51,12 @@ def test_given_hypotheses_nan_is_invalid_and_svc_drops_the_impossible_one(pair):
     near_gt = perturb_transform(pair.transform_gt, 1.0, 0.02, np.random.default_rng(0))
     hypotheses = np.stack([pushed, broken, near_gt])
     verifier = Verifier(_config(), ChamferScorer(0.10))
-    verdict = verifier.verify(pair.source, pair.target, hypotheses, Viewpoint.pinhole(), Viewpoint.pinhole())
+    verdict = verifier.verify(pair.source, pair.target, hypotheses, pair.source_viewpoint,
+                              pair.target_viewpoint)
     assert verdict.selection.drop_reasons == ["svc", "invalid", ""]
     assert verdict.selection.index == 2 and verdict.inlier_counts is None
     # Without a target viewpoint SVC is off (never guessed): the impossible pose is scored, not dropped.
-    blind = verifier.verify(pair.source, pair.target, hypotheses, Viewpoint.pinhole(), None)
+    blind = verifier.verify(pair.source, pair.target, hypotheses, pair.source_viewpoint, None)
     assert blind.selection.drop_reasons == ["", "invalid", ""]
     assert np.isnan(blind.selection.violation_ratios).all()
 

@@ -4,21 +4,21 @@ import dataclasses
 
 import numpy as np
 import pytest
-from rendered_views import indoor_frame_pair
 
 from dpcr_ros.clouds import voxel_downsample
+from dpcr_ros.data import simulator
 from dpcr_ros.errors import DpcrError
 from dpcr_ros.features import FeatureConfig
 from dpcr_ros.geometry import perturb_transform, transform_errors
 from dpcr_ros.pipeline import STAGES, Verifier, VerifierConfig
 from dpcr_ros.refinement import RefinementConfig, refine, refine_and_check
 from dpcr_ros.selection import ChamferScorer, ICPFitnessScorer, select_hypothesis
-from dpcr_ros.svc import Viewpoint
 
 
 @pytest.fixture(scope="module")
 def pair():
-    return indoor_frame_pair(seed=2)
+    # a 3DMatch-like simulated pair: two fused RGB-D fragments of one room, about 60 % overlap, with viewpoints
+    return simulator.make_sample_pairs(0, overlaps=(0.6,))[0]
 
 
 @pytest.fixture(scope="module")
@@ -111,7 +111,7 @@ def test_accepted_needs_the_published_score(pair):
 def test_with_viewpoints_a_refinement_that_passes_svc_is_published(pair):
     off = perturb_transform(pair.transform_gt, 1.5, 0.03, np.random.default_rng(2))  # SVC passes it
     verdict = Verifier(_config(require_svc=True), ChamferScorer(0.10)).verify(
-        pair.source, pair.target, off[None], Viewpoint.pinhole(), Viewpoint.pinhole())
+        pair.source, pair.target, off[None], pair.source_viewpoint, pair.target_viewpoint)
     assert verdict.selection.drop_reasons == [""] and verdict.refinement.published
     assert transform_errors(verdict.transform, pair.transform_gt)[0] < 1.5
 

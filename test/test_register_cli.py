@@ -7,13 +7,13 @@ import pytest
 
 from dpcr_ros.clouds import save_cloud
 from dpcr_ros.cli.register import main
+from dpcr_ros.data import simulator
 from dpcr_ros.geometry import transform_errors
-from synthetic_scene import make_pair
 
 
 @pytest.fixture(scope="module")
 def cloud_files(tmp_path_factory):
-    pair = make_pair(0, voxel_m=0.04)
+    pair = simulator.make_sample_pairs(0, overlaps=(0.6,))[0]  # two simulated RGB-D fragments, ~60 % overlap
     folder = tmp_path_factory.mktemp("clouds")
     save_cloud(folder / "source.ply", pair.source)
     np.save(folder / "target.npy", pair.target)

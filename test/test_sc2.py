@@ -8,16 +8,16 @@ import torch
 from scipy.spatial import cKDTree
 
 from dpcr_ros.clouds import voxel_downsample
+from dpcr_ros.data.simulator.analytic import room_corner_pair
 from dpcr_ros.errors import DegenerateCorrespondencesError, DpcrError
 from dpcr_ros.features import Correspondences, FeatureConfig, find_correspondences
 from dpcr_ros.geometry import transform_errors, transform_points, validate_transform
 from dpcr_ros.sc2 import HypothesisSet, SC2Config, generate_hypotheses
-from synthetic_scene import make_pair
 
 
 def _outlier_heavy_correspondences(seed: int, inliers: int = 80, outliers: int = 920) -> tuple:
-    """Ground-truth correspondences between two partial views of the synthetic scene, drowned in random ones."""
-    pair = make_pair(seed, voxel_m=0.08)
+    """Ground-truth correspondences between two partial views of the sampled room corner, drowned in random ones."""
+    pair = room_corner_pair(seed, voxel_m=0.08)
     rng = np.random.default_rng(seed)
     distances, nearest = cKDTree(pair.target).query(transform_points(pair.transform_gt, pair.source))
     matched = np.flatnonzero(distances < 0.04)

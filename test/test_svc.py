@@ -4,9 +4,9 @@ import json
 
 import numpy as np
 import pytest
-from rendered_views import indoor_fragment_pair, indoor_frame_pair, outdoor_scan_pair
 
 from dpcr_ros.clouds import voxel_downsample
+from dpcr_ros.data.simulator.box_views import indoor_fragment_pair, indoor_frame_pair, outdoor_scan_pair
 from dpcr_ros.errors import DpcrError, InvalidTransformError
 from dpcr_ros.geometry import make_transform, perturb_transform, random_rotation, transform_points
 from dpcr_ros.svc import SightViewConstraint, SVCConfig, Viewpoint

@@ -1,7 +1,9 @@
-"""A small procedural scene (a room corner with boxes) and two partial views of it with a known pose, for tests.
+"""A point-sampled room corner with boxes and two partial views of it with a known pose: exact geometry, no sensor.
 
-Kept small: about 9k points per view at a 5 cm voxel, 3-4k at the 8 cm the tests use, so FPFH + SC2 run in a
-second or two on two cores.
+Unlike the ray-cast scenes, points are drawn uniformly on every surface (no visibility, no sensor noise model):
+the two views are independent samples of one layout, cropped to overlapping halves, so correspondence and
+SC2 tests know exactly which surfaces both views share. Kept small: about 9k points per view at a 5 cm voxel,
+3-4k at 8 cm, so FPFH + SC2 run in a second or two on two cores.
 """
 
 from __future__ import annotations
@@ -15,10 +17,10 @@ from dpcr_ros.geometry import invert_transform, make_transform, random_rotation,
 
 
 @dataclass
-class SyntheticPair:
-    source: np.ndarray  # N x 3, source frame
-    target: np.ndarray  # N x 3, target frame
-    transform_gt: np.ndarray  # maps source into target
+class SampledPair:
+    source: np.ndarray  # N x 3, source frame (m)
+    target: np.ndarray  # M x 3, target frame (m)
+    transform_gt: np.ndarray  # 4 x 4, maps source into target
 
 
 def _sample_rectangle(rng: np.random.Generator, corner: np.ndarray, edge_u: np.ndarray, edge_v: np.ndarray,
@@ -35,8 +37,8 @@ def _box_faces(rng: np.random.Generator, low: np.ndarray, size: np.ndarray, dens
     return [_sample_rectangle(rng, corner, u, v, density) for corner, u, v in faces]
 
 
-def make_scene(layout_rng: np.random.Generator, sample_rng: np.random.Generator,
-               density_per_m2: float = 1500.0) -> np.ndarray:
+def room_corner_points(layout_rng: np.random.Generator, sample_rng: np.random.Generator,
+                       density_per_m2: float = 1500.0) -> np.ndarray:
     """Points on a 3 x 3 x 1.6 m room corner (floor and two walls) holding a few boxes and a shelf.
 
     ``layout_rng`` draws the boxes, ``sample_rng`` the surface samples: two calls with equal layout seeds and other
@@ -57,12 +59,12 @@ def make_scene(layout_rng: np.random.Generator, sample_rng: np.random.Generator,
     return np.concatenate(parts)
 
 
-def make_pair(seed: int = 0, voxel_m: float = 0.05, noise_m: float = 0.004) -> SyntheticPair:
+def room_corner_pair(seed: int = 0, voxel_m: float = 0.05, noise_m: float = 0.004) -> SampledPair:
     """Two overlapping partial views (x < 2.0 m and x > 1.0 m of the room), independently sampled and noised,
     voxelised to ``voxel_m``; the source is expressed in its own frame, moved by a random pose."""
     rng = np.random.default_rng(seed + 7919)
-    view_a = make_scene(np.random.default_rng(seed), rng)
-    view_b = make_scene(np.random.default_rng(seed), rng)
+    view_a = room_corner_points(np.random.default_rng(seed), rng)
+    view_b = room_corner_points(np.random.default_rng(seed), rng)
     view_a = view_a[view_a[:, 0] < 2.0]
     view_b = view_b[view_b[:, 0] > 1.0]
     view_a = view_a + rng.normal(scale=noise_m, size=view_a.shape)
@@ -70,4 +72,4 @@ def make_pair(seed: int = 0, voxel_m: float = 0.05, noise_m: float = 0.004) -> S
     transform_gt = make_transform(random_rotation(rng), rng.uniform(-1.0, 1.0, 3))
     # The source frame is the world moved by inverse(transform_gt), so transform_gt maps source into the target.
     source = transform_points(invert_transform(transform_gt), view_a)
-    return SyntheticPair(voxel_downsample(source, voxel_m), voxel_downsample(view_b, voxel_m), transform_gt)
+    return SampledPair(voxel_downsample(source, voxel_m), voxel_downsample(view_b, voxel_m), transform_gt)
