@@ -7,7 +7,7 @@ Pairs: the real scans of ../shared/data (3DMatch single Kinect frames with exact
 fragments 1 -> 0 with a pinhole at the origin, a KITTI-format LiDAR pair with a spherical viewpoint; the bunny has
 no usable sensor model and is skipped), fragment pairs of dpcr_ros.data.simulator (indoor RGB-D fragments fused
 from a moving camera, outdoor LiDAR scans; overlaps 0.6 / 0.3 / 0.1) and single ray-cast depth frames of
-test/rendered_views.py. Hypotheses per pair: the ground truth; "small" perturbations that are still correct by the
+dpcr_ros/data/simulator/box_views.py. Hypotheses per pair: the ground truth; "small" perturbations that are still correct by the
 criterion (indoor RE 0-5 deg / TE 0-10 cm, outdoor RE 0-2 deg / TE 0-30 cm); "gross" wrong perturbations (RE 20-90
 deg, TE 0.5-2 m); and SC2's own hypotheses (FPFH + SC2-PCR presets), labelled correct / wrong by the criterion
 (indoor 15 deg / 30 cm, outdoor 5 deg / 60 cm). SC2 hypotheses are cached under --cache (atomic writes), so a rerun
@@ -97,7 +97,7 @@ def simulated_pairs(seeds: int) -> list[Pair]:
 
 
 def rendered_pairs(count: int) -> list[Pair]:
-    from rendered_views import indoor_frame_pair
+    from dpcr_ros.data.simulator.box_views import indoor_frame_pair
 
     pairs = []
     for seed in range(count):

@@ -30,7 +30,7 @@ If a cloud's viewpoint is unknown, do not guess: leave SVC off (pipeline.Verifie
 Measured with ``python benchmarks/bench_svc.py`` (2-core CPU; clouds voxelised at 5 cm / 30 cm; mirror on). Indoor
 preset (delta = 10 cm + 2 % of range, rho = 0.10) on 18 pairs: 3 real (3DMatch redkitchen Kinect frames 10 -> 0 and
 49 -> 0 with their exact pinhole, fused fragments 1 -> 0 with a pinhole at the origin), 9 simulated TSDF fragment
-pairs (dpcr_ros.data.simulator, overlap 0.08-0.6) and 6 ray-cast single-frame pairs (test/rendered_views.py):
+pairs (dpcr_ros.data.simulator, overlap 0.08-0.6) and 6 ray-cast single-frame pairs (data/simulator/box_views.py):
 
     ground truth rejected              0 / 18 pairs (largest ground-truth violation ratio 0.003; real 0.002)
     SC2 hypotheses, precise            0.3 % rejected (RE < 3 deg and TE < 10 cm; real pairs 0.0 %)
