@@ -111,3 +111,30 @@ def test_evaluate_pairs_with_refine_reports_the_refined_row_beside_the_unrefined
     assert refined["scoring_s_per_pair"] > unrefined["scoring_s_per_pair"]  # the refinement's time is counted
     text = (out / "report.md").read_text()
     assert "| decision_kpcnn + refinement |" in text and "Refinement (coarse-to-fine ICP" in text
+
+
+def test_evaluate_outdoor_reports_the_slam_stacks_gates_beside_the_model(tmp_path):
+    """--preset outdoor: the outdoor front end, KITTI's criterion, and LIO-SAM's / KISS-SLAM's own checks as rows;
+    a false loop (a look-alike street 300 m away) counts against whatever accepts it."""
+    config = simulator.FragmentConfig(lidar=simulator.SpinningLidar(beams=32, azimuth_steps=900))
+    out = tmp_path / "lidar"
+    simulate.write_scene(out, 0, "outdoor", 2, seed=5, config=config, self_similar_loops=1)
+    network = KPCNNConfig(first_cell_m=1.0, widths=(8, 16), head_width=16, blocks_per_level=1,
+                          neighbour_caps=(20, 20))
+    torch.manual_seed(0)
+    save_checkpoint(tmp_path / "model.pt", DecisionModel(DecisionModelConfig(network=network)))
+    pairs = load_pairs(out / "scene_0000")
+    assert sorted(pair.false_loop for pair in pairs) == [False, True]
+    report = tmp_path / "report"
+    code = evaluate_main(["--checkpoint", str(tmp_path / "model.pt"), "--pairs", str(out / "scene_0000"),
+                          "--out", str(report), "--threads", "1", "--max-kept", "5", "--preset", "outdoor"])
+    assert code == 0
+    registration = json.loads((report / "report.json").read_text())["registration"]
+    assert registration["criterion"] == "RE < 5 deg, TE < 60 cm"
+    assert set(registration["scorers"]) == {"decision_kpcnn", "inlier_count", "lio_sam_fitness", "kiss_slam_overlap",
+                                            "lio_sam_fitness gate", "kiss_slam_overlap gate"}
+    for name in ("lio_sam_fitness gate", "kiss_slam_overlap gate"):
+        gate = registration["scorers"][name]
+        assert gate["false_loops_accepted"] in (0, 1) and gate["pairs_for_accepts"] == 2
+        assert np.isnan(gate["accept_threshold"])  # the stack's own rule, not a threshold on a probability
+    assert "its own rule" in (report / "report.md").read_text()

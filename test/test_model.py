@@ -185,3 +185,14 @@ def test_shipped_model_ranks_the_aligned_merged_cloud_above_a_misaligned_one(sha
     wrong = perturb_transform(transform_gt, 30.0, 1.0, np.random.default_rng(0))
     scores = load_decision_model().for_pair(source, target).score(np.stack([transform_gt, wrong]))
     assert scores[0] > 0.5 > scores[1]
+
+
+def test_each_preset_has_its_shipped_model_file():
+    from dpcr_ros.errors import DpcrError
+    from dpcr_ros.model import SHIPPED_MODELS, default_model_path
+
+    assert default_model_path().name == SHIPPED_MODELS["indoor"] == default_model_path("indoor").name
+    assert default_model_path("outdoor").name == "decision_kpcnn_outdoor.pt"
+    assert default_model_path("outdoor").parent == default_model_path().parent
+    with pytest.raises(DpcrError):
+        default_model_path("underwater")
