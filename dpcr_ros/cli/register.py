@@ -27,7 +27,7 @@ import numpy as np
 
 from dpcr_ros.errors import DpcrError
 
-SCORERS = ("inlier_count", "icp_fitness", "chamfer", "decision")
+SCORERS = ("inlier_count", "icp_fitness", "chamfer", "lio_sam_fitness", "kiss_slam_overlap", "decision")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -44,9 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="voxel size in metres (FPFH radii scale with it); default: the preset's")
     parser.add_argument("--scorer", choices=SCORERS, default="inlier_count",
                         help="how Algorithm 1 scores hypotheses: SC2 inlier count (default), ICP fitness, "
-                             "truncated chamfer, or the decision model")
+                             "truncated chamfer, LIO-SAM's / KISS-SLAM's loop checks, or the decision model")
     parser.add_argument("--model", type=Path, default=None,
-                        help="decision model checkpoint for --scorer decision (default: the shipped model)")
+                        help="decision model checkpoint for --scorer decision (default: the preset's shipped model)")
     parser.add_argument("--no-svc", action="store_true", help="switch the sight-view constraint off")
     parser.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
                         help="refine the selected hypothesis by coarse-to-fine point-to-plane ICP and re-score it "
@@ -96,9 +96,14 @@ def _scorer(args: argparse.Namespace, config):
         return selection.ICPFitnessScorer(threshold_m)
     if args.scorer == "chamfer":
         return selection.ChamferScorer(threshold_m)
-    from dpcr_ros.model import load_decision_model  # imported only when asked: it pulls in the KPConv model
+    if args.scorer == "lio_sam_fitness":
+        return selection.LioSamFitnessScorer()
+    if args.scorer == "kiss_slam_overlap":
+        return selection.KissSlamOverlapScorer()
+    # imported only when asked: it pulls in the KPConv model
+    from dpcr_ros.model import default_model_path, load_decision_model
 
-    return load_decision_model(args.model, device=args.device)
+    return load_decision_model(args.model or default_model_path(args.preset), device=args.device)
 
 
 def _viewpoints(args: argparse.Namespace):
@@ -131,6 +136,9 @@ def run(args: argparse.Namespace) -> dict:
     source, target = load_cloud(args.source), load_cloud(args.target)
     load_s = time.perf_counter() - started
     scorer = _scorer(args, config)
+    stored = getattr(scorer, "metadata", {}).get("accept_threshold")
+    if stored is not None:  # a calibrated checkpoint carries its own accept threshold (the shipped outdoor model)
+        config = dataclasses.replace(config, accept_threshold=float(stored))
     source_viewpoint, target_viewpoint = _viewpoints(args)
     verdict = Verifier(config, scorer).verify(source, target, source_viewpoint=source_viewpoint,
                                               target_viewpoint=target_viewpoint)
