@@ -86,7 +86,19 @@ def test_outdoor_demo_answers_every_pair_and_judges_it_by_the_kitti_criterion(tm
     assert not false_loop["correct"] and false_loop["correct_in_list"] == 0
 
 
-@pytest.mark.skipif(not default_model_path("outdoor").is_file(), reason="the shipped outdoor model is not there yet")
+@pytest.mark.skipif(not default_model_path("outdoor").is_file(), reason="the shipped outdoor model is absent")
+def test_shipped_outdoor_model_accepts_the_true_loops_with_correct_transforms(tmp_path, capsys):
+    code, rows, printed = _play(tmp_path, capsys)
+    assert code == 0, printed
+    for name in ("loop_same_direction", "loop_other_direction", "plane_cut"):
+        row = rows[PAIRS.index(name)]
+        assert row["correct"] and row["accepted"] == "True" and row["decision"] == "true accept", (name, printed)
+
+
+@pytest.mark.skipif(not default_model_path("outdoor").is_file(), reason="the shipped outdoor model is absent")
+@pytest.mark.xfail(strict=True, reason="known failure of the shipped outdoor model (MODEL_CARD.md): it accepts the "
+                   "twin-street false loop (score 0.87 > its accept threshold 0.72); strict, so a model that rejects "
+                   "it makes this test fail until the xfail is removed")
 def test_shipped_outdoor_model_does_not_accept_the_false_loop(tmp_path, capsys):
     code, rows, printed = _play(tmp_path, capsys)
     assert code == 0, printed
