@@ -14,9 +14,7 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 
 import pytest  # noqa: E402
-import torch  # noqa: E402
 
-from dpcr_ros.model import default_model_path  # noqa: E402
 from dpcr_ros.ros import bag_tools, demo  # noqa: E402
 
 OUTDOOR_BAG = demo.default_sample_bag("outdoor")
@@ -25,27 +23,17 @@ PAIRS = ["loop_same_direction", "loop_other_direction", "plane_cut", "false_loop
 
 
 @pytest.fixture(scope="module")
-def outdoor_checkpoint(tmp_path_factory):
-    """A tiny untrained model with the outdoor model's cells and point budget: it exercises the plumbing, its
-    confidences mean nothing."""
-    from dpcr_ros.kpconv.kpcnn import KPCNNConfig
-    from dpcr_ros.model import DecisionModel, DecisionModelConfig, save_checkpoint
-    from dpcr_ros.point_budget import PointBudget
+def shipped_play(tmp_path_factory):
+    """One replay of the outdoor sample through the node with the shipped outdoor model, shared by the tests below
+    (each replay starts a node and warms a model up: ~30 s)."""
+    import contextlib
+    import io
 
-    network = KPCNNConfig(first_cell_m=1.0, widths=(8, 16), head_width=16, blocks_per_level=1,
-                          neighbour_caps=(20, 20))
-    budget = PointBudget(radius_m=35.0, meeting_cell_m=2.0, max_points=2000)
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("outdoor_model") / "tiny_outdoor.pt"
-    save_checkpoint(path, DecisionModel(DecisionModelConfig(network=network, budget=budget)))
-    return path
-
-
-def _play(tmp_path, capsys, *options: str) -> tuple[int, list[dict], str]:
-    rows_file = tmp_path / "rows.json"
-    code = demo.main(["--outdoor", "--rate", "0", "--timeout", "300", "--json", str(rows_file), *options])
-    printed = capsys.readouterr().out
-    return code, json.loads(rows_file.read_text()) if rows_file.is_file() else [], printed
+    rows_file = tmp_path_factory.mktemp("outdoor_demo") / "rows.json"
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        code = demo.main(["--outdoor", "--rate", "0", "--timeout", "300", "--json", str(rows_file)])
+    return code, json.loads(rows_file.read_text()) if rows_file.is_file() else [], printed.getvalue()
 
 
 def test_outdoor_sample_is_bundled_with_four_lidar_loop_candidates_under_the_outdoor_preset():
@@ -73,8 +61,8 @@ def test_plain_demo_still_plays_the_indoor_sample_and_a_bag_brings_its_own_prese
     assert outdoor["svc.source.model"] == "spherical" and indoor["preset"] == "indoor"
 
 
-def test_outdoor_demo_answers_every_pair_and_judges_it_by_the_kitti_criterion(tmp_path, capsys, outdoor_checkpoint):
-    code, rows, printed = _play(tmp_path, capsys, "--model-path", str(outdoor_checkpoint))
+def test_outdoor_demo_answers_every_pair_and_judges_it_by_the_kitti_criterion(shipped_play):
+    code, rows, printed = shipped_play
     assert code == 0, printed
     assert [row["name"] for row in rows] == PAIRS
     assert all(row["re_deg"] is not None and row["decision"] for row in rows), rows
@@ -86,21 +74,19 @@ def test_outdoor_demo_answers_every_pair_and_judges_it_by_the_kitti_criterion(tm
     assert not false_loop["correct"] and false_loop["correct_in_list"] == 0
 
 
-@pytest.mark.skipif(not default_model_path("outdoor").is_file(), reason="the shipped outdoor model is absent")
-def test_shipped_outdoor_model_accepts_the_true_loops_with_correct_transforms(tmp_path, capsys):
-    code, rows, printed = _play(tmp_path, capsys)
+def test_shipped_outdoor_model_accepts_the_true_loops_with_correct_transforms(shipped_play):
+    code, rows, printed = shipped_play
     assert code == 0, printed
     for name in ("loop_same_direction", "loop_other_direction", "plane_cut"):
         row = rows[PAIRS.index(name)]
         assert row["correct"] and row["accepted"] == "True" and row["decision"] == "true accept", (name, printed)
 
 
-@pytest.mark.skipif(not default_model_path("outdoor").is_file(), reason="the shipped outdoor model is absent")
 @pytest.mark.xfail(strict=True, reason="known failure of the shipped outdoor model (MODEL_CARD.md): it accepts the "
                    "twin-street false loop (score 0.87 > its accept threshold 0.72); strict, so a model that rejects "
                    "it makes this test fail until the xfail is removed")
-def test_shipped_outdoor_model_does_not_accept_the_false_loop(tmp_path, capsys):
-    code, rows, printed = _play(tmp_path, capsys)
+def test_shipped_outdoor_model_does_not_accept_the_false_loop(shipped_play):
+    code, rows, printed = shipped_play
     assert code == 0, printed
     false_loop = rows[PAIRS.index("false_loop_twin_street")]
     assert false_loop["accepted"] == "False" and false_loop["decision"] == "true reject"
