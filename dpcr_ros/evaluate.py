@@ -346,9 +346,8 @@ class _Capturing:
         return self.pair_scorer
 
 
-# what a stack's gate looks at: its own ICP from the front end's first hypothesis (issue 11); as scorers, the stacks'
-# checks (ICP first: ~0.4-0.7 s a hypothesis on a LiDAR pair) rank only the first GATE_RANKED kept hypotheses
-STACK_CANDIDATES = 1
+# a stack's gate checks one candidate, the front end's first hypothesis (issue 11); as scorers, the stacks' checks
+# (ICP first: ~0.4-0.7 s a hypothesis on a LiDAR pair) rank only the first GATE_RANKED kept hypotheses
 GATE_RANKED = 10
 
 
@@ -526,8 +525,8 @@ def _stack_gate(entry: dict, gate, capture: _Capturing, hypotheses: np.ndarray, 
     transform, score, accepted = None, float("nan"), False
     if len(hypotheses):
         pair_scorer = gate.for_pair(*capture.clouds[:2])
-        transform = pair_scorer.refined(hypotheses[0])
-        score = float(pair_scorer.score(hypotheses[:STACK_CANDIDATES])[0])
+        transform, score = pair_scorer.check(hypotheses[0])  # one ICP: its pose and the stack's score of it
+        score = float(score)
         accepted = gate.accepts(score)
     correct = transform is not None and not false_loop and bool(criterion.labels(transform[None],
                                                                                   pair.transform_gt)[0])

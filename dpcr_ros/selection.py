@@ -360,8 +360,13 @@ class _LioSamPairScorer:
         distances, _ = self.target_tree.query(self.source_points @ transform[:3, :3].T + transform[:3, 3], k=1)
         return float(np.mean(distances ** 2))
 
+    def check(self, hypothesis: np.ndarray) -> tuple[np.ndarray, float]:
+        """The stack's check of one candidate: (ICP's pose, score of that pose)."""
+        refined = self.refined(hypothesis)
+        return refined, -self.fitness_score(refined)
+
     def score(self, hypotheses: np.ndarray) -> np.ndarray:
-        return np.array([-self.fitness_score(self.refined(h)) for h in np.asarray(hypotheses, np.float64)])
+        return np.array([self.check(h)[1] for h in np.asarray(hypotheses, np.float64)])
 
 
 class KissSlamOverlapScorer:
@@ -424,5 +429,10 @@ class _KissSlamPairScorer:
         union = len(source_voxels | self.target_voxels)
         return (len(source_voxels) + target_count - union) / max(1, min(len(source_voxels), target_count))
 
+    def check(self, hypothesis: np.ndarray) -> tuple[np.ndarray, float]:
+        """The stack's check of one candidate: (ICP's pose, voxel overlap at that pose)."""
+        refined = self.refined(hypothesis)
+        return refined, self.overlap(refined)
+
     def score(self, hypotheses: np.ndarray) -> np.ndarray:
-        return np.array([self.overlap(self.refined(h)) for h in np.asarray(hypotheses, np.float64)])
+        return np.array([self.check(h)[1] for h in np.asarray(hypotheses, np.float64)])
