@@ -56,9 +56,19 @@ def _wing(rng: np.random.Generator, length: float, half_width: float, height: fl
     for side, room in zip((1, -1), rooms):
         y_face, y_back = side * h, side * (h + WALL_M)
 
+        # A wall finish per side (a hand rail, a dado panel or none): horizontal edges at the sensor's height, where
+        # a spinning LiDAR 1 m up sees the walls beside it (from about 0.7 to 1.3 m; the floor only from 3.7 m on).
+        # (They do not stop KISS-ICP's slow pitch drift here: that drift is as large in noise-free scans.)
+        finish = str(rng.choice(["rail", "dado", "none"], p=[0.5, 0.35, 0.15]))
+        finish_z = float(rng.uniform(0.85, 1.15))
+
         def wall(xa, xb, z0=0.0, z1=height):
             if xb - xa > 0.01:
                 shell.box([(xa + xb) / 2, side * (h + WALL_M / 2), (z0 + z1) / 2], [xb - xa, WALL_M, z1 - z0])
+                if z0 == 0.0 and finish == "rail" and xb - xa > 0.3:
+                    shell.box([(xa + xb) / 2, side * (h - 0.04), finish_z], [xb - xa - 0.1, 0.08, 0.06])
+                elif z0 == 0.0 and finish == "dado":
+                    shell.box([(xa + xb) / 2, side * (h - 0.015), finish_z / 2], [xb - xa, 0.03, finish_z])
 
         def against_wall(xa, xb):  # an object in the free wall stretch [xa, xb] (corridor side), if it fits
             room_for = xb - xa
