@@ -19,7 +19,7 @@ setup(
         ("share/" + package_name + "/launch", glob("launch/*.py")),
     ],
     install_requires=["setuptools", "numpy", "scipy", "pyyaml", "tqdm", "matplotlib", "open3d", "torch", "rosbags"],
-    extras_require={"test": ["pytest"]},
+    extras_require={"test": ["pytest"], "slam": ["kiss-slam==0.0.2", "evo==1.38.1"]},
     zip_safe=False,
     maintainer="dpcr_ros developers",
     maintainer_email="dpcr_ros@example.org",

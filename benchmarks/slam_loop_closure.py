@@ -1,0 +1,159 @@
+"""KISS-SLAM on simulated drives with three loop-closure gates: its own (stock), dpcr_ros's decision model (dpcr)
+and none (odometry only). Prints, per drive and gate, ATE / RPE against ground truth (evo), closures proposed /
+checked / accepted true and false, and seconds per closure check; writes the table, the figures as JSON and a plot
+of the trajectories.
+
+    python benchmarks/slam_loop_closure.py --out slam_results                 # the three drives of the model card
+    python benchmarks/slam_loop_closure.py --out slam_quick --drives town:0 --gates stock dpcr
+
+Drives (dpcr_ros.data.simulator.drives / building): ``town:SEED`` (a town block lapped both ways and a twin of its
+first street, HDL-32E), ``corridors:SEED`` (a building's corridor ring and a twin wing, VLP-16). Needs the pip
+extra ``slam`` (kiss-slam, evo). Each (drive, gate) run is saved under --out as it finishes and skipped when run
+again, so an interrupted benchmark resumes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+GATES = ("stock", "dpcr", "none")
+DEFAULT_DRIVES = ("town:0", "town:1", "corridors:0")
+# KISS-SLAM closes a local map after 100 m of path; the simulated town drives are about 1.2 km, which gives only
+# 2-3 closure proposals per drive at 100 m, so local maps are 50 m here (the same for every gate)
+LOCAL_MAP_M = {"outdoor": 50.0, "indoor": 25.0}
+
+
+def make_drive(spec: str):
+    kind, _, seed = spec.partition(":")
+    if kind == "town":
+        from dpcr_ros.data.simulator.drives import town_drive
+
+        return town_drive(int(seed or 0)), "outdoor"
+    if kind == "corridors":
+        from dpcr_ros.data.simulator.building import corridor_drive
+
+        return corridor_drive(int(seed or 0)), "indoor"
+    raise SystemExit(f"unknown drive {spec!r} (use town:SEED or corridors:SEED)")
+
+
+def make_gate(name: str, config, model_path: str | None, kind: str):
+    from dpcr_ros.integrations.kiss_slam import DecisionGate, NoClosureGate, StockGate
+
+    if name == "stock":
+        return StockGate(config)
+    if name == "none":
+        return NoClosureGate()
+    if model_path:
+        from dpcr_ros.model import load_decision_model
+
+        return DecisionGate(load_decision_model(model_path))
+    return DecisionGate.shipped("outdoor")  # LiDAR: the outdoor model also for the corridors (see the model card)
+
+
+def _write_atomic(path: Path, write) -> None:
+    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    os.close(handle)
+    try:
+        write(temporary)
+        os.replace(temporary, path)
+    finally:
+        if os.path.exists(temporary):
+            os.remove(temporary)
+
+
+def run_or_load(out: Path, drive, kind: str, gate_name: str, model_path, scans) -> dict:
+    """The saved run of (drive, gate) under ``out``, or a new run saved there."""
+    from dpcr_ros.integrations.kiss_slam import kiss_slam_config
+    from dpcr_ros.integrations.slam_evaluation import run_drive
+
+    stem = out / f"{drive.name}_{gate_name}"
+    if stem.with_suffix(".json").exists() and stem.with_suffix(".npy").exists():
+        return {"poses": np.load(stem.with_suffix(".npy")), **json.loads(stem.with_suffix(".json").read_text())}
+    config = kiss_slam_config(kind, LOCAL_MAP_M[kind])
+    run = run_drive(drive, make_gate(gate_name, config, model_path, kind), config, scans, progress=True)
+    figures = run.figures(drive.poses)
+    record = {"figures": figures, "proposals": run.proposals}
+    _write_atomic(stem.with_suffix(".npy"), lambda name: np.save(open(name, "wb"), run.poses))
+    _write_atomic(stem.with_suffix(".json"), lambda name: Path(name).write_text(json.dumps(record, indent=1)))
+    return {"poses": run.poses, **record}
+
+
+def table(rows: list[dict]) -> str:
+    lines = ["| drive | gate | ATE (m) | RPE / 20 m (m) | proposed | checked (true place) | accepted true | "
+             "accepted false | s / check |", "|---|---|---|---|---|---|---|---|---|"]
+    for f in rows:
+        lines.append(f"| {f['drive']} | {f['gate']} | {f['ate_m']:.2f} | {f['rpe_m']:.2f} | {f['proposed']} | "
+                     f"{f['checked']} ({f['true_proposals']}) | {f['accepted_true']} | {f['accepted_false']} | "
+                     f"{f['seconds_per_check']:.2f} |")
+    return "\n".join(lines)
+
+
+def plot(path: Path, drives: list, runs: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from dpcr_ros.geometry import invert_transform
+
+    figure, axes = plt.subplots(1, len(drives), figsize=(6 * len(drives), 5.5), squeeze=False)
+    colours = {"stock": "tab:red", "dpcr": "tab:blue", "none": "tab:gray"}
+    for axis, drive in zip(axes[0], drives):
+        truth = invert_transform(drive.poses[0]) @ drive.poses
+        axis.plot(truth[:, 0, 3], truth[:, 1, 3], color="black", linewidth=2.5, alpha=0.35, label="ground truth")
+        for gate, record in runs[drive.name].items():
+            f = record["figures"]
+            axis.plot(record["poses"][:, 0, 3], record["poses"][:, 1, 3], color=colours.get(gate), linewidth=1,
+                      label=f"{gate}: ATE {f['ate_m']:.2f} m, false closures {f['accepted_false']}")
+        axis.set_title(drive.name)
+        axis.set_aspect("equal")
+        axis.set_xlabel("x (m), first scan's frame")
+        axis.legend(fontsize=8, loc="best")
+    figure.tight_layout()
+    _write_atomic(path, lambda name: figure.savefig(name, dpi=110, format="png"))
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", default="slam_results", help="folder for runs, table.md, results.json, plot")
+    parser.add_argument("--drives", nargs="+", default=list(DEFAULT_DRIVES), help="town:SEED / corridors:SEED")
+    parser.add_argument("--gates", nargs="+", default=list(GATES), choices=GATES)
+    parser.add_argument("--model", default=None, help="decision model checkpoint (default: the shipped outdoor)")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    drives, runs, rows = [], {}, []
+    for spec in args.drives:
+        drive, kind = make_drive(spec)
+        drives.append(drive)
+        print(f"{drive.name}: {len(drive)} scans, {drive.length_m:.0f} m, look-alikes "
+              f"{[a['name'] for a in drive.look_alikes]}", file=sys.stderr)
+        scans = None
+        runs[drive.name] = {}
+        for gate in args.gates:
+            stem = out / f"{drive.name}_{gate}"
+            if scans is None and not stem.with_suffix(".json").exists():
+                from tqdm import tqdm
+
+                scans = [drive.scan(k).astype(np.float32) for k in tqdm(range(len(drive)), desc="scanning")]
+            record = run_or_load(out, drive, kind, gate, args.model, scans)
+            runs[drive.name][gate] = record
+            rows.append(record["figures"])
+    text = table(rows)
+    print(text)
+    _write_atomic(out / "table.md", lambda name: Path(name).write_text(text + "\n"))
+    _write_atomic(out / "results.json", lambda name: Path(name).write_text(json.dumps(rows, indent=1)))
+    plot(out / "trajectories.png", drives, runs)
+    print(f"wrote {out / 'table.md'}, {out / 'results.json'}, {out / 'trajectories.png'}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,224 @@
+"""dpcr_ros as KISS-SLAM's loop-closure gate (kiss-slam on PyPI; ``pip install dpcr_ros[slam]``).
+
+KISS-SLAM decides whether a loop is real in one place: when a local map is finished, MapClosures proposes its best
+match among the earlier local maps (accepted for checking with >= ``inliers_threshold`` BEV feature inliers), and
+``LoopCloser.validate_closure(source, target, initial_guess)`` runs point-to-plane ICP between the two local maps
+and accepts when their voxel overlap exceeds ``overlap_threshold`` (0.4). An accepted closure enters the pose graph
+with an identity information matrix.
+
+``GatedKissSLAM`` is KISS-SLAM with that one decision handed to a gate, and every proposal recorded:
+
+* ``StockGate``: KISS-SLAM's own ``validate_closure``, called as it is (the stock system);
+* ``DecisionGate``: dpcr_ros's verdict (the library's Verifier with the decision model) on the two local maps and
+  MapClosures' candidate transform; its published transform and an information matrix p I (p = the calibrated
+  confidence, so covariance I / p) go into the pose graph;
+* ``NoClosureGate``: every proposal refused (odometry only, for comparison).
+
+Everything else (odometry, local maps, the detector, the pose-graph optimiser, the final per-scan optimisation)
+is KISS-SLAM's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from dpcr_ros.errors import DpcrError
+from dpcr_ros.geometry import invert_transform
+
+try:
+    from kiss_slam.config import KissSLAMConfig
+    from kiss_slam.loop_closer import LoopCloser
+    from kiss_slam.slam import KissSLAM
+except ImportError as error:  # an optional extra: say how to get it
+    raise DpcrError("dpcr_ros.integrations.kiss_slam needs kiss-slam: pip install 'dpcr_ros[slam]' "
+                    f"(or pip install kiss-slam) ({error})") from error
+
+MEETING_DISTANCE_M = 1.0  # source-map points this close to the target map count as where the two maps meet
+
+
+def kiss_slam_config(kind: str = "outdoor", local_map_m: float | None = None) -> KissSLAMConfig:
+    """KISS-SLAM's defaults for a simulated drive: the scans are instantaneous, so no deskewing; ``indoor``
+    (a LiDAR carried through corridors) with the ranges, voxels and local-map length a building needs (40 m range,
+    25 cm odometry voxels, local maps of 25 m of path) and MapClosures' BEV density at 0.25 m. ``local_map_m``:
+    the path length after which a local map is closed (KISS-SLAM's splitting_distance; default 100 m)."""
+    from kiss_slam.config import load_config
+
+    config = load_config(None)
+    config.odometry.preprocessing.deskew = False
+    if kind == "indoor":
+        config.odometry.preprocessing.max_range = 40.0
+        config.odometry.mapping.voxel_size = 0.25
+        config.local_mapper.voxel_size = 0.25
+        config.local_mapper.splitting_distance = 25.0
+        config.loop_closer.detector.density_map_resolution = 0.25
+    elif kind != "outdoor":
+        raise DpcrError(f"unknown drive kind {kind!r} (use indoor or outdoor)")
+    if local_map_m is not None:
+        config.local_mapper.splitting_distance = float(local_map_m)
+    return config
+
+
+@dataclass
+class ClosureCheck:
+    """A gate's decision on one proposed closure: ``transform`` maps the earlier (reference) local map into the
+    query local map; ``information`` (6 x 6) is the factor's weight in the pose graph."""
+
+    accepted: bool
+    transform: np.ndarray
+    information: np.ndarray
+    score: float
+    seconds: float
+
+
+@dataclass
+class ClosureProposal:
+    """One closure MapClosures proposed and what the gate said: local-map ids (reference = the earlier map),
+    the detector's inlier count and initial guess, and the check (None when below the inlier threshold)."""
+
+    reference_id: int
+    query_id: int
+    inliers: int
+    initial_guess: np.ndarray
+    check: ClosureCheck | None
+
+
+class StockGate:
+    """KISS-SLAM's own check, unchanged: ``LoopCloser.validate_closure`` (ICP, then voxel overlap > 0.4)."""
+
+    name = "stock"
+
+    def __init__(self, config: KissSLAMConfig):
+        self.closer = LoopCloser(config.loop_closer)
+
+    def check(self, reference, query, initial_guess: np.ndarray, query_trajectory) -> ClosureCheck:
+        started = time.perf_counter()
+        accepted, transform = self.closer.validate_closure(reference, query, initial_guess)
+        return ClosureCheck(bool(accepted), np.asarray(transform, float), np.eye(6), float("nan"),
+                            time.perf_counter() - started)
+
+
+class NoClosureGate:
+    """Refuses every closure: KISS-SLAM's odometry and local maps alone."""
+
+    name = "none"
+
+    def check(self, reference, query, initial_guess: np.ndarray, query_trajectory) -> ClosureCheck:
+        return ClosureCheck(False, np.asarray(initial_guess, float), np.eye(6), float("nan"), 0.0)
+
+
+class DecisionGate:
+    """dpcr_ros's verdict as the closure check.
+
+    The decision model was trained on single scans in their sensor frame, so the pair is put in such a frame:
+    the pose of the query map's scan nearest to where the two maps meet (reference points within
+    MEETING_DISTANCE_M of the query map under the initial guess). Algorithm 1 scores MapClosures' guess; the
+    verifier's refinement (ICP from it, re-scored) gives the published transform. SVC is not run: a local map is
+    seen from a whole stretch of trajectory, not from one viewpoint, which SVC assumes. The refinement may keep or
+    lose an accept, never win one (RefinementConfig.lifts_accept), so ICP cannot pull a false loop in."""
+
+    name = "dpcr"
+
+    def __init__(self, scorer, verifier_config=None):
+        from dpcr_ros.pipeline import Verifier, VerifierConfig
+
+        config = verifier_config or VerifierConfig.outdoor()
+        stored = getattr(scorer, "metadata", {}).get("accept_threshold")
+        if verifier_config is None and stored is not None:
+            config = dataclasses.replace(config, accept_threshold=float(stored))
+        config = dataclasses.replace(config, refinement=dataclasses.replace(config.refinement, require_svc=False))
+        self.verifier = Verifier(config, scorer)
+
+    @classmethod
+    def shipped(cls, preset: str = "outdoor") -> "DecisionGate":
+        """The gate with the shipped decision model of ``preset`` and its stored accept threshold."""
+        from dpcr_ros.model import default_model_path, load_decision_model
+
+        return cls(load_decision_model(default_model_path(preset)))
+
+    def check(self, reference, query, initial_guess: np.ndarray, query_trajectory) -> ClosureCheck:
+        started = time.perf_counter()
+        reference_points = _positions(reference)
+        query_points = _positions(query)
+        frame = meeting_frame(reference_points, query_points, initial_guess, query_trajectory)
+        to_frame = invert_transform(frame)
+        query_in_frame = query_points @ to_frame[:3, :3].T + to_frame[:3, 3]
+        verdict = self.verifier.verify(reference_points, query_in_frame, (to_frame @ initial_guess)[None])
+        transform = initial_guess if verdict.transform is None else frame @ verdict.transform
+        confidence = float(np.clip(np.nan_to_num(verdict.score, nan=0.0), 0.0, 1.0))
+        return ClosureCheck(bool(verdict.accepted), np.asarray(transform, float), confidence * np.eye(6),
+                            confidence, time.perf_counter() - started)
+
+
+def meeting_frame(reference_points: np.ndarray, query_points: np.ndarray, initial_guess: np.ndarray,
+                  query_trajectory) -> np.ndarray:
+    """The pose (in the query map's frame) of the query map's scan nearest to the centroid of where the two maps
+    meet under ``initial_guess`` (the reference map's centroid when they do not meet)."""
+    from scipy.spatial import cKDTree
+
+    trajectory = np.asarray(query_trajectory, float).reshape(-1, 4, 4)
+    if len(trajectory) == 0:
+        return np.eye(4)
+    moved = reference_points @ initial_guess[:3, :3].T + initial_guess[:3, 3]
+    distances, _ = cKDTree(query_points).query(moved, distance_upper_bound=MEETING_DISTANCE_M)
+    meeting = moved[np.isfinite(distances)]
+    centre = (meeting if len(meeting) else moved).mean(axis=0)
+    nearest = int(np.argmin(np.linalg.norm(trajectory[:, :3, 3] - centre, axis=1)))
+    return trajectory[nearest]
+
+
+def _positions(cloud) -> np.ndarray:
+    if hasattr(cloud, "point"):  # open3d.t.geometry.PointCloud (KISS-SLAM's local maps)
+        return cloud.point.positions.numpy().astype(np.float64)
+    return np.asarray(cloud, np.float64)
+
+
+class GatedKissSLAM(KissSLAM):
+    """KISS-SLAM whose loop-closure decision is ``gate.check`` (StockGate reproduces the stock system), recording
+    every proposal (``proposals``) and the first scan of every local map (``first_scans``, for ground truth)."""
+
+    def __init__(self, config: KissSLAMConfig, gate):
+        super().__init__(config)
+        self.gate = gate
+        self.proposals: list[ClosureProposal] = []
+        self.first_scans = {0: 0}  # local map id -> index of the scan whose pose is the map's frame
+        self._scans_seen = 0
+
+    def process_scan(self, frame, timestamps):
+        self._scans_seen += 1
+        super().process_scan(frame, timestamps)
+
+    def generate_new_node(self):
+        # the new local map's frame is the pose of the last scan processed (KissSLAM.generate_new_node)
+        self.first_scans[self.local_map_graph.last_id + 1] = self._scans_seen - 1
+        super().generate_new_node()
+
+    def compute_closures(self, query_id, query):
+        # KissSLAM.compute_closures with LoopCloser.compute's detector step, the gate's check and its information
+        detector = self.closer.detector
+        closure = detector.get_best_closure(query_id, query)
+        inliers = int(closure.number_of_inliers)
+        reference_id = int(closure.source_id)
+        guess = np.asarray(closure.pose, float)
+        if inliers < self.config.loop_closer.detector.inliers_threshold:
+            if inliers > 0 and reference_id >= 0:  # proposed, but too few BEV inliers to be checked
+                self.proposals.append(ClosureProposal(reference_id, int(query_id), inliers, guess, None))
+            return
+        check = self.gate.check(self.local_map_graph[reference_id].pcd, self.local_map_graph[query_id].pcd, guess,
+                                self.local_map_graph[query_id].local_trajectory)
+        self.proposals.append(ClosureProposal(reference_id, int(query_id), inliers, guess, check))
+        if check.accepted:
+            self.closures.append((reference_id, query_id))
+            self.optimizer.add_factor(reference_id, query_id, check.transform, check.information)
+            self.optimize_pose_graph()
+
+    def finish(self) -> np.ndarray:
+        """Close the last local map and run KISS-SLAM's final per-scan optimisation (as its SlamPipeline does);
+        returns the per-scan poses (N, 4, 4) in the first scan's frame."""
+        self.generate_new_node()
+        self.local_map_graph.erase_last_local_map()
+        poses, _ = self.fine_grained_optimization()
+        return np.asarray(poses)

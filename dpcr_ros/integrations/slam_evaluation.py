@@ -1,0 +1,120 @@
+"""KISS-SLAM on a simulated drive with a given loop-closure gate, judged against the drive's ground truth: ATE and
+RPE (the ``evo`` package), and every proposed closure marked true or false (benchmarks/slam_loop_closure.py).
+
+A closure between two local maps is TRUE when the two maps' scans pass within CLOSURE_PLACE_M of each other (they
+share a place) and the transform the gate put into the pose graph is within CLOSURE_TE_M / CLOSURE_RE_DEG of the
+ground truth where they meet (judge_proposal). A proposal between maps whose scans never come that close (the
+planted look-alikes) is false whatever transform it carries.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dpcr_ros.geometry import invert_transform, transform_errors
+from dpcr_ros.integrations.kiss_slam import GatedKissSLAM
+
+CLOSURE_TE_M = 2.0     # KITTI's registration-recall criterion
+CLOSURE_RE_DEG = 5.0
+CLOSURE_PLACE_M = 10.0  # two local maps share a place when some of their scans were taken this close
+RPE_DELTA_M = 20.0      # RPE over 20 m of path
+
+
+@dataclass
+class DriveRun:
+    """One KISS-SLAM run on a drive: per-scan poses (first scan's frame), the proposals with their truth, and the
+    seconds spent in odometry and in closure checks."""
+
+    drive: str
+    gate: str
+    poses: np.ndarray
+    proposals: list = field(default_factory=list)  # dicts: ids, inliers, accepted, true_place, correct, score, s
+    odometry_s: float = 0.0
+
+    def figures(self, ground_truth: np.ndarray) -> dict:
+        """ATE / RPE (m, RMSE; evo, SE(3) Umeyama alignment) and the closure counts."""
+        ate, rpe = trajectory_errors(self.poses, ground_truth)
+        checked = [p for p in self.proposals if p["checked"]]
+        accepted = [p for p in checked if p["accepted"]]
+        return {"drive": self.drive, "gate": self.gate, "ate_m": ate, "rpe_m": rpe,
+                "proposed": len(self.proposals), "checked": len(checked),
+                "true_proposals": sum(p["true_place"] for p in checked),
+                "accepted": len(accepted), "accepted_true": sum(p["correct"] for p in accepted),
+                "accepted_false": sum(not p["correct"] for p in accepted),
+                "seconds_per_check": float(np.mean([p["seconds"] for p in checked])) if checked else float("nan"),
+                "odometry_s": self.odometry_s}
+
+
+def run_drive(drive, gate, config, scans=None, progress: bool = False) -> DriveRun:
+    """KISS-SLAM (``config``, a KissSLAMConfig) over every scan of ``drive`` with ``gate`` deciding the closures.
+    ``scans``: the drive's scans already made (a list, reused across gates), else they are made here."""
+    import time
+
+    from tqdm import tqdm
+
+    slam = GatedKissSLAM(config, gate)
+    started = time.perf_counter()
+    indices = range(len(drive))
+    for index in tqdm(indices, desc=f"{drive.name} / {gate.name}", unit="scan", disable=not progress):
+        scan = scans[index] if scans is not None else drive.scan(index)
+        slam.process_scan(np.asarray(scan, np.float64), np.empty((0,)))
+    poses = slam.finish()
+    elapsed = time.perf_counter() - started
+    proposals = [judge_proposal(proposal, slam, drive.poses) for proposal in slam.proposals]
+    check_seconds = sum(p["seconds"] for p in proposals if p["checked"])
+    return DriveRun(drive.name, gate.name, poses, proposals, odometry_s=elapsed - check_seconds)
+
+
+def judge_proposal(proposal, slam: GatedKissSLAM, ground_truth: np.ndarray) -> dict:
+    """A proposal as plain values, with its truth from the drive's ground-truth poses (scene frame, per scan).
+
+    The closure's transform is judged where the two maps meet: at the closest pair of scans (reference scan i,
+    query scan j), the relative pose it implies, inv(query pose of j) x transform x (reference pose of i) with the
+    poses in their local maps, against the ground truth inv(G_j) G_i. (Judged at the maps' frames instead, the
+    odometry drift inside 100 m local maps would fail right closures.)"""
+    reference_scans = _map_scans(slam, proposal.reference_id, len(ground_truth))
+    query_scans = _map_scans(slam, proposal.query_id, len(ground_truth))
+    reference_positions = ground_truth[reference_scans][:, :3, 3]
+    query_positions = ground_truth[query_scans][:, :3, 3]
+    gaps = np.linalg.norm(reference_positions[:, None] - query_positions[None], axis=2)
+    i, j = np.unravel_index(int(np.argmin(gaps)), gaps.shape)
+    true_place = bool(gaps[i, j] <= CLOSURE_PLACE_M)
+    check = proposal.check
+    transform = proposal.initial_guess if check is None else check.transform
+    reference_pose = slam.local_map_graph[proposal.reference_id].local_trajectory[i]
+    query_pose = slam.local_map_graph[proposal.query_id].local_trajectory[j]
+    implied = invert_transform(query_pose) @ transform @ reference_pose
+    truth = invert_transform(ground_truth[query_scans[j]]) @ ground_truth[reference_scans[i]]
+    re, te = (float(error) for error in transform_errors(implied, truth))
+    return {"reference_id": proposal.reference_id, "query_id": proposal.query_id, "inliers": proposal.inliers,
+            "checked": check is not None, "accepted": bool(check is not None and check.accepted),
+            "score": float("nan") if check is None else float(check.score),
+            "seconds": 0.0 if check is None else float(check.seconds), "true_place": true_place, "te_m": te,
+            "re_deg": re, "correct": bool(true_place and te <= CLOSURE_TE_M and re <= CLOSURE_RE_DEG)}
+
+
+def _map_scans(slam: GatedKissSLAM, map_id: int, scan_count: int) -> list:
+    """Scan indices a local map holds: from its first scan up to the next map's first scan."""
+    first = slam.first_scans[map_id]
+    following = [scan for other, scan in slam.first_scans.items() if other > map_id]
+    last = min(following) if following else scan_count - 1
+    return list(range(first, last + 1))
+
+
+def trajectory_errors(poses: np.ndarray, ground_truth: np.ndarray) -> tuple[float, float]:
+    """(ATE, RPE) RMSE in metres with evo: poses aligned to the ground truth by SE(3) Umeyama; RPE over
+    RPE_DELTA_M of path."""
+    from evo.core import metrics
+    from evo.core.trajectory import PosePath3D
+
+    reference = PosePath3D(poses_se3=[np.asarray(p, float) for p in invert_transform(ground_truth[0]) @ ground_truth])
+    estimate = PosePath3D(poses_se3=[np.asarray(p, float) for p in poses])
+    estimate.align(reference, correct_scale=False)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((reference, estimate))
+    rpe = metrics.RPE(metrics.PoseRelation.translation_part, delta=RPE_DELTA_M, delta_unit=metrics.Unit.meters,
+                      all_pairs=False)
+    rpe.process_data((reference, estimate))
+    return float(ape.get_statistic(metrics.StatisticsType.rmse)), float(rpe.get_statistic(metrics.StatisticsType.rmse))
