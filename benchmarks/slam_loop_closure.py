@@ -50,11 +50,13 @@ def make_gate(name: str, config, model_path: str | None, kind: str):
         return StockGate(config)
     if name == "none":
         return NoClosureGate()
+    icp_voxel_m = config.loop_closer.detector.density_map_resolution  # KISS-SLAM's own check's voxel
     if model_path:
         from dpcr_ros.model import load_decision_model
 
-        return DecisionGate(load_decision_model(model_path))
-    return DecisionGate.shipped("outdoor")  # LiDAR: the outdoor model also for the corridors (see the model card)
+        return DecisionGate(load_decision_model(model_path), icp_voxel_m=icp_voxel_m)
+    # LiDAR: the outdoor model, also for the corridors (see the model card)
+    return DecisionGate.shipped("outdoor", icp_voxel_m=icp_voxel_m)
 
 
 def _write_atomic(path: Path, write) -> None:

@@ -11,7 +11,9 @@ with an identity information matrix.
 * ``StockGate``: KISS-SLAM's own ``validate_closure``, called as it is (the stock system);
 * ``DecisionGate``: dpcr_ros's verdict (the library's Verifier with the decision model) on the two local maps and
   MapClosures' candidate transform; its published transform and an information matrix p I (p = the calibrated
-  confidence, so covariance I / p) go into the pose graph;
+  confidence, so covariance I / p) go into the pose graph. KISS-SLAM weighs every factor, odometry too, with an
+  identity information matrix, so the verdict's metric covariance (covariance.py) would not be on the graph's
+  scale; the gate keeps KISS-SLAM's identity and divides it by the confidence, as covariance.py does;
 * ``NoClosureGate``: every proposal refused (odometry only, for comparison).
 
 Everything else (odometry, local maps, the detector, the pose-graph optimiser, the final per-scan optimisation)
@@ -113,17 +115,23 @@ class NoClosureGate:
 class DecisionGate:
     """dpcr_ros's verdict as the closure check.
 
-    The decision model was trained on single scans in their sensor frame, so the pair is put in such a frame:
-    the pose of the query map's scan nearest to where the two maps meet (reference points within
-    MEETING_DISTANCE_M of the query map under the initial guess). Algorithm 1 scores MapClosures' guess; the
-    verifier's refinement (ICP from it, re-scored) gives the published transform. SVC is not run: a local map is
-    seen from a whole stretch of trajectory, not from one viewpoint, which SVC assumes. The refinement may keep or
-    lose an accept, never win one (RefinementConfig.lifts_accept), so ICP cannot pull a false loop in."""
+    The hypotheses are MapClosures' guess and the pose KISS-SLAM's own check would judge: point-to-plane ICP from
+    the guess on ``icp_voxel_m`` voxels (selection.KissSlamOverlapScorer's ICP, which is validate_closure's).
+    MapClosures' guess is a bird's-eye-view alignment, often a few decimetres off, which the model rightly scores
+    lower. The decision model was trained on single scans in their sensor frame, so the pair is put in such a
+    frame: the pose of the query map's scan nearest to where the two maps meet (reference points within
+    MEETING_DISTANCE_M of the query map under the guess). Algorithm 1 picks the better hypothesis; the verifier's
+    refinement (ICP from it, re-scored) may replace the published transform, never win an accept
+    (RefinementConfig.lifts_accept). SVC is not run: a local map is seen from a whole stretch of trajectory, not
+    from the one viewpoint SVC assumes."""
 
     name = "dpcr"
 
-    def __init__(self, scorer, verifier_config=None):
+    def __init__(self, scorer, verifier_config=None, icp_voxel_m: float = 0.5):
         from dpcr_ros.pipeline import Verifier, VerifierConfig
+        from dpcr_ros.selection import KissSlamOverlapScorer
+
+        self.icp = KissSlamOverlapScorer(voxel_m=icp_voxel_m)
 
         config = verifier_config or VerifierConfig.outdoor()
         stored = getattr(scorer, "metadata", {}).get("accept_threshold")
@@ -133,11 +141,11 @@ class DecisionGate:
         self.verifier = Verifier(config, scorer)
 
     @classmethod
-    def shipped(cls, preset: str = "outdoor") -> "DecisionGate":
+    def shipped(cls, preset: str = "outdoor", icp_voxel_m: float = 0.5) -> "DecisionGate":
         """The gate with the shipped decision model of ``preset`` and its stored accept threshold."""
         from dpcr_ros.model import default_model_path, load_decision_model
 
-        return cls(load_decision_model(default_model_path(preset)))
+        return cls(load_decision_model(default_model_path(preset)), icp_voxel_m=icp_voxel_m)
 
     def check(self, reference, query, initial_guess: np.ndarray, query_trajectory) -> ClosureCheck:
         started = time.perf_counter()
@@ -146,7 +154,9 @@ class DecisionGate:
         frame = meeting_frame(reference_points, query_points, initial_guess, query_trajectory)
         to_frame = invert_transform(frame)
         query_in_frame = query_points @ to_frame[:3, :3].T + to_frame[:3, 3]
-        verdict = self.verifier.verify(reference_points, query_in_frame, (to_frame @ initial_guess)[None])
+        aligned = self.icp.for_pair(reference_points, query_points).refined(initial_guess)
+        hypotheses = np.stack([to_frame @ aligned, to_frame @ initial_guess])
+        verdict = self.verifier.verify(reference_points, query_in_frame, hypotheses)
         transform = initial_guess if verdict.transform is None else frame @ verdict.transform
         confidence = float(np.clip(np.nan_to_num(verdict.score, nan=0.0), 0.0, 1.0))
         return ClosureCheck(bool(verdict.accepted), np.asarray(transform, float), confidence * np.eye(6),

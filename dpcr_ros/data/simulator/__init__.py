@@ -29,6 +29,9 @@ One file per concept (each imports only the ones above it):
 * fragments.py: FragmentConfig, make_scene, scan_fragment, scene_fragments, relative_transform, fragment_overlap;
 * pairs.py: SimulatedPair, make_pair_with_overlap, make_sample_pairs, make_plane_cut_pair;
 * false_loops.py: self-similar false loop closures (make_self_similar_pair, twin_room_placement);
+* drives.py: Drive (a LiDAR scan sequence with a ground-truth pose per scan), path_poses, town_drive (a town block
+  lapped both ways and a twin of its first street), for running a SLAM system (benchmarks/slam_loop_closure.py);
+* building.py: corridor_drive (a LiDAR carried through a building's corridor ring and a twin wing);
 * box_views.py: ray-cast views of a fixed box room and a box street (single frames, short fused fragments,
   LiDAR scans), for SVC tests and benchmarks that check thresholds on known geometry;
 * analytic.py: a point-sampled room corner (surfaces sampled uniformly, no sensor), for feature and SC2 tests.
