@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from dpcr_ros.data.simulator.drives import Drive, _scans_along, _twin_of, path_poses
+from dpcr_ros.data.simulator.drives import BLOCK_ROUTE_LEGS, Drive, _scans_along, _twin_of, block_route, path_poses
 from dpcr_ros.data.simulator.indoor import _clutter_item
 from dpcr_ros.data.simulator.scene import Scene, _MeshBuilder, _yaw_matrix
 from dpcr_ros.data.simulator.sensors import LIDAR_MODELS, SensorEffects
@@ -248,21 +248,11 @@ def corridor_drive(seed: int = 0, lidar: str = "vlp16", spacing_m: float = 0.3) 
         mesh.box([cx + sx * (h + t / 2), cy, height / 2], [t, 2 * h + 2 * t, height])
         if not open_south:
             mesh.box([cx, cy + sy * (h + t / 2), height / 2], [2 * h + 2 * t, t, height])
-    legs = [
-        ("lap_ccw", [(0, 0), (w, 0), (w, d), (0, d), (0, 0)]),
-        ("south_again", [(0, 0), (w, 0)]),
-        ("east_connector", [(w, 0), (w, south)]),
-        ("twin_west", [(w, south), (0, south)]),
-        ("west_connector", [(0, south), (0, 0)]),
-        ("lap_cw", [(0, 0), (0, d), (w, d), (w, 0), (0, 0)]),
-    ]
-    waypoints = []
-    for _, points in legs:  # one polyline, so the corners between legs are rounded too
-        waypoints.extend(points if not waypoints else points[1:])
+    waypoints = block_route(w, d, south)
     poses = path_poses(waypoints, spacing_m, 1.0, 1.0, 0.0)
     scene = Scene(kind="indoor", parts=mesh.parts, path_samples=poses[::10, :3, 3].copy(), seed=seed,
                   params={"kind": "indoor", "drive": "corridors", "ring_m": [w, d], "twin_offset_m": list(offset),
-                          "corridor_half_width_m": h, "ceiling_m": height, "legs": [name for name, _ in legs],
+                          "corridor_half_width_m": h, "ceiling_m": height, "legs": list(BLOCK_ROUTE_LEGS),
                           "waypoints": [list(map(float, p)) for p in waypoints]})
     keep = h + 1.0  # the stretch of the south corridor between its crossings
     look_alikes = [{"name": "twin_wing",

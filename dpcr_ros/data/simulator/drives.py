@@ -94,6 +94,23 @@ def path_poses(waypoints, spacing_m: float, corner_radius_m: float, height_m: fl
     return poses
 
 
+BLOCK_ROUTE_LEGS = ("lap_ccw", "south_again", "east_connector", "twin_west", "west_connector", "lap_cw")
+
+
+def block_route(width_m: float, depth_m: float, south_m: float) -> list:
+    """The waypoints (x, y) of a drive around a ``width_m`` x ``depth_m`` block with its south-west corner at the
+    origin and a twin of its south side at y = ``south_m`` (< 0), leg by leg (BLOCK_ROUTE_LEGS): lap the block
+    counter-clockwise, its south side again eastwards, down the east connector, the twin westwards, up the west
+    connector, lap the block clockwise. One polyline, so the corners between legs are rounded too."""
+    w, d, south = width_m, depth_m, south_m
+    legs = [[(0, 0), (w, 0), (w, d), (0, d), (0, 0)], [(0, 0), (w, 0)], [(w, 0), (w, south)],
+            [(w, south), (0, south)], [(0, south), (0, 0)], [(0, 0), (0, d), (w, d), (w, 0), (0, 0)]]
+    waypoints = []
+    for points in legs:
+        waypoints.extend(points if not waypoints else points[1:])
+    return waypoints
+
+
 def _street(mesh: _MeshBuilder, rng: np.random.Generator, start, end, look: dict, road_half_width: float,
             keep_clear_m: float) -> None:
     """Roadside objects along the straight street from ``start`` to ``end`` (x, y), both sides, none within
@@ -180,18 +197,7 @@ def town_drive(seed: int = 0, width_m: float = 120.0, depth_m: float = 70.0, lid
     mesh.parts.extend(_twin_of(first_street.parts, np.random.default_rng([seed, 34]), (0.0, south)))
     corner = min(10.0, road_half_width + 4.0)
     lane = -road_half_width / 2
-    legs = [
-        ("lap_ccw", [(0, 0), (w, 0), (w, d), (0, d), (0, 0)]),
-        ("south_again", [(0, 0), (w, 0)]),
-        ("east_connector", [(w, 0), (w, south)]),
-        ("twin_west", [(w, south), (0, south)]),
-        ("west_connector", [(0, south), (0, 0)]),
-        ("lap_cw", [(0, 0), (0, d), (w, d), (w, 0), (0, 0)]),
-    ]
-    waypoints = []
-    for _, points in legs:  # one polyline, so the corners between legs are rounded too
-        waypoints.extend(points if not waypoints else points[1:])
-    poses = path_poses(waypoints, spacing_m, corner, 1.73, lane)
+    poses = path_poses(block_route(w, d, south), spacing_m, corner, 1.73, lane)
     scene = Scene(kind="outdoor", parts=mesh.parts, path_samples=poses[::10, :3, 3].copy(), seed=seed,
                   params={"kind": "outdoor", "style": style, "drive": "town", "width_m": w, "depth_m": d,
                           "twin_offset_m": [0.0, south], "road_half_width_m": road_half_width})
