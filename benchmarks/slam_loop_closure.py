@@ -75,9 +75,14 @@ def run_or_load(out: Path, drive, kind: str, gate_name: str, model_path, scans) 
     from dpcr_ros.integrations.kiss_slam import kiss_slam_config
     from dpcr_ros.integrations.slam_evaluation import run_drive
 
+    from dpcr_ros.integrations.slam_evaluation import DriveRun
+
     stem = out / f"{drive.name}_{gate_name}"
     if stem.with_suffix(".json").exists() and stem.with_suffix(".npy").exists():
-        return {"poses": np.load(stem.with_suffix(".npy")), **json.loads(stem.with_suffix(".json").read_text())}
+        stored = json.loads(stem.with_suffix(".json").read_text())
+        run = DriveRun(drive.name, gate_name, np.load(stem.with_suffix(".npy")), stored["proposals"],
+                       stored["figures"]["odometry_s"])
+        return {"poses": run.poses, "figures": run.figures(drive.poses), "proposals": run.proposals}
     config = kiss_slam_config(kind, LOCAL_MAP_M[kind])
     run = run_drive(drive, make_gate(gate_name, config, model_path, kind), config, scans, progress=True)
     figures = run.figures(drive.poses)
@@ -88,11 +93,11 @@ def run_or_load(out: Path, drive, kind: str, gate_name: str, model_path, scans) 
 
 
 def table(rows: list[dict]) -> str:
-    lines = ["| drive | gate | ATE (m) | RPE / 20 m (m) | proposed | checked (true place) | accepted true | "
+    lines = ["| drive | gate | ATE (m) | RPE / 20 m (m) | proposed | checked (right) | accepted right | "
              "accepted false | s / check |", "|---|---|---|---|---|---|---|---|---|"]
     for f in rows:
         lines.append(f"| {f['drive']} | {f['gate']} | {f['ate_m']:.2f} | {f['rpe_m']:.2f} | {f['proposed']} | "
-                     f"{f['checked']} ({f['true_proposals']}) | {f['accepted_true']} | {f['accepted_false']} | "
+                     f"{f['checked']} ({f['right_proposals']}) | {f['accepted_right']} | {f['accepted_false']} | "
                      f"{f['seconds_per_check']:.2f} |")
     return "\n".join(lines)
 

@@ -1,10 +1,11 @@
 """KISS-SLAM on a simulated drive with a given loop-closure gate, judged against the drive's ground truth: ATE and
 RPE (the ``evo`` package), and every proposed closure marked true or false (benchmarks/slam_loop_closure.py).
 
-A closure between two local maps is TRUE when the two maps' scans pass within CLOSURE_PLACE_M of each other (they
-share a place) and the transform the gate put into the pose graph is within CLOSURE_TE_M / CLOSURE_RE_DEG of the
-ground truth where they meet (judge_proposal). A proposal between maps whose scans never come that close (the
-planted look-alikes) is false whatever transform it carries.
+A closure between two local maps is RIGHT when the transform the gate put into the pose graph is within
+CLOSURE_TE_M / CLOSURE_RE_DEG of the ground truth where the maps meet (judge_proposal), and FALSE otherwise: a
+look-alike laid onto its original is off by the distance between them. Whether the maps' scans pass within
+CLOSURE_PLACE_M of each other (``true_place``) is recorded too; maps that see the same buildings from a street
+apart can give a right closure without it.
 """
 
 from __future__ import annotations
@@ -38,10 +39,12 @@ class DriveRun:
         ate, rpe = trajectory_errors(self.poses, ground_truth)
         checked = [p for p in self.proposals if p["checked"]]
         accepted = [p for p in checked if p["accepted"]]
+        for proposal in self.proposals:
+            proposal["correct"] = bool(proposal["te_m"] <= CLOSURE_TE_M and proposal["re_deg"] <= CLOSURE_RE_DEG)
         return {"drive": self.drive, "gate": self.gate, "ate_m": ate, "rpe_m": rpe,
                 "proposed": len(self.proposals), "checked": len(checked),
-                "true_proposals": sum(p["true_place"] for p in checked),
-                "accepted": len(accepted), "accepted_true": sum(p["correct"] for p in accepted),
+                "right_proposals": sum(p["correct"] for p in checked),
+                "accepted": len(accepted), "accepted_right": sum(p["correct"] for p in accepted),
                 "accepted_false": sum(not p["correct"] for p in accepted),
                 "seconds_per_check": float(np.mean([p["seconds"] for p in checked])) if checked else float("nan"),
                 "odometry_s": self.odometry_s}
@@ -92,7 +95,7 @@ def judge_proposal(proposal, slam: GatedKissSLAM, ground_truth: np.ndarray) -> d
             "checked": check is not None, "accepted": bool(check is not None and check.accepted),
             "score": float("nan") if check is None else float(check.score),
             "seconds": 0.0 if check is None else float(check.seconds), "true_place": true_place, "te_m": te,
-            "re_deg": re, "correct": bool(true_place and te <= CLOSURE_TE_M and re <= CLOSURE_RE_DEG)}
+            "re_deg": re, "correct": bool(te <= CLOSURE_TE_M and re <= CLOSURE_RE_DEG)}
 
 
 def _map_scans(slam: GatedKissSLAM, map_id: int, scan_count: int) -> list:
