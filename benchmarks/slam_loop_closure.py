@@ -1,7 +1,8 @@
 """KISS-SLAM on simulated drives with three loop-closure gates: its own (stock), dpcr_ros's decision model (dpcr)
 and none (odometry only). Prints, per drive and gate, ATE / RPE against ground truth (evo), closures proposed /
-checked / accepted true and false, and seconds per closure check; writes the table, the figures as JSON and a plot
-of the trajectories.
+checked / accepted right and false, and seconds per closure check; then both gates on each drive's planted
+closures (its look-alike laid onto the original, and the real revisits); writes the tables, the figures as JSON and
+a plot of the trajectories.
 
     python benchmarks/slam_loop_closure.py --out slam_results                 # the three drives of the model card
     python benchmarks/slam_loop_closure.py --out slam_quick --drives town:0 --gates stock dpcr
@@ -54,7 +55,7 @@ def make_gate(name: str, config, model_path: str | None, kind: str):
     if model_path:
         from dpcr_ros.model import load_decision_model
 
-        return DecisionGate(load_decision_model(model_path), icp_voxel_m=icp_voxel_m)
+        return DecisionGate(load_decision_model(model_path), icp_voxel_m=icp_voxel_m)  # its stored threshold
     # LiDAR: the outdoor model, also for the corridors (see the model card)
     return DecisionGate.shipped("outdoor", icp_voxel_m=icp_voxel_m)
 
@@ -90,6 +91,36 @@ def run_or_load(out: Path, drive, kind: str, gate_name: str, model_path, scans) 
     _write_atomic(stem.with_suffix(".npy"), lambda name: np.save(open(name, "wb"), run.poses))
     _write_atomic(stem.with_suffix(".json"), lambda name: Path(name).write_text(json.dumps(record, indent=1)))
     return {"poses": run.poses, **record}
+
+
+def planted_rows(drive, kind: str, model_path, scans) -> list[dict]:
+    """Both gates on the drive's planted closures (slam_evaluation.planted_closures: its look-alike laid onto
+    each pass through the original, and the real revisits)."""
+    from dpcr_ros.integrations.kiss_slam import kiss_slam_config
+    from dpcr_ros.integrations.slam_evaluation import planted_closures
+
+    config = kiss_slam_config(kind, LOCAL_MAP_M[kind])
+    if scans is None:  # only the look-alikes' scans are needed
+        needed = sorted({k for a in drive.look_alikes for k in a["original"] + a["twin"]})
+        scans = {k: drive.scan(k) for k in needed}
+    gates = {name: make_gate(name, config, model_path, kind) for name in ("stock", "dpcr")}
+    rows = []
+    for closure in planted_closures(drive, scans, config.loop_closer.detector.density_map_resolution):
+        row = {"drive": drive.name, "closure": closure.name, "right": closure.right}
+        for name, gate in gates.items():
+            check = gate.check(closure.reference, closure.query, closure.transform, closure.query_trajectory)
+            row[f"{name}_accepted"], row[f"{name}_score"] = bool(check.accepted), float(check.score)
+        rows.append(row)
+    return rows
+
+
+def planted_table(rows: list[dict]) -> str:
+    lines = ["| drive | planted closure | right | stock gate | dpcr gate (confidence) |", "|---|---|---|---|---|"]
+    for r in rows:
+        verdict = {True: "accepts", False: "refuses"}
+        lines.append(f"| {r['drive']} | {r['closure']} | {'yes' if r['right'] else 'no'} | "
+                     f"{verdict[r['stock_accepted']]} | {verdict[r['dpcr_accepted']]} ({r['dpcr_score']:.2f}) |")
+    return "\n".join(lines)
 
 
 def table(rows: list[dict]) -> str:
@@ -136,7 +167,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    drives, runs, rows = [], {}, []
+    drives, runs, rows, planted = [], {}, [], []
     for spec in args.drives:
         drive, kind = make_drive(spec)
         drives.append(drive)
@@ -153,10 +184,16 @@ def main(argv=None) -> int:
             record = run_or_load(out, drive, kind, gate, args.model, scans)
             runs[drive.name][gate] = record
             rows.append(record["figures"])
-    text = table(rows)
+        planted_path = out / f"{drive.name}_planted.json"
+        if not planted_path.exists():
+            scored = planted_rows(drive, kind, args.model, scans)
+            _write_atomic(planted_path, lambda name: Path(name).write_text(json.dumps(scored, indent=1)))
+        planted.extend(json.loads(planted_path.read_text()))
+    text = table(rows) + "\n\n" + planted_table(planted)
     print(text)
     _write_atomic(out / "table.md", lambda name: Path(name).write_text(text + "\n"))
-    _write_atomic(out / "results.json", lambda name: Path(name).write_text(json.dumps(rows, indent=1)))
+    _write_atomic(out / "results.json",
+                  lambda name: Path(name).write_text(json.dumps({"runs": rows, "planted": planted}, indent=1)))
     plot(out / "trajectories.png", drives, runs)
     print(f"wrote {out / 'table.md'}, {out / 'results.json'}, {out / 'trajectories.png'}", file=sys.stderr)
     return 0

@@ -40,6 +40,12 @@ except ImportError as error:  # an optional extra: say how to get it
                     f"(or pip install kiss-slam) ({error})") from error
 
 MEETING_DISTANCE_M = 1.0  # source-map points this close to the target map count as where the two maps meet
+# The shipped models' accept thresholds on KISS-SLAM's local maps (DecisionGate.shipped's default). The outdoor
+# model's stored 0.722 was set on single scans; on local maps right closures score lower. 0.64 is the highest score
+# of a false closure on held-out simulated drives (0.616: 5 false, 34 right closures on town:10-12 and
+# corridors:10; `python benchmarks/slam_gate_calibration.py`) plus 0.02; it accepts 27 of the 34 right ones (the
+# stored 0.722: 21). Not calibrated for the indoor (RGB-D) model, which keeps its stored threshold.
+LOCAL_MAP_ACCEPT_THRESHOLDS = {"outdoor": 0.64}
 
 
 def kiss_slam_config(kind: str = "outdoor", local_map_m: float | None = None) -> KissSLAMConfig:
@@ -127,25 +133,31 @@ class DecisionGate:
 
     name = "dpcr"
 
-    def __init__(self, scorer, verifier_config=None, icp_voxel_m: float = 0.5):
+    def __init__(self, scorer, verifier_config=None, icp_voxel_m: float = 0.5, accept_threshold: float | None = None):
         from dpcr_ros.pipeline import Verifier, VerifierConfig
         from dpcr_ros.selection import KissSlamOverlapScorer
 
         self.icp = KissSlamOverlapScorer(voxel_m=icp_voxel_m)
-
         config = verifier_config or VerifierConfig.outdoor()
         stored = getattr(scorer, "metadata", {}).get("accept_threshold")
-        if verifier_config is None and stored is not None:
+        if accept_threshold is not None:
+            config = dataclasses.replace(config, accept_threshold=float(accept_threshold))
+        elif verifier_config is None and stored is not None:
             config = dataclasses.replace(config, accept_threshold=float(stored))
         config = dataclasses.replace(config, refinement=dataclasses.replace(config.refinement, require_svc=False))
         self.verifier = Verifier(config, scorer)
 
     @classmethod
-    def shipped(cls, preset: str = "outdoor", icp_voxel_m: float = 0.5) -> "DecisionGate":
-        """The gate with the shipped decision model of ``preset`` and its stored accept threshold."""
+    def shipped(cls, preset: str = "outdoor", icp_voxel_m: float = 0.5,
+                accept_threshold: float | None = None) -> "DecisionGate":
+        """The gate with the shipped decision model of ``preset``, accepting at ``accept_threshold`` (default: the
+        model's threshold on local maps, LOCAL_MAP_ACCEPT_THRESHOLDS, else the checkpoint's stored one)."""
         from dpcr_ros.model import default_model_path, load_decision_model
 
-        return cls(load_decision_model(default_model_path(preset)), icp_voxel_m=icp_voxel_m)
+        if accept_threshold is None:
+            accept_threshold = LOCAL_MAP_ACCEPT_THRESHOLDS.get(preset)
+        return cls(load_decision_model(default_model_path(preset)), icp_voxel_m=icp_voxel_m,
+                   accept_threshold=accept_threshold)
 
     def check(self, reference, query, initial_guess: np.ndarray, query_trajectory) -> ClosureCheck:
         started = time.perf_counter()
@@ -158,7 +170,10 @@ class DecisionGate:
         hypotheses = np.stack([to_frame @ aligned, to_frame @ initial_guess])
         verdict = self.verifier.verify(reference_points, query_in_frame, hypotheses)
         transform = initial_guess if verdict.transform is None else frame @ verdict.transform
-        confidence = float(np.clip(np.nan_to_num(verdict.score, nan=0.0), 0.0, 1.0))
+        # the score the accept compares: the selection's, and the refinement's too when it is published
+        # (Verifier.verify: refinement never wins an accept), so accepted == (score >= accept_threshold)
+        score = min(verdict.score, verdict.selection.score)
+        confidence = float(np.clip(np.nan_to_num(score, nan=0.0), 0.0, 1.0))
         return ClosureCheck(bool(verdict.accepted), np.asarray(transform, float), confidence * np.eye(6),
                             confidence, time.perf_counter() - started)
 

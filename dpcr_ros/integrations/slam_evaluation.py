@@ -121,3 +121,64 @@ def trajectory_errors(poses: np.ndarray, ground_truth: np.ndarray) -> tuple[floa
                       all_pairs=False)
     rpe.process_data((reference, estimate))
     return float(ape.get_statistic(metrics.StatisticsType.rmse)), float(rpe.get_statistic(metrics.StatisticsType.rmse))
+
+
+@dataclass
+class PlantedClosure:
+    """A closure check set up from a drive's ground truth: ``reference`` and ``query`` local maps (KISS-SLAM's own
+    VoxelMap of ground-truth-posed scans, in the frame of their first scan), the ``transform`` proposed
+    (reference -> query), the query map's scan poses in its frame, and whether the closure is right."""
+
+    name: str
+    reference: object
+    query: object
+    transform: np.ndarray
+    query_trajectory: list
+    right: bool
+
+
+def ground_truth_local_map(drive, scans, indices, voxel_m: float = 0.5):
+    """(local map, its frame): the scans ``indices`` of ``drive`` posed by the ground truth and integrated into a
+    KISS-SLAM VoxelMap of ``voxel_m`` (with normals), in the frame of the first of them."""
+    from kiss_slam.voxel_map import VoxelMap
+
+    voxels = VoxelMap(voxel_m)
+    frame = drive.poses[indices[0]]
+    for index in indices:
+        voxels.integrate_frame(np.asarray(scans[index], np.float64), invert_transform(frame) @ drive.poses[index])
+    return voxels.open3d_pcd_with_normals(), frame
+
+
+def passes(indices) -> list:
+    """Contiguous runs of scan indices (each pass of a drive through a place)."""
+    runs, current = [], []
+    for index in indices:
+        if current and index != current[-1] + 1:
+            runs.append(current)
+            current = []
+        current.append(int(index))
+    return runs + ([current] if current else [])
+
+
+def planted_closures(drive, scans, voxel_m: float = 0.5) -> list:
+    """For each look-alike of ``drive``: the twin laid onto every pass through its original, where it would lie
+    if it were the same place (false closures), and every later pass onto the first with its ground truth (right
+    closures); the query map is always the first pass through the original. ``scans``: the drive's scans, or a
+    dict holding at least those of the look-alikes."""
+    planted = []
+    for look_alike in drive.look_alikes:
+        original = passes(look_alike["original"])
+        twin = passes(look_alike["twin"])[0]
+        query, query_frame = ground_truth_local_map(drive, scans, original[0], voxel_m)
+        trajectory = [invert_transform(query_frame) @ drive.poses[k] for k in original[0]]
+        shift = np.eye(4)
+        shift[:2, 3] = drive.scene.params["twin_offset_m"][:2]
+        twin_map, twin_frame = ground_truth_local_map(drive, scans, twin, voxel_m)
+        planted.append(PlantedClosure(f"{look_alike['name']} onto pass 1", twin_map, query,
+                                      invert_transform(query_frame) @ invert_transform(shift) @ twin_frame,
+                                      trajectory, right=False))
+        for number, stretch in enumerate(original[1:], start=2):
+            revisit, revisit_frame = ground_truth_local_map(drive, scans, stretch, voxel_m)
+            planted.append(PlantedClosure(f"pass {number} onto pass 1", revisit, query,
+                                          invert_transform(query_frame) @ revisit_frame, trajectory, right=True))
+    return planted

@@ -1,0 +1,86 @@
+"""The decision gate's accept threshold for KISS-SLAM's local maps, from held-out simulated drives.
+
+The shipped outdoor model's stored threshold (0.722) was set on single LiDAR scans; KISS-SLAM's gate judges
+local maps (many scans fused on 0.5 m voxels), where the scores of right closures sit lower. This scores, with the
+gate, every closure KISS-SLAM's detector proposed on drives that the SLAM benchmark does not use (their seeds
+differ), and the planted closures of their look-alikes (slam_evaluation.planted_closures: the twin laid onto its
+original, and the real revisits), and prints the scores of right and false closures and the lowest threshold
+that accepts none of the false ones.
+
+    python benchmarks/slam_gate_calibration.py --out slam_calibration
+
+Each drive is saved under --out as it finishes and skipped when run again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from slam_loop_closure import LOCAL_MAP_M, _write_atomic, make_drive  # noqa: E402
+
+HELD_OUT_DRIVES = ("town:10", "town:11", "town:12", "corridors:10")
+MARGIN = 0.02  # above the highest false closure's score
+
+
+def score_drive(spec: str) -> list[dict]:
+    from dpcr_ros.integrations.kiss_slam import DecisionGate, StockGate, kiss_slam_config
+    from dpcr_ros.integrations.slam_evaluation import planted_closures, run_drive
+
+    drive, kind = make_drive(spec)
+    config = kiss_slam_config(kind, LOCAL_MAP_M[kind])
+    voxel_m = config.loop_closer.detector.density_map_resolution
+    gate = DecisionGate.shipped("outdoor", icp_voxel_m=voxel_m, accept_threshold=float("inf"))  # accept none
+    stock = StockGate(config)
+    scans = [drive.scan(k) for k in range(len(drive))]
+    run = run_drive(drive, gate, config, scans, progress=True)
+    rows = [{"drive": drive.name, "source": "proposed", "name": f"map {p['reference_id']} -> {p['query_id']}",
+             "right": p["correct"], "score": p["score"]} for p in run.proposals if p["checked"]]
+    for closure in planted_closures(drive, scans, voxel_m):
+        check = gate.check(closure.reference, closure.query, closure.transform, closure.query_trajectory)
+        stock_check = stock.check(closure.reference, closure.query, closure.transform, closure.query_trajectory)
+        rows.append({"drive": drive.name, "source": "planted", "name": closure.name, "right": closure.right,
+                     "score": check.score, "stock_accepted": stock_check.accepted})
+    return rows
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", default="slam_calibration")
+    parser.add_argument("--drives", nargs="+", default=list(HELD_OUT_DRIVES))
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for spec in args.drives:
+        path = out / f"{spec.replace(':', '_')}.json"
+        if not path.exists():
+            scored = score_drive(spec)
+            _write_atomic(path, lambda name: Path(name).write_text(json.dumps(scored, indent=1)))
+        rows.extend(json.loads(path.read_text()))
+    right = np.array([r["score"] for r in rows if r["right"]])
+    false = np.array([r["score"] for r in rows if not r["right"]])
+    print("| drive | source | closure | right | score | stock gate |\n|---|---|---|---|---|---|")
+    for r in sorted(rows, key=lambda r: -r["score"]):
+        stock = {True: "accepts", False: "refuses"}.get(r.get("stock_accepted"), "")
+        print(f"| {r['drive']} | {r['source']} | {r['name']} | {'yes' if r['right'] else 'no'} | {r['score']:.3f} "
+              f"| {stock} |")
+    threshold = float(false.max() + MARGIN) if len(false) else float("nan")
+    summary = {"right": len(right), "false": len(false), "highest_false": float(false.max()) if len(false) else None,
+               "lowest_right": float(right.min()) if len(right) else None, "threshold": threshold,
+               "right_accepted_at_threshold": int((right >= threshold).sum()),
+               "right_accepted_at_0.722": int((right >= 0.722).sum()),
+               "planted_false_stock_accepted": sum(bool(r.get("stock_accepted")) for r in rows
+                                                   if r["source"] == "planted" and not r["right"])}
+    print(json.dumps(summary, indent=1))
+    _write_atomic(out / "summary.json", lambda name: Path(name).write_text(json.dumps(summary, indent=1)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
