@@ -4,8 +4,8 @@ The shipped outdoor model's stored threshold (0.722) was set on single LiDAR sca
 local maps (many scans fused on 0.5 m voxels), where the scores of right closures sit lower. This scores, with the
 gate, every closure KISS-SLAM's detector proposed on drives that the SLAM benchmark does not use (their seeds
 differ), and the planted closures of their look-alikes (slam_evaluation.planted_closures: the twin laid onto its
-original, and the real revisits), and prints the scores of right and false closures and the lowest threshold
-that accepts none of the false ones.
+original, and the real revisits), and prints the scores of right and false closures and, for each of the gate's
+accept rules (kiss_slam.ACCEPT_RULES), the lowest threshold that accepts none of the false ones.
 
     python benchmarks/slam_gate_calibration.py --out slam_calibration
 
@@ -20,6 +20,8 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
+from dpcr_ros.integrations.kiss_slam import ACCEPT_RULES
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from slam_loop_closure import LOCAL_MAP_M, _write_atomic, make_drive  # noqa: E402
@@ -40,12 +42,13 @@ def score_drive(spec: str) -> list[dict]:
     scans = [drive.scan(k) for k in range(len(drive))]
     run = run_drive(drive, gate, config, scans, progress=True)
     rows = [{"drive": drive.name, "source": "proposed", "name": f"map {p['reference_id']} -> {p['query_id']}",
-             "right": p["correct"], "score": p["score"]} for p in run.proposals if p["checked"]]
+             "right": p["correct"], **p["details"], "stock_accepted": None}
+            for p in run.proposals if p["checked"]]
     for closure in planted_closures(drive, scans, voxel_m):
         check = gate.check(closure.reference, closure.query, closure.transform, closure.query_trajectory)
         stock_check = stock.check(closure.reference, closure.query, closure.transform, closure.query_trajectory)
         rows.append({"drive": drive.name, "source": "planted", "name": closure.name, "right": closure.right,
-                     "score": check.score, "stock_accepted": stock_check.accepted})
+                     **check.details, "stock_accepted": stock_check.accepted})
     return rows
 
 
@@ -63,20 +66,23 @@ def main(argv=None) -> int:
             scored = score_drive(spec)
             _write_atomic(path, lambda name: Path(name).write_text(json.dumps(scored, indent=1)))
         rows.extend(json.loads(path.read_text()))
-    right = np.array([r["score"] for r in rows if r["right"]])
-    false = np.array([r["score"] for r in rows if not r["right"]])
-    print("| drive | source | closure | right | score | stock gate |\n|---|---|---|---|---|---|")
-    for r in sorted(rows, key=lambda r: -r["score"]):
+    for r in rows:  # the score each accept rule compares (kiss_slam.ACCEPT_RULES)
+        r["selection_and_published"] = min(r["selection"], r["published"])
+    print("| drive | source | closure | right | selection | published | stock gate |\n|---|---|---|---|---|---|---|")
+    for r in sorted(rows, key=lambda r: -r["published"]):
         stock = {True: "accepts", False: "refuses"}.get(r.get("stock_accepted"), "")
-        print(f"| {r['drive']} | {r['source']} | {r['name']} | {'yes' if r['right'] else 'no'} | {r['score']:.3f} "
-              f"| {stock} |")
-    threshold = float(false.max() + MARGIN) if len(false) else float("nan")
-    summary = {"right": len(right), "false": len(false), "highest_false": float(false.max()) if len(false) else None,
-               "lowest_right": float(right.min()) if len(right) else None, "threshold": threshold,
-               "right_accepted_at_threshold": int((right >= threshold).sum()),
-               "right_accepted_at_0.722": int((right >= 0.722).sum()),
+        print(f"| {r['drive']} | {r['source']} | {r['name']} | {'yes' if r['right'] else 'no'} | "
+              f"{r['selection']:.3f} | {r['published']:.3f} | {stock} |")
+    summary = {"right": sum(r["right"] for r in rows), "false": sum(not r["right"] for r in rows),
                "planted_false_stock_accepted": sum(bool(r.get("stock_accepted")) for r in rows
                                                    if r["source"] == "planted" and not r["right"])}
+    for rule in ACCEPT_RULES:
+        right = np.array([r[rule] for r in rows if r["right"]])
+        false = np.array([r[rule] for r in rows if not r["right"]])
+        threshold = float(false.max() + MARGIN) if len(false) else float("nan")
+        summary[rule] = {"highest_false": float(false.max()) if len(false) else None, "threshold": threshold,
+                         "right_accepted": int((right >= threshold).sum()),
+                         "right_accepted_at_0.722": int((right >= 0.722).sum())}
     print(json.dumps(summary, indent=1))
     _write_atomic(out / "summary.json", lambda name: Path(name).write_text(json.dumps(summary, indent=1)))
     return 0

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -46,6 +46,7 @@ MEETING_DISTANCE_M = 1.0  # source-map points this close to the target map count
 # corridors:10; `python benchmarks/slam_gate_calibration.py`) plus 0.02; it accepts 27 of the 34 right ones (the
 # stored 0.722: 21). Not calibrated for the indoor (RGB-D) model, which keeps its stored threshold.
 LOCAL_MAP_ACCEPT_THRESHOLDS = {"outdoor": 0.64}
+ACCEPT_RULES = ("selection_and_published", "published")
 
 
 def kiss_slam_config(kind: str = "outdoor", local_map_m: float | None = None) -> KissSLAMConfig:
@@ -80,6 +81,7 @@ class ClosureCheck:
     information: np.ndarray
     score: float
     seconds: float
+    details: dict = field(default_factory=dict)  # the decision gate: its selection's and published scores
 
 
 @dataclass
@@ -133,7 +135,8 @@ class DecisionGate:
 
     name = "dpcr"
 
-    def __init__(self, scorer, verifier_config=None, icp_voxel_m: float = 0.5, accept_threshold: float | None = None):
+    def __init__(self, scorer, verifier_config=None, icp_voxel_m: float = 0.5, accept_threshold: float | None = None,
+                 accept_on: str = "selection_and_published"):
         from dpcr_ros.pipeline import Verifier, VerifierConfig
         from dpcr_ros.selection import KissSlamOverlapScorer
 
@@ -144,12 +147,16 @@ class DecisionGate:
             config = dataclasses.replace(config, accept_threshold=float(accept_threshold))
         elif verifier_config is None and stored is not None:
             config = dataclasses.replace(config, accept_threshold=float(stored))
-        config = dataclasses.replace(config, refinement=dataclasses.replace(config.refinement, require_svc=False))
+        if accept_on not in ACCEPT_RULES:
+            raise DpcrError(f"unknown accept rule {accept_on!r} (use one of {ACCEPT_RULES})")
+        self.accept_on = accept_on
+        config = dataclasses.replace(config, refinement=dataclasses.replace(
+            config.refinement, require_svc=False, lifts_accept=accept_on == "published"))
         self.verifier = Verifier(config, scorer)
 
     @classmethod
-    def shipped(cls, preset: str = "outdoor", icp_voxel_m: float = 0.5,
-                accept_threshold: float | None = None) -> "DecisionGate":
+    def shipped(cls, preset: str = "outdoor", icp_voxel_m: float = 0.5, accept_threshold: float | None = None,
+                accept_on: str = "selection_and_published") -> "DecisionGate":
         """The gate with the shipped decision model of ``preset``, accepting at ``accept_threshold`` (default: the
         model's threshold on local maps, LOCAL_MAP_ACCEPT_THRESHOLDS, else the checkpoint's stored one)."""
         from dpcr_ros.model import default_model_path, load_decision_model
@@ -157,7 +164,7 @@ class DecisionGate:
         if accept_threshold is None:
             accept_threshold = LOCAL_MAP_ACCEPT_THRESHOLDS.get(preset)
         return cls(load_decision_model(default_model_path(preset)), icp_voxel_m=icp_voxel_m,
-                   accept_threshold=accept_threshold)
+                   accept_threshold=accept_threshold, accept_on=accept_on)
 
     def check(self, reference, query, initial_guess: np.ndarray, query_trajectory) -> ClosureCheck:
         started = time.perf_counter()
@@ -170,12 +177,14 @@ class DecisionGate:
         hypotheses = np.stack([to_frame @ aligned, to_frame @ initial_guess])
         verdict = self.verifier.verify(reference_points, query_in_frame, hypotheses)
         transform = initial_guess if verdict.transform is None else frame @ verdict.transform
-        # the score the accept compares: the selection's, and the refinement's too when it is published
-        # (Verifier.verify: refinement never wins an accept), so accepted == (score >= accept_threshold)
-        score = min(verdict.score, verdict.selection.score)
+        # the score the accept compares, so accepted == (score >= accept_threshold): "selection_and_published",
+        # the selection's and the published one's (Verifier.verify: refinement never wins an accept); "published",
+        # the published one's alone (RefinementConfig.lifts_accept)
+        score = verdict.score if self.accept_on == "published" else min(verdict.score, verdict.selection.score)
         confidence = float(np.clip(np.nan_to_num(score, nan=0.0), 0.0, 1.0))
         return ClosureCheck(bool(verdict.accepted), np.asarray(transform, float), confidence * np.eye(6),
-                            confidence, time.perf_counter() - started)
+                            confidence, time.perf_counter() - started,
+                            {"selection": float(verdict.selection.score), "published": float(verdict.score)})
 
 
 def meeting_frame(reference_points: np.ndarray, query_points: np.ndarray, initial_guess: np.ndarray,

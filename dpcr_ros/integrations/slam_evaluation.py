@@ -95,7 +95,8 @@ def judge_proposal(proposal, slam: GatedKissSLAM, ground_truth: np.ndarray) -> d
             "checked": check is not None, "accepted": bool(check is not None and check.accepted),
             "score": float("nan") if check is None else float(check.score),
             "seconds": 0.0 if check is None else float(check.seconds), "true_place": true_place, "te_m": te,
-            "re_deg": re, "correct": bool(te <= CLOSURE_TE_M and re <= CLOSURE_RE_DEG)}
+            "re_deg": re, "correct": bool(te <= CLOSURE_TE_M and re <= CLOSURE_RE_DEG),
+            "details": {} if check is None else dict(check.details)}
 
 
 def _map_scans(slam: GatedKissSLAM, map_id: int, scan_count: int) -> list:
