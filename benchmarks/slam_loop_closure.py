@@ -65,6 +65,7 @@ def _write_atomic(path: Path, write) -> None:
     os.close(handle)
     try:
         write(temporary)
+        os.chmod(temporary, 0o644)  # mkstemp makes it private
         os.replace(temporary, path)
     finally:
         if os.path.exists(temporary):
@@ -127,7 +128,7 @@ def table(rows: list[dict]) -> str:
     lines = ["| drive | gate | ATE (m) | RPE / 20 m (m) | proposed | checked (right) | accepted right | "
              "accepted false | s / check |", "|---|---|---|---|---|---|---|---|---|"]
     for f in rows:
-        lines.append(f"| {f['drive']} | {f['gate']} | {f['ate_m']:.2f} | {f['rpe_m']:.2f} | {f['proposed']} | "
+        lines.append(f"| {f['drive']} | {f['gate']} | {f['ate_m']:.3f} | {f['rpe_m']:.3f} | {f['proposed']} | "
                      f"{f['checked']} ({f['right_proposals']}) | {f['accepted_right']} | {f['accepted_false']} | "
                      f"{f['seconds_per_check']:.2f} |")
     return "\n".join(lines)
@@ -141,19 +142,27 @@ def plot(path: Path, drives: list, runs: dict) -> None:
 
     from dpcr_ros.geometry import invert_transform
 
-    figure, axes = plt.subplots(1, len(drives), figsize=(6 * len(drives), 5.5), squeeze=False)
+    figure, axes = plt.subplots(2, len(drives), figsize=(6 * len(drives), 9), squeeze=False,
+                                gridspec_kw={"height_ratios": [2, 1]})
     colours = {"stock": "tab:red", "dpcr": "tab:blue", "none": "tab:gray"}
-    for axis, drive in zip(axes[0], drives):
+    for column, drive in enumerate(drives):
+        top, bottom = axes[0, column], axes[1, column]
         truth = invert_transform(drive.poses[0]) @ drive.poses
-        axis.plot(truth[:, 0, 3], truth[:, 1, 3], color="black", linewidth=2.5, alpha=0.35, label="ground truth")
+        travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(truth[:, :3, 3], axis=0), axis=1))])
+        top.plot(truth[:, 0, 3], truth[:, 1, 3], color="black", linewidth=2.5, alpha=0.35, label="ground truth")
         for gate, record in runs[drive.name].items():
             f = record["figures"]
-            axis.plot(record["poses"][:, 0, 3], record["poses"][:, 1, 3], color=colours.get(gate), linewidth=1,
-                      label=f"{gate}: ATE {f['ate_m']:.2f} m, false closures {f['accepted_false']}")
-        axis.set_title(drive.name)
-        axis.set_aspect("equal")
-        axis.set_xlabel("x (m), first scan's frame")
-        axis.legend(fontsize=8, loc="best")
+            top.plot(record["poses"][:, 0, 3], record["poses"][:, 1, 3], color=colours.get(gate), linewidth=1,
+                     label=f"{gate}: ATE {f['ate_m']:.2f} m, false closures {f['accepted_false']}")
+            error = np.linalg.norm(record["poses"][:, :3, 3] - truth[:, :3, 3], axis=1)
+            bottom.plot(travelled, error, color=colours.get(gate), linewidth=1, label=gate)
+        top.set_title(drive.name)
+        top.set_aspect("equal")
+        top.set_xlabel("x (m), first scan's frame")
+        top.legend(fontsize=8, loc="best")
+        bottom.set_xlabel("path travelled (m)")
+        bottom.set_ylabel("position error (m), unaligned")
+        bottom.legend(fontsize=8, loc="upper left")
     figure.tight_layout()
     _write_atomic(path, lambda name: figure.savefig(name, dpi=110, format="png"))
 

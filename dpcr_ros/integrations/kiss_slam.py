@@ -44,7 +44,9 @@ MEETING_DISTANCE_M = 1.0  # source-map points this close to the target map count
 # model's stored 0.722 was set on single scans; on local maps right closures score lower. 0.64 is the highest score
 # of a false closure on held-out simulated drives (0.616: 5 false, 34 right closures on town:10-12 and
 # corridors:10; `python benchmarks/slam_gate_calibration.py`) plus 0.02; it accepts 27 of the 34 right ones (the
-# stored 0.722: 21). Not calibrated for the indoor (RGB-D) model, which keeps its stored threshold.
+# stored 0.722: 21), comparing the selection's and the published score (accept_on="selection_and_published"; on
+# the published score alone it needs 0.68 and accepts 26). Not calibrated for the indoor (RGB-D) model, which
+# keeps its stored threshold.
 LOCAL_MAP_ACCEPT_THRESHOLDS = {"outdoor": 0.64}
 ACCEPT_RULES = ("selection_and_published", "published")
 
