@@ -61,9 +61,10 @@ class FeatureConfig:
 
     @classmethod
     def outdoor(cls) -> "FeatureConfig":
-        """KITTI-like LiDAR scans: 30 cm voxel, normals 60 cm, FPFH 1.5 m; 2000 correspondences. SC2's cost grows
-        faster than their square: on a simulated 64-beam pair (18k points at 30 cm, 1 core) SC2 took 5 s with 2000
-        and 132 s with 4000, so the 8000 of the reference figures (../shared/data README) are out of reach here."""
+        """KITTI-like LiDAR scans: 30 cm voxel, normals 60 cm, FPFH 1.5 m; 2000 correspondences. Set when SC2's
+        second-order product ran in int8 (5 s with 2000, 132 s with 4000 on a simulated 64-beam pair, 1 core); in
+        float32 it takes 0.7 / 2.0 / 9.1 s for 2000 / 4000 / 8000 synthetic correspondences (1 core), so the 8000
+        of the reference figures (../shared/data README) are now within reach, not yet re-measured end to end."""
         return cls.for_voxel(0.30, max_correspondences=2000)
 
 

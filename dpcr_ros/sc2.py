@@ -136,8 +136,8 @@ def generate_hypotheses(correspondences: Correspondences, config: SC2Config | No
     source_points, target_points = _validated_points(correspondences)
     count = source_points.shape[0]
     seed_count = max(1, int(count * config.seed_ratio))
-    # S (float32) + two boolean masks, plus the K x M second-order rows (int8 copy, int32 counts, float32).
-    needed = count * count * (4 + 1 + 1) + seed_count * count * (1 + 4 + 4)
+    # S (float32) + two boolean masks, plus the K x M second-order rows (float32 copy and counts).
+    needed = count * count * (4 + 1 + 1) + seed_count * count * (4 + 4)
     if needed > config.max_matrix_bytes:
         raise DpcrError(f"{count} correspondences need about {needed / 1024 ** 3:.1f} GiB for SC2's matrices, more "
                         f"than SC2Config.max_matrix_bytes = {config.max_matrix_bytes / 1024 ** 3:.1f} GiB; "
@@ -283,17 +283,10 @@ def _select_seeds(scores: torch.Tensor, near: torch.Tensor, seed_count: int) -> 
 def _second_order_rows(seed_hard: torch.Tensor, tight: torch.Tensor, seeds: torch.Tensor) -> torch.Tensor:
     """SC2_sj = C_sj * #{k : C'_sk and C'_kj} for the seed rows s (K x M float32).
 
-    The count is the K x M x M product C'[seeds] @ C', the most expensive step of SC2. On CPU it runs as an int8
-    matrix product with int32 sums (exact; ~4x faster than float32 where the CPU has int8 matrix units); elsewhere,
-    or if that kernel is unavailable, in float32 by column chunks (exact too: integer sums < 2^24).
+    The count is the K x M x M product C'[seeds] @ C', the most expensive step of SC2, done in float32 by column
+    chunks (exact: integer sums < 2^24). torch's int8 product (torch._int_mm) was tried and dropped: on the
+    project's CPUs (no int8 matrix units) it took 144 s for 1,028 x 5,140 x 5,140, float32 0.6 s.
     """
-    if tight.device.type == "cpu" and hasattr(torch, "_int_mm"):
-        try:
-            as_int8 = tight.view(torch.int8)  # bool and int8 share the byte layout: no copy
-            counts = torch._int_mm(as_int8[seeds].contiguous(), as_int8)
-            return counts.float().mul_(seed_hard)
-        except RuntimeError:
-            pass  # this build's int8 kernel refuses these shapes: use the float path
     seed_tight = tight[seeds].float()
     counts = torch.empty(seed_hard.shape, dtype=torch.float32, device=tight.device)
     count = tight.shape[0]
