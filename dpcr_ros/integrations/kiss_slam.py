@@ -52,7 +52,8 @@ ACCEPT_RULES = ("selection_and_published", "published")
 
 
 def kiss_slam_config(kind: str = "outdoor", local_map_m: float | None = None) -> KissSLAMConfig:
-    """KISS-SLAM's defaults for a simulated drive: the scans are instantaneous, so no deskewing; ``indoor``
+    """KISS-SLAM's defaults for a simulated drive: the scans are instantaneous, so no deskewing; odometry on one
+    thread, so that it repeats; ``indoor``
     (a LiDAR carried through corridors) with the ranges, voxels and local-map length a building needs (40 m range,
     25 cm odometry voxels, local maps of 25 m of path) and MapClosures' BEV density at 0.25 m. ``local_map_m``:
     the path length after which a local map is closed (KISS-SLAM's splitting_distance; default 100 m)."""
@@ -60,6 +61,10 @@ def kiss_slam_config(kind: str = "outdoor", local_map_m: float | None = None) ->
 
     config = load_config(None)
     config.odometry.preprocessing.deskew = False
+    # one thread: KISS-ICP's parallel sums make its odometry, and so MapClosures' proposals, differ from run to run
+    # (two runs of one drive: 11 and 12 proposals, inlier counts apart); with one they repeat exactly, so runs
+    # with different gates see the same odometry and the same proposals
+    config.odometry.registration.max_num_threads = 1
     if kind == "indoor":
         config.odometry.preprocessing.max_range = 40.0
         config.odometry.mapping.voxel_size = 0.25

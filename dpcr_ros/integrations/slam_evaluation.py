@@ -1,5 +1,5 @@
 """KISS-SLAM on a simulated drive with a given loop-closure gate, judged against the drive's ground truth: ATE and
-RPE (the ``evo`` package), and every proposed closure marked true or false (benchmarks/slam_loop_closure.py).
+RPE (the ``evo`` package), and every proposed closure marked right or false (benchmarks/slam_loop_closure.py).
 
 A closure between two local maps is RIGHT when the transform the gate put into the pose graph is within
 CLOSURE_TE_M / CLOSURE_RE_DEG of the ground truth where the maps meet (judge_proposal), and FALSE otherwise: a
@@ -39,8 +39,8 @@ class DriveRun:
         ate, rpe = trajectory_errors(self.poses, ground_truth)
         checked = [p for p in self.proposals if p["checked"]]
         accepted = [p for p in checked if p["accepted"]]
-        for proposal in self.proposals:
-            proposal["correct"] = bool(proposal["te_m"] <= CLOSURE_TE_M and proposal["re_deg"] <= CLOSURE_RE_DEG)
+        for proposal in self.proposals:  # saved runs are judged again by today's rule
+            proposal["correct"] = is_right(proposal["te_m"], proposal["re_deg"])
         return {"drive": self.drive, "gate": self.gate, "ate_m": ate, "rpe_m": rpe,
                 "proposed": len(self.proposals), "checked": len(checked),
                 "right_proposals": sum(p["correct"] for p in checked),
@@ -95,8 +95,13 @@ def judge_proposal(proposal, slam: GatedKissSLAM, ground_truth: np.ndarray) -> d
             "checked": check is not None, "accepted": bool(check is not None and check.accepted),
             "score": float("nan") if check is None else float(check.score),
             "seconds": 0.0 if check is None else float(check.seconds), "true_place": true_place, "te_m": te,
-            "re_deg": re, "correct": bool(te <= CLOSURE_TE_M and re <= CLOSURE_RE_DEG),
+            "re_deg": re, "correct": is_right(te, re),
             "details": {} if check is None else dict(check.details)}
+
+
+def is_right(te_m: float, re_deg: float) -> bool:
+    """A closure's transform is right within CLOSURE_TE_M / CLOSURE_RE_DEG where the maps meet."""
+    return bool(te_m <= CLOSURE_TE_M and re_deg <= CLOSURE_RE_DEG)
 
 
 def _map_scans(slam: GatedKissSLAM, map_id: int, scan_count: int) -> list:
