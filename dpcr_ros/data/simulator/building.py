@@ -19,21 +19,14 @@ import math
 
 import numpy as np
 
-from dpcr_ros.data.simulator.drives import BLOCK_ROUTE_LEGS, Drive, _scans_along, _twin_of, block_route, path_poses
+from dpcr_ros.data.simulator.drives import (BLOCK_ROUTE_LEGS, Drive, _place, _scans_along, _twin_of, block_route,
+                                            path_poses)
 from dpcr_ros.data.simulator.indoor import _clutter_item
-from dpcr_ros.data.simulator.scene import Scene, _MeshBuilder, _yaw_matrix
+from dpcr_ros.data.simulator.scene import Scene, _MeshBuilder
 from dpcr_ros.data.simulator.sensors import LIDAR_MODELS, SensorEffects
 from dpcr_ros.errors import DpcrError
 
 WALL_M = 0.2  # wall thickness
-
-
-def _place(mesh: _MeshBuilder, parts: list, start, end) -> None:
-    """Add ``parts`` built in a corridor's frame (x from ``start`` towards ``end``, y to the left) to ``mesh``."""
-    rotation = _yaw_matrix(math.atan2(end[1] - start[1], end[0] - start[0]))
-    shift = np.array([start[0], start[1], 0.0])
-    for vertices, triangles, dropout in parts:
-        mesh.add(vertices @ rotation.T + shift, triangles, dropout)
 
 
 def _wing(rng: np.random.Generator, length: float, half_width: float, height: float, rooms) -> tuple:
@@ -54,7 +47,7 @@ def _wing(rng: np.random.Generator, length: float, half_width: float, height: fl
             depth = rng.uniform(0.25, 0.45)
             shell.box([x, 0.0, height - depth / 2], [rng.uniform(0.25, 0.4), 2 * h, depth])
     for side, room in zip((1, -1), rooms):
-        y_face, y_back = side * h, side * (h + WALL_M)
+        y_back = side * (h + WALL_M)
 
         # A wall finish per side (a hand rail, a dado panel or none): horizontal edges at the sensor's height, where
         # a spinning LiDAR 1 m up sees the walls beside it (from about 0.7 to 1.3 m; the floor only from 3.7 m on).

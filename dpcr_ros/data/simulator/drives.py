@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dpcr_ros.data.simulator.outdoor import OUTDOOR_STYLES, _building_row, _car, _car_park, _tree
+from dpcr_ros.data.simulator.outdoor import OUTDOOR_STYLES, _car, _roadside_segment
 from dpcr_ros.data.simulator.scene import Scene, _MeshBuilder, _yaw_matrix
 from dpcr_ros.data.simulator.sensors import LIDAR_MODELS, SensorEffects, SpinningLidar, scan_lidar
 from dpcr_ros.errors import DpcrError
@@ -117,7 +117,6 @@ def _street(mesh: _MeshBuilder, rng: np.random.Generator, start, end, look: dict
     ``keep_clear_m`` of either end (the crossings stay open), built in the street's frame and placed."""
     start, end = np.asarray(start, float), np.asarray(end, float)
     length = float(np.linalg.norm(end - start))
-    yaw = math.atan2(end[1] - start[1], end[0] - start[0])
     local = _MeshBuilder()
 
     def road_y(x):
@@ -131,15 +130,7 @@ def _street(mesh: _MeshBuilder, rng: np.random.Generator, start, end, look: dict
         x = x0
         while x < x1:
             segment = min(rng.uniform(10, 40), x1 - x)
-            use = rng.choice(["buildings", "trees", "open", "parking"], p=look["segments"])
-            if use == "buildings":
-                _building_row(local, rng, x, x + segment, side, road_y, ground, road_half_width, look)
-            elif use == "parking":
-                _car_park(local, rng, x, x + segment, side, road_y, ground, road_half_width)
-            elif use == "trees":
-                for _ in range(int(segment / rng.uniform(3, 8))):
-                    _tree(local, rng, [rng.uniform(x, x + segment),
-                                       side * rng.uniform(road_half_width + 2, road_half_width + 20), 0.0])
+            _roadside_segment(local, rng, x, segment, side, road_y, ground, road_half_width, look, tree_reach_m=20.0)
             x += segment
         for x in np.arange(x0, x1, rng.uniform(15, 40)):  # poles, lamps and signs
             height = rng.uniform(3, 9)
@@ -152,11 +143,18 @@ def _street(mesh: _MeshBuilder, rng: np.random.Generator, start, end, look: dict
                 _car(local, rng, [x + rng.uniform(-1, 1), side * (road_half_width - 1.2), 0.0], 0.0)
         for x in np.arange(x0, x1, 4.0):  # curbs
             local.box([x + 2.0, side * road_half_width, 0.05], [4.05, 0.3, 0.2])
-    rotation = _yaw_matrix(yaw)
-    for vertices, triangles, dropout in local.parts:
-        if vertices[:, 0].min() < road_half_width + 1.0 or vertices[:, 0].max() > length - road_half_width - 1.0:
-            continue  # a building row overshoots its segment: nothing may stand in the crossing street
-        mesh.add(vertices @ rotation.T + np.array([start[0], start[1], 0.0]), triangles, dropout)
+    # a building row may overshoot its segment: nothing may stand in the crossing street
+    _place(mesh, [part for part in local.parts if part[0][:, 0].min() >= road_half_width + 1.0
+                  and part[0][:, 0].max() <= length - road_half_width - 1.0], start, end)
+
+
+def _place(mesh: _MeshBuilder, parts: list, start, end) -> None:
+    """Add ``parts`` built in a street's or corridor's frame (x from ``start`` towards ``end``, y to the left) to
+    ``mesh``."""
+    rotation = _yaw_matrix(math.atan2(end[1] - start[1], end[0] - start[0]))
+    shift = np.array([start[0], start[1], 0.0])
+    for vertices, triangles, dropout in parts:
+        mesh.add(vertices @ rotation.T + shift, triangles, dropout)
 
 
 def _twin_of(parts: list, rng: np.random.Generator, offset) -> list:

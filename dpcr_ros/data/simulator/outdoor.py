@@ -66,16 +66,7 @@ def make_outdoor_scene(seed: int, style: str | None = None) -> Scene:
         x = -length / 2 - 50
         while x < length / 2 + 50:
             segment = rng.uniform(10, 40)
-            use = rng.choice(["buildings", "trees", "open", "parking"], p=look["segments"])
-            if use == "buildings":
-                _building_row(mesh, rng, x, x + segment, side, road_y, ground, road_half_width, look)
-            elif use == "parking":
-                _car_park(mesh, rng, x, x + segment, side, road_y, ground, road_half_width)
-            elif use == "trees":
-                for _ in range(int(segment / rng.uniform(3, 8))):
-                    tx = rng.uniform(x, x + segment)
-                    ty = road_y(tx) + side * rng.uniform(road_half_width + 2, road_half_width + 25)
-                    _tree(mesh, rng, [tx, ty, ground(tx, ty)])
+            _roadside_segment(mesh, rng, x, segment, side, road_y, ground, road_half_width, look, tree_reach_m=25.0)
             x += segment
         for x in np.arange(-length / 2 - 40, length / 2 + 40, rng.uniform(15, 40)):  # poles, lamps and signs
             px = x + rng.uniform(-3, 3)
@@ -105,6 +96,22 @@ def make_outdoor_scene(seed: int, style: str | None = None) -> Scene:
     path_x = np.linspace(-length / 2, length / 2, 100)
     samples = np.stack([path_x, road_y(path_x), ground(path_x, road_y(path_x)) + 1.73], axis=1)
     return Scene(kind="outdoor", parts=mesh.parts, path_samples=samples, seed=seed, params=params)
+
+
+def _roadside_segment(mesh: _MeshBuilder, rng, x, segment, side, road_y, ground, road_half_width, look: dict,
+                      tree_reach_m: float) -> None:
+    """One stretch of roadside, ``segment`` m from ``x`` on ``side``: buildings, trees (up to ``tree_reach_m``
+    beyond the road's edge), open ground or a car park, drawn with the style's shares (OUTDOOR_STYLES)."""
+    use = rng.choice(["buildings", "trees", "open", "parking"], p=look["segments"])
+    if use == "buildings":
+        _building_row(mesh, rng, x, x + segment, side, road_y, ground, road_half_width, look)
+    elif use == "parking":
+        _car_park(mesh, rng, x, x + segment, side, road_y, ground, road_half_width)
+    elif use == "trees":
+        for _ in range(int(segment / rng.uniform(3, 8))):
+            tx = rng.uniform(x, x + segment)
+            ty = road_y(tx) + side * rng.uniform(road_half_width + 2, road_half_width + tree_reach_m)
+            _tree(mesh, rng, [tx, ty, ground(tx, ty)])
 
 
 def _building_row(mesh: _MeshBuilder, rng, x0, x1, side, road_y, ground, road_half_width, look: dict) -> None:
