@@ -255,4 +255,4 @@ def corridor_drive(seed: int = 0, lidar: str = "vlp16", spacing_m: float = 0.3) 
     model = dataclasses.replace(model, min_range_m=min(model.min_range_m, 0.3),
                                 max_range_m=min(model.max_range_m, 40.0))
     return Drive(name=f"corridors_{seed}", scene=scene, poses=poses, lidar=model, effects=SensorEffects.lidar(),
-                 spacing_m=spacing_m, look_alikes=look_alikes, seed=seed)
+                 look_alikes=look_alikes, seed=seed)

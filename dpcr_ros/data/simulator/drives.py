@@ -40,7 +40,6 @@ class Drive:
     poses: np.ndarray
     lidar: SpinningLidar
     effects: SensorEffects
-    spacing_m: float
     look_alikes: list = field(default_factory=list)
     seed: int = 0
 
@@ -204,7 +203,7 @@ def town_drive(seed: int = 0, width_m: float = 120.0, depth_m: float = 70.0, lid
                     "twin": _scans_along(poses, (keep_clear, south), (w - keep_clear, south), road_half_width)}]
     effects = SensorEffects.lidar()
     return Drive(name=f"town_{style}_{seed}", scene=scene, poses=poses, lidar=LIDAR_MODELS[lidar], effects=effects,
-                 spacing_m=spacing_m, look_alikes=look_alikes, seed=seed)
+                 look_alikes=look_alikes, seed=seed)
 
 
 def _scans_along(poses: np.ndarray, start, end, half_width_m: float) -> list:
