@@ -20,8 +20,10 @@
     device: cpu
     # Algorithm 1's m: hypotheses kept after SVC and scored; 0 = the preset's (100). (run time)
     max_kept: 0
-    # Algorithm 1's early stop (decision model only; baselines score all m). (run time)
-    score_threshold: 0.6
+    # Algorithm 1's early stop (decision model only; baselines score all m). The walk stops at the first score above
+    # max(score_threshold, accept threshold), so an early stop is always an accept; 0 = at the accept threshold.
+    # (run time)
+    score_threshold: 0.0
     # accepted = selected score >= this: a probability for the decision model; for baselines their own units
     # (inlier count, ICP fitness in [0, 1], chamfer = -mean distance in m, -LIO-SAM fitness m^2, KISS-SLAM overlap).
     # 0 = the scorer's own: the model checkpoint's accept_threshold, else 0.958 (the shipped indoor model: at most

@@ -7,11 +7,17 @@ it, with the accept threshold of at most 1 % false accepts there, in a new check
     python -m dpcr_ros.calibrate --checkpoint dpcr_ros/weights/decision_kpcnn.pt --data ds_calib \
         --out decision_kpcnn_calibrated.pt
 
-The data must be scenes the model never saw (neither its training nor its validation split): every merged cloud of
---data is used. Temperature scaling (model.fit_temperature: one scalar on the logit margin, by NLL) changes no
-ranking, so the threshold at 1 % false accepts keeps the same merged clouds as the uncalibrated one would; what
-changes is what a score means. The new checkpoint holds plain values only (torch.load(weights_only=True)):
-``calibration`` {method, temperature, fitted_on {...}} and ``accept_threshold`` with ``accept_threshold_fitted_on``.
+    python -m dpcr_ros.calibrate --checkpoint run/best.pt --preset outdoor --method platt \
+        --pairs real_outdoor/calibration sim_outdoor_calib_pairs --out decision_kpcnn_outdoor.pt
+
+The data must be scenes the model never saw (neither its training nor its validation split), and not the sets its
+figures are reported on. ``--data``: every merged cloud of those datasets. ``--pairs``: the first m hypotheses of
+the front end on every pair, pooled, as a verifier meets them (a false loop's all wrong): what a score means at
+the node. Temperature scaling (model.fit_temperature: one scalar on the logit margin) or Platt scaling
+(model.fit_platt: slope and intercept, for a prior shift a temperature cannot fix), both by NLL, change no ranking,
+so the threshold at 1 % false accepts keeps the same samples either way; what changes is what a score means. The
+new checkpoint holds plain values only (torch.load(weights_only=True)): ``calibration`` {method, its parameters,
+fitted_on {...}} and ``accept_threshold`` with ``accept_threshold_fitted_on``.
 """
 
 from __future__ import annotations
@@ -30,41 +36,92 @@ from dpcr_ros.errors import CheckpointError, DatasetError, DpcrError
 def calibration_figures(margins: np.ndarray, labels: np.ndarray, calibration) -> dict:
     """NLL, ECE (metrics.CALIBRATION_BINS equal-width bins) and ROC-AUC of the scores ``calibration`` gives."""
     from dpcr_ros import metrics
-    from dpcr_ros.model import temperature_nll
 
-    scores = calibration.scores(margins)
+    scores = np.clip(calibration.scores(margins), 1e-15, 1.0 - 1e-15)
     correct = labels == 1
-    return {"nll": temperature_nll(margins, correct, calibration.temperature),
-            "ece": metrics.expected_calibration_error(scores, correct),
+    nll = float(-np.mean(np.where(correct, np.log(scores), np.log1p(-scores))))
+    return {"nll": nll, "ece": metrics.expected_calibration_error(scores, correct),
             "ece_bins": metrics.CALIBRATION_BINS, "roc_auc": metrics.roc_auc(scores, correct)}
 
 
-def calibrate(checkpoint: str, data: list[str], out: str, max_false_accept_rate: float = 0.01, batch_size: int = 16,
-              num_workers: int = 1, device: str = "cpu") -> dict:
-    """Fit, measure and write; returns what was stored (and prints nothing)."""
-    from dpcr_ros import metrics
-    from dpcr_ros.evaluate import dataset_margins
-    from dpcr_ros.model import TemperatureCalibration, fit_temperature, load_checkpoint, read_checkpoint, write_payload
+def pair_margins(model, pairs: list, preset: str, max_kept: int = 100, use_svc: bool = False,
+                 device: str = "cpu") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Logit margins and labels of the first ``max_kept`` front-end hypotheses of every pair, pooled, as a
+    verifier meets them (FPFH + SC2 of the preset; SVC only with ``use_svc`` and both viewpoints), labelled by the
+    preset's criterion (a false loop's are all wrong); also the pair index of each."""
+    import dataclasses
 
+    from tqdm import tqdm
+
+    from dpcr_ros import metrics
+    from dpcr_ros.model import DecisionModel, DecisionScorer, TemperatureCalibration
+    from dpcr_ros.pipeline import Verifier, VerifierConfig
+
+    raw = DecisionModel(model.config, TemperatureCalibration())  # margins before any calibration
+    raw.load_state_dict(model.state_dict())
+    base = VerifierConfig.outdoor() if preset == "outdoor" else VerifierConfig.indoor()
+    config = dataclasses.replace(base, max_kept=max_kept, use_svc=use_svc, device=device, score_threshold=np.inf,
+                                 refinement=dataclasses.replace(base.refinement, enabled=False))
+    criterion = metrics.RegistrationCriterion.kitti() if preset == "outdoor" else metrics.RegistrationCriterion()
+    verifier = Verifier(config, DecisionScorer(raw, device))
+    margins, labels, owners = [], [], []
+    for number, pair in enumerate(tqdm(pairs, desc="pairs", unit="pair")):
+        verdict = verifier.verify(pair.source, pair.target, None, pair.source_viewpoint, pair.target_viewpoint)
+        scored = np.flatnonzero(np.isfinite(verdict.selection.scores))
+        margins.append(TemperatureCalibration().margins(verdict.selection.scores[scored]))
+        labels.append(np.zeros(len(scored), bool) if pair.false_loop
+                      else criterion.labels(verdict.hypotheses[scored], pair.transform_gt))
+        owners.append(np.full(len(scored), number))
+    return np.concatenate(margins), np.concatenate(labels).astype(np.int64), np.concatenate(owners)
+
+
+def calibrate(checkpoint: str, data: list[str], out: str, max_false_accept_rate: float = 0.01, batch_size: int = 16,
+              num_workers: int = 1, device: str = "cpu", pairs: list[str] | None = None, preset: str = "indoor",
+              method: str = "temperature", max_kept: int = 100, use_svc: bool = False) -> dict:
+    """Fit, measure and write; returns what was stored (and prints nothing). ``data``: dataset directories of
+    labelled merged clouds; ``pairs``: pair folders whose front-end hypotheses are scored and pooled (pair_margins);
+    both may be given, and are then pooled together."""
+    from dpcr_ros import metrics
+    from dpcr_ros.evaluate import dataset_margins, load_pairs
+    from dpcr_ros.model import TemperatureCalibration, fit_platt, fit_temperature, load_checkpoint, read_checkpoint, \
+        write_payload
+
+    if method not in ("temperature", "platt"):
+        raise DpcrError(f"calibration method must be temperature or platt, got {method!r}")
     model, _ = load_checkpoint(checkpoint, device)
     payload = read_checkpoint(checkpoint)
-    margins, labels, _, _ = dataset_margins(model, payload, data, "all", batch_size, num_workers, device)
-    calibration = fit_temperature(margins, labels)
+    parts_margins, parts_labels, sources = [], [], []
+    if data:
+        margins, labels, _, _ = dataset_margins(model, payload, data, "all", batch_size, num_workers, device)
+        parts_margins.append(margins)
+        parts_labels.append(labels)
+        sources.append({"data": [str(Path(d).resolve()) for d in data], "merged_clouds": int(len(labels))})
+    if pairs:
+        loaded = [pair for folder in pairs for pair in load_pairs(folder)]
+        margins, labels, owners = pair_margins(model, loaded, preset, max_kept, use_svc, device)
+        parts_margins.append(margins)
+        parts_labels.append(labels)
+        sources.append({"pairs": [str(Path(p).resolve()) for p in pairs], "pair_count": len(loaded),
+                        "false_loops": int(sum(p.false_loop for p in loaded)), "hypotheses": int(len(labels)),
+                        "preset": preset, "max_kept": max_kept, "svc": use_svc})
+    if not parts_margins:
+        raise DpcrError("calibrate needs --data or --pairs")
+    margins, labels = np.concatenate(parts_margins), np.concatenate(parts_labels)
+    calibration = fit_platt(margins, labels) if method == "platt" else fit_temperature(margins, labels)
     before = calibration_figures(margins, labels, TemperatureCalibration())
     after = calibration_figures(margins, labels, calibration)
     scores = calibration.scores(margins)
     correct_accepted, threshold = metrics.accepted_at_false_accept_rate(scores, labels == 1, max_false_accept_rate)
     wrong = scores[labels != 1]
-    fitted_on = {"data": [str(Path(d).resolve()) for d in data], "split": "all", "merged_clouds": int(len(labels)),
-                 "correct": int((labels == 1).sum()), "wrong": int((labels != 1).sum()),
-                 "uncalibrated": before, "calibrated": after}
+    fitted_on = {"sources": sources, "samples": int(len(labels)), "correct": int((labels == 1).sum()),
+                 "wrong": int((labels != 1).sum()), "uncalibrated": before, "calibrated": after}
     payload["calibration"] = {**calibration.to_dict(), "fitted_on": fitted_on}
     payload["accept_threshold"] = float(threshold)
     payload["accept_threshold_fitted_on"] = {
         "max_false_accept_rate": float(max_false_accept_rate), "false_accept_rate": float((wrong >= threshold).mean()),
-        "correct_accepted": float(correct_accepted), "data": fitted_on["data"],
+        "correct_accepted": float(correct_accepted), "sources": sources,
         "rule": "the lowest calibrated score threshold (accepted = score >= threshold) at which at most "
-                "max_false_accept_rate of the wrong merged clouds of data are accepted"}
+                "max_false_accept_rate of the wrong samples (merged clouds, pooled hypotheses) are accepted"}
     write_payload(out, payload)
     return {"calibration": payload["calibration"], "accept_threshold": payload["accept_threshold"],
             "accept_threshold_fitted_on": payload["accept_threshold_fitted_on"]}
@@ -73,8 +130,16 @@ def calibrate(checkpoint: str, data: list[str], out: str, max_false_accept_rate:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m dpcr_ros.calibrate", description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", required=True, help="the decision model to calibrate")
-    parser.add_argument("--data", nargs="+", required=True,
+    parser.add_argument("--data", nargs="+", default=[],
                         help="dataset directories of labelled merged clouds from scenes the model never saw")
+    parser.add_argument("--pairs", nargs="+", default=[],
+                        help="pair folders (evaluate --pairs layout) the model never saw: their front-end "
+                             "hypotheses are scored and pooled")
+    parser.add_argument("--preset", choices=("indoor", "outdoor"), default="indoor",
+                        help="front end and criterion of --pairs")
+    parser.add_argument("--method", choices=("temperature", "platt"), default="temperature")
+    parser.add_argument("--max-kept", type=int, default=100, help="hypotheses scored per pair of --pairs")
+    parser.add_argument("--svc", action="store_true", help="SVC on for --pairs (off: as a node without viewpoints)")
     parser.add_argument("--out", required=True, help="the calibrated checkpoint to write (may be --checkpoint)")
     parser.add_argument("--max-false-accept-rate", type=float, default=0.01)
     parser.add_argument("--batch-size", type=int, default=16)
@@ -85,7 +150,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     try:
         stored = calibrate(args.checkpoint, args.data, args.out, args.max_false_accept_rate, args.batch_size,
-                           args.num_workers, args.device)
+                           args.num_workers, args.device, args.pairs, args.preset, args.method, args.max_kept,
+                           args.svc)
     except (CheckpointError, DatasetError, DpcrError, ValueError) as error:
         print(f"calibrate: error: {error}", file=sys.stderr)
         return 2

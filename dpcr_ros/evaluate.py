@@ -29,6 +29,7 @@ import torch
 from dpcr_ros.errors import CheckpointError, DatasetError, DpcrError
 from dpcr_ros.metrics import CALIBRATION_BINS
 from dpcr_ros.model import DecisionScorer, TemperatureCalibration, load_checkpoint
+from dpcr_ros.selection import choose
 
 THRESHOLD = 0.5  # the paper's decision threshold for Table 1 and the confusion matrix (Sec. 4.6)
 ACCEPT_THRESHOLDS = (0.5, 0.8, 0.9, 0.95, 0.98)  # rows of the accept-threshold table of a dataset report
@@ -83,7 +84,10 @@ def dataset_margins(model, config_payload: dict, data: list[str], split: str, ba
         train_config = config_payload.get("training_data", {}).get("train_config", {})
         _, indices = split_indices(dataset, float(train_config.get("validation_fraction", 0.2)),
                                    int(train_config.get("seed", 0)))
-    prepared = PreparedDataset(dataset, model.config.network, model.config.scale, TrainConfig(), training=False)
+    # as training's validation prepares them: the model's point budget and fit features applied
+    prepared = PreparedDataset(dataset, model.config.network, model.config.scale, TrainConfig(), training=False,
+                               budget=model.config.budget if model.config.budget.active else None,
+                               fit=model.config.fit)
     batches = [indices[s:s + batch_size].tolist() for s in range(0, len(indices), batch_size)]
     loader = torch.utils.data.DataLoader(prepared, batch_sampler=batches, collate_fn=collate,
                                          num_workers=num_workers, multiprocessing_context=worker_context(num_workers))
@@ -296,41 +300,16 @@ def load_pairs(path: str | os.PathLike, min_overlap: float = 0.0) -> list:
     manifest_path = path / "manifest.json" if path.is_dir() else path
     if manifest_path.name == "manifest.json" and manifest_path.is_file():
         manifest = json.loads(manifest_path.read_text())
-        if "pairs" in manifest and "clouds" in manifest:
-            root = manifest_path.parent
-            pairs = []
-            for entry in manifest["pairs"]:
-                recorded = entry.get("overlap_gt", {})  # at 5 cm (RGB-D) or 45 cm (LiDAR: real_lidar_validation)
-                overlap = float(recorded.get("5cm", recorded.get("45cm", np.nan)))
-                if (np.isnan(overlap) and min_overlap > 0) or overlap < min_overlap:
-                    continue
-                try:
-                    source = np.load(root / manifest["clouds"][entry["src"]]["file"], allow_pickle=False)
-                    target = np.load(root / manifest["clouds"][entry["tgt"]]["file"], allow_pickle=False)
-                except (KeyError, OSError, ValueError) as error:
-                    raise DatasetError(f"pair {entry.get('name')} of {manifest_path}: {error}") from error
-                viewpoints = [benchmarks.viewpoint_from_dict(entry[key]) if key in entry else None
-                              for key in ("source_viewpoint", "target_viewpoint")]
-                pairs.append(benchmarks.RegistrationPair(entry["name"], source, target,
-                                                         np.array(entry["T_src_to_tgt"], dtype=np.float64),
-                                                         overlap, *viewpoints, bool(entry.get("false_loop", False))))
-            return pairs
+        if "pairs" in manifest and "clouds" in manifest:  # the shared-samples layout: its pairs say false_loop
+            try:  # viewpoints only where a pair has its own: SVC runs on exact views, never on guesses
+                return list(benchmarks.SharedSamples(manifest_path.parent, min_overlap=min_overlap,
+                                                     group_viewpoints=False))
+            except (KeyError, OSError) as error:
+                raise DatasetError(f"pairs of {manifest_path}: {error}") from error
     pairs = list(benchmarks.load_pairs(path, min_overlap=min_overlap))
     for pair in pairs:  # layouts without a false_loop flag: a pair that does not overlap is a false loop closure
         pair.false_loop = bool(pair.overlap < FALSE_LOOP_MAX_OVERLAP)  # NaN (unknown) is not
     return pairs
-
-
-def _algorithm1(selection, threshold: float) -> int | None:
-    """Algorithm 1's choice from the scores of all kept hypotheses: the first kept one above ``threshold``, else the
-    best scored (paper Alg. 1; scoring all m and replaying the early stop gives the same choice)."""
-    kept = [int(i) for i in selection.kept_indices if np.isfinite(selection.scores[i])]
-    if not kept:
-        return None
-    for index in kept:
-        if selection.scores[index] > threshold:
-            return index
-    return max(kept, key=lambda i: selection.scores[i])
 
 
 class _Capturing:
@@ -390,6 +369,13 @@ def evaluate_pairs(decision: DecisionScorer, pairs: list, max_kept: int, use_svc
     names = ([scorer.name for scorer in scorers] + ([uncalibrated] if calibrated else [])
              + ([refined_name] if refined_name else []) + list(gate_names))
     results = {name: {"transforms": [], "seconds": [], "scores": [], "labels": [], "selected": []} for name in names}
+    accept_thresholds = {decision.name: float(decision.metadata.get("accept_threshold") or
+                                              VerifierConfig().accept_threshold)}
+    accept_thresholds.update({name: float("nan") for name in gate_names})  # the gates decide themselves
+    if calibrated:
+        accept_thresholds[uncalibrated] = VerifierConfig().accept_threshold
+    if refined_name is not None:
+        accept_thresholds[refined_name] = accept_thresholds[decision.name]
     hypotheses_per_pair, front_end_s = [], []
     from tqdm import tqdm
 
@@ -420,12 +406,13 @@ def evaluate_pairs(decision: DecisionScorer, pairs: list, max_kept: int, use_svc
             selections[uncalibrated] = (dataclasses.replace(selection, scores=scores), selections[decision.name][1])
         if refined_name is not None:
             _refine_choice(results[refined_name], verdict, capture, hypotheses, pair, refinement, criterion,
-                           selections[decision.name][1], config.use_svc, config.svc)
+                           selections[decision.name][1], config.use_svc, config.svc, accept_thresholds[decision.name])
         for name, gate in gate_names.items():
             _stack_gate(results[name], gate, capture, hypotheses, pair, criterion)
         for name, (selection, seconds) in selections.items():
-            chosen = (_algorithm1(selection, VerifierConfig.indoor().score_threshold) if name in decision_names
-                      else selection.index)
+            # the decision model's Algorithm 1 replayed, its early stop at its accept threshold (pipeline.py)
+            chosen = (choose(selection.scores, selection.kept_indices, accept_thresholds[name])
+                      if name in decision_names else selection.index)
             entry = results[name]
             entry["transforms"].append(None if chosen is None else hypotheses[chosen])
             entry["seconds"].append(seconds)
@@ -450,13 +437,7 @@ def evaluate_pairs(decision: DecisionScorer, pairs: list, max_kept: int, use_svc
               "sc2_first_rr": float(np.mean([len(hypotheses_per_pair[k]) > 0 and bool(criterion.labels(
                   hypotheses_per_pair[k][:1], pairs[k].transform_gt)[0]) for k in real])) if real else float("nan"),
               "front_end_s_per_pair": float(np.mean(front_end_s)), "scorers": {}}
-    accept_thresholds = {decision.name: float(decision.metadata.get("accept_threshold") or
-                                              VerifierConfig().accept_threshold)}
-    accept_thresholds.update({name: float("nan") for name in gate_names})  # the gates decide themselves
-    if calibrated:
-        accept_thresholds[uncalibrated] = VerifierConfig().accept_threshold
     if refined_name is not None:
-        accept_thresholds[refined_name] = accept_thresholds[decision.name]
         report["refinement"] = _refinement_counts(results[decision.name], results[refined_name], refinement)
     for name, entry in results.items():
         if name in accept_thresholds:
@@ -483,15 +464,14 @@ def evaluate_pairs(decision: DecisionScorer, pairs: list, max_kept: int, use_svc
 
 
 def _refine_choice(entry: dict, verdict, capture: _Capturing, hypotheses: np.ndarray, pair, refinement, criterion,
-                   scoring_s: float, use_svc: bool, svc_config) -> None:
+                   scoring_s: float, use_svc: bool, svc_config, accept_threshold: float) -> None:
     """The decision model's Algorithm 1 choice, refined and re-scored by its own pair scorer and published or not
     by the Verifier's policy (refinement.refine_and_check, SVC included when it runs), appended to ``entry``."""
-    from dpcr_ros.pipeline import VerifierConfig
     from dpcr_ros.refinement import refine_and_check
     from dpcr_ros.svc import SightViewConstraint
 
     began = time.perf_counter()
-    chosen = _algorithm1(verdict.selection, VerifierConfig.indoor().score_threshold)
+    chosen = choose(verdict.selection.scores, verdict.selection.kept_indices, accept_threshold)
     transform, score, published = None, float("nan"), False
     if chosen is not None:
         source, target = capture.clouds[:2]
@@ -577,7 +557,7 @@ def pairs_markdown(report: dict) -> str:
              f"(FPFH + SC2) {report['front_end_s_per_pair']:.2f} s per pair. Mean RE / TE over successful pairs.",
              f"RR over the {report['pairs'] - report.get('false_loops', 0)} overlapping pairs; the "
              f"{report.get('false_loops', 0)} false loops count only as all-wrong hypotheses in the pooled figures.",
-             "The decision model selects by Algorithm 1 (threshold 0.6); baselines take the best of all m; a "
+             "The decision model selects by Algorithm 1 (early stop at its accept threshold); baselines take the best of all m; a "
              "\"gate\" row is a SLAM stack's own check as the stack runs it (ICP from SC2's first hypothesis, that "
              "pose published, accepted by the stack's rule).", "",
              "| scorer | RR % | RE deg | TE cm | scoring s / pair | pooled ROC-AUC | accepted at 1 % false accepts |",

@@ -35,7 +35,8 @@ import dpcr_ros
 from dpcr_ros.clouds import validate_cloud
 from dpcr_ros.errors import CheckpointError, DpcrError, InvalidTransformError
 from dpcr_ros.kpconv import ops
-from dpcr_ros.kpconv.kpcnn import (KPCNN, KPCNNBatch, KPCNNConfig, PreparedCloud, budgeted_pyramids,
+from dpcr_ros.fit_features import FIT_FEATURE_NAMES, FitFeatures
+from dpcr_ros.kpconv.kpcnn import (KPCNN, KPCNNBatch, KPCNNConfig, PreparedCloud, budgeted_parts, budgeted_pyramids,
                                    cloud_pyramid, collate, collate_merged)
 from dpcr_ros.point_budget import PointBudget
 
@@ -53,23 +54,41 @@ class DecisionModelConfig:
     scale: float = 1.0                      # merged cloud multiplied by this before scoring (paper: 0.4 on ETH)
     input_features: tuple[str, ...] = INPUT_FEATURES
     budget: PointBudget = field(default_factory=PointBudget)  # what the merged cloud is limited to (point_budget.py)
+    fit: FitFeatures = field(default_factory=FitFeatures)     # the fit features' distances (fit_features.py)
 
     def __post_init__(self):
         if not self.scale > 0:
             raise ValueError(f"scale must be > 0, got {self.scale}")
-        if tuple(self.input_features) != INPUT_FEATURES:
-            raise ValueError(f"input features must be {INPUT_FEATURES}, got {self.input_features}")
+        expected = INPUT_FEATURES + (FIT_FEATURE_NAMES if self.fit.active else ())
+        if tuple(self.input_features) != expected:
+            raise ValueError(f"input features must be {expected}, got {self.input_features}")
+        if self.network.in_features != len(expected):
+            raise ValueError(f"the network takes {self.network.in_features} input features, the model gives "
+                             f"{len(expected)} ({', '.join(expected)})")
+
+    @classmethod
+    def with_fit(cls, network: KPCNNConfig, scale: float, budget: PointBudget, fit: FitFeatures
+                 ) -> "DecisionModelConfig":
+        """The config of a model with (or, ``fit`` inactive, without) the fit features, its network widened to
+        take them."""
+        names = INPUT_FEATURES + (FIT_FEATURE_NAMES if fit.active else ())
+        network = KPCNNConfig.from_dict({**network.to_dict(), "in_features": len(names)})
+        return cls(network=network, scale=scale, input_features=names, budget=budget, fit=fit)
 
     def to_dict(self) -> dict:
-        return {"network": self.network.to_dict(), "scale": float(self.scale),
-                "input_features": list(self.input_features), "point_budget": self.budget.to_dict()}
+        values = {"network": self.network.to_dict(), "scale": float(self.scale),
+                  "input_features": list(self.input_features), "point_budget": self.budget.to_dict()}
+        if self.fit.active:
+            values["fit_features"] = self.fit.to_dict()
+        return values
 
     @classmethod
     def from_dict(cls, values: dict) -> "DecisionModelConfig":
-        # checkpoints written before the point budget have none (an inactive budget)
+        # checkpoints written before the point budget have none (an inactive budget), before the fit features none
         return cls(network=KPCNNConfig.from_dict(dict(values["network"])), scale=float(values["scale"]),
                    input_features=tuple(values["input_features"]),
-                   budget=PointBudget.from_dict(values.get("point_budget")))
+                   budget=PointBudget.from_dict(values.get("point_budget")),
+                   fit=FitFeatures.from_dict(values.get("fit_features")))
 
 
 @dataclass(frozen=True)
@@ -112,6 +131,71 @@ class TemperatureCalibration:
         return cls(float(values["temperature"]))
 
 
+@dataclass(frozen=True)
+class PlattCalibration:
+    """Platt scaling of the logit margin (Platt 1999): Score = sigmoid(slope * margin + intercept), fitted by NLL.
+
+    Where a temperature cannot help (a prior shift: the model's scores all too low or too high on real scans), the
+    intercept can. Monotone for slope > 0: it changes no ranking, only what a score means and where 0.5 lies."""
+
+    slope: float = 1.0
+    intercept: float = 0.0
+
+    def __post_init__(self):
+        if not (np.isfinite(self.slope) and self.slope > 0 and np.isfinite(self.intercept)):
+            raise ValueError(f"Platt scaling needs a finite slope > 0 and a finite intercept, got {self}")
+
+    @property
+    def is_identity(self) -> bool:
+        return self.slope == 1.0 and self.intercept == 0.0
+
+    def scores(self, margins):
+        if isinstance(margins, torch.Tensor):
+            return torch.sigmoid(margins.double() * self.slope + self.intercept)
+        return 1.0 / (1.0 + np.exp(-(np.asarray(margins, dtype=np.float64) * self.slope + self.intercept)))
+
+    def margins(self, scores) -> np.ndarray:
+        """The logit margins behind calibrated ``scores`` (the inverse of ``scores``, scores clipped as for
+        TemperatureCalibration)."""
+        scores = np.clip(np.asarray(scores, dtype=np.float64), 1e-15, 1.0 - 1e-15)
+        return (np.log(scores / (1.0 - scores)) - self.intercept) / self.slope
+
+    def to_dict(self) -> dict:
+        return {"method": "platt", "slope": float(self.slope), "intercept": float(self.intercept)}
+
+
+def calibration_from_dict(values: dict):
+    """The calibration a checkpoint stores: ``method`` temperature or platt."""
+    if values.get("method") == "platt":
+        return PlattCalibration(float(values["slope"]), float(values["intercept"]))
+    return TemperatureCalibration.from_dict(values)
+
+
+def fit_platt(margins: np.ndarray, labels: np.ndarray) -> PlattCalibration:
+    """Slope and intercept minimising the NLL of ``labels`` (1 = correct) under sigmoid(slope * margin +
+    intercept), with Platt's smoothed targets (N+ + 1) / (N+ + 2) and 1 / (N- + 2) against over-confidence."""
+    from scipy.optimize import minimize
+
+    margins = np.asarray(margins, dtype=np.float64).reshape(-1)
+    labels = np.asarray(labels).reshape(-1) == 1
+    if margins.shape != labels.shape or margins.size == 0 or not np.all(np.isfinite(margins)):
+        raise ValueError("fit_platt needs finite margins, one per label")
+    if labels.all() or not labels.any():
+        raise ValueError("fit_platt needs both correct and wrong samples")
+    positives, negatives = labels.sum(), (~labels).sum()
+    targets = np.where(labels, (positives + 1.0) / (positives + 2.0), 1.0 / (negatives + 2.0))
+
+    def nll(parameters):
+        log_slope, intercept = parameters
+        z = margins * np.exp(log_slope) + intercept
+        # -[t log s(z) + (1 - t) log(1 - s(z))] = log(1 + e^z) - t z
+        return float(np.mean(np.logaddexp(0.0, z) - targets * z))
+
+    result = minimize(nll, x0=np.array([0.0, 0.0]), method="Nelder-Mead",
+                      options={"xatol": 1e-7, "fatol": 1e-10, "maxiter": 4000})
+    return PlattCalibration(float(np.exp(result.x[0])), float(result.x[1]))
+
+
 def temperature_nll(margins: np.ndarray, labels: np.ndarray, temperature: float) -> float:
     """Mean negative log-likelihood of ``labels`` (True / 1 = correct) under sigmoid(margin / temperature)."""
     margins = np.asarray(margins, dtype=np.float64).reshape(-1)
@@ -143,7 +227,8 @@ def class_targets(labels: torch.Tensor) -> torch.Tensor:
 class DecisionModel(nn.Module):
     """The KPCNN classifier of merged clouds plus its config."""
 
-    def __init__(self, config: DecisionModelConfig | None = None, calibration: TemperatureCalibration | None = None):
+    def __init__(self, config: DecisionModelConfig | None = None,
+                 calibration: TemperatureCalibration | PlattCalibration | None = None):
         super().__init__()
         self.config = config or DecisionModelConfig()
         self.network = KPCNN(self.config.network)
@@ -250,7 +335,7 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
     except (KeyError, TypeError, ValueError) as error:
         raise CheckpointError(f"checkpoint {path} has an invalid model config: {error}") from error
     try:
-        calibration = (TemperatureCalibration.from_dict(dict(payload["calibration"])) if "calibration" in payload
+        calibration = (calibration_from_dict(dict(payload["calibration"])) if "calibration" in payload
                        else TemperatureCalibration())
     except (KeyError, TypeError, ValueError) as error:
         raise CheckpointError(f"checkpoint {path} has an invalid calibration: {error}") from error
@@ -391,15 +476,27 @@ class MergedPairScorer(_BatchedPairScorer):
     The neighbours of a whole batch are searched at once (kpcnn.collate_merged), which measured faster on a 2-core CPU
     than DecisionPairScorer's reuse (benchmarks/bench_scoring.py), whose source grid lies in the source frame.
     With a point budget (the model's ``budget``) each hypothesis's merged cloud is limited by it, as in training;
-    the target's pyramid then depends on the hypothesis, its first level does not."""
+    the target's pyramid then depends on the hypothesis, its first level does not. With fit features (the model's
+    ``fit``) each point's distance to the other part is searched per hypothesis in trees built once per pair (the
+    target's in the target frame, the source's in the source frame)."""
 
     def __init__(self, model: DecisionModel, source: np.ndarray, target: np.ndarray, batch_size: int = 16,
                  device: str | torch.device = "cpu"):
+        from scipy.spatial import cKDTree
+
         self.model, self.batch_size, self.device = model, max(1, int(batch_size)), device
         self.source = validate_cloud(source, "source")
         self.target = validate_cloud(target, "target")
-        self.target_levels = cloud_pyramid(self._as_stored(self.target), model.config.network)
+        stored_target = self._as_stored(self.target)
+        self.target_levels = cloud_pyramid(stored_target, model.config.network)
         self.budget = model.config.budget if model.config.budget.active else None
+        self.fit = model.config.fit if model.config.fit.active else None
+        if self.fit is not None:
+            scale = model.config.scale
+            self.stored_target = stored_target
+            self.target_grid = ops.grid_subsample(stored_target, model.config.network.cell_m(0))
+            self.target_tree = cKDTree(stored_target)
+            self.source_tree = cKDTree(self.source * scale)  # source frame, model units
         self.timings = {"neighbours_s": 0.0, "network_s": 0.0}
 
     def _as_stored(self, points: np.ndarray) -> np.ndarray:
@@ -414,15 +511,30 @@ class MergedPairScorer(_BatchedPairScorer):
         return budgeted_pyramids(moved, None, self.model.config.network, self.budget,
                                  target_level0=self.target_levels[0])
 
+    def _fitted_parts(self, transform: np.ndarray) -> tuple[list[list[np.ndarray]], list[np.ndarray]]:
+        """The pyramids and first-level fit features of the moved source and of the target for one hypothesis."""
+        scale = self.model.config.scale
+        moved = self._as_stored(self.source @ transform[:3, :3].T + transform[:3, 3])
+        # the target's points in the source frame (model units): R^T (q - t s)
+        target_in_source = (self.stored_target - transform[:3, 3] * scale) @ transform[:3, :3]
+        source_values = self.fit.values(self.fit.distances(moved, self.target_tree))
+        target_values = self.fit.values(self.fit.distances(target_in_source, self.source_tree))
+        return budgeted_parts(moved, self.stored_target, self.model.config.network, self.budget, source_values,
+                              target_values, target_grid=self.target_grid)
+
     def prepare_batch(self, transforms: np.ndarray) -> KPCNNBatch:
+        if self.fit is not None:
+            parts = [self._fitted_parts(transform) for transform in transforms]
+            return collate_merged([p[0] for p in parts], [1, 0], self.model.config.network,
+                                  extras=[p[1] for p in parts])
         return collate_merged([self._parts(transform) for transform in transforms], [1, 0],
                               self.model.config.network)
 
 
 class DecisionScorer:
     """The decision model as a selection.Scorer: ``for_pair(source, target)`` -> MergedPairScorer (default, the
-    training path) or, with ``reuse_per_pair``, DecisionPairScorer (not for a model with a point budget, whose
-    merged clouds it cannot build: that model always scores through MergedPairScorer)."""
+    training path) or, with ``reuse_per_pair``, DecisionPairScorer (not for a model with a point budget or fit
+    features, whose merged clouds it cannot build: that model always scores through MergedPairScorer)."""
 
     name = "decision_kpcnn"
     needs_correspondences = False  # the model looks only at the merged cloud
@@ -437,7 +549,7 @@ class DecisionScorer:
     def for_pair(self, source: np.ndarray, target: np.ndarray, correspondences=None) -> DecisionPairScorer:
         """Per-pair precomputation; correspondences are not used (the model looks only at the merged cloud)."""
         del correspondences
-        if self.reuse_per_pair and not self.model.config.budget.active:
+        if self.reuse_per_pair and not self.model.config.budget.active and not self.model.config.fit.active:
             return DecisionPairScorer(self.model, source, target, self.batch_size, self.device)
         return MergedPairScorer(self.model, source, target, self.batch_size, self.device)
 

@@ -35,10 +35,18 @@ STAGES = ("downsample", "features", "matching", "sc2", "svc", "scoring", "refine
 class VerifierConfig:
     """Everything one verification needs; presets ``indoor()`` (3DMatch, 5 cm) and ``outdoor()`` (KITTI, 30 cm).
 
-    max_kept: the paper's m (hypotheses kept after SVC and scored). score_threshold: Algorithm 1's early stop (use
-    inf for the uncalibrated baseline scorers). accept_threshold: the one decision threshold of the decision version
-    (ALGORITHMS.md section 1): the published transform is accepted when its score >= it. device: SC2's torch device.
-    refinement: ICP from Algorithm 1's selection, re-scored by the same scorer (refinement.py).
+    max_kept: the paper's m (hypotheses kept after SVC and scored). accept_threshold: the one decision threshold of
+    the decision version: the published transform is accepted when its score >= it. score_threshold: Algorithm 1's
+    early stop, which is never below the accept threshold (``stop_threshold``; use inf for the uncalibrated
+    baseline scorers: score all m, take the best). device: SC2's torch device. refinement: ICP from Algorithm 1's
+    selection, re-scored by the same scorer (refinement.py).
+
+    Why the stop is tied to the accept threshold: the paper stops at the first score above 0.5-0.6 and returns it.
+    With an accept threshold above that, a stop below it returns a hypothesis that is then rejected, although a
+    later one might have passed (on real LiDAR pairs: 3 of 8 accepted with a 0.6 stop against a 0.722 accept, 6 of
+    8 with the stop at the accept). Stopping at the accept threshold makes every early stop an accept, and a walk
+    that finds no score above it returns the best scored hypothesis, which is then rejected only if no kept
+    hypothesis reached the threshold. The price is scoring further on pairs whose best score is between the two.
     """
 
     features: FeatureConfig = field(default_factory=FeatureConfig.indoor)
@@ -46,10 +54,16 @@ class VerifierConfig:
     svc: SVCConfig = field(default_factory=SVCConfig.indoor)
     use_svc: bool = True
     max_kept: int = 100
-    score_threshold: float = 0.6
+    score_threshold: float = 0.0     # raises the early stop above the accept threshold when set higher
     accept_threshold: float = 0.958  # shipped model: <= 1 % false accepts on held-out simulated scenes (MODEL_CARD.md)
     device: str = "cpu"
     refinement: RefinementConfig = field(default_factory=RefinementConfig.indoor)
+
+    @property
+    def stop_threshold(self) -> float:
+        """Algorithm 1's early stop: the first kept score above this ends the walk; never below the accept
+        threshold, so an early stop is always an accept (class docstring)."""
+        return max(float(self.score_threshold), float(self.accept_threshold))
 
     def __post_init__(self) -> None:
         if int(self.max_kept) < 1:
@@ -174,7 +188,7 @@ class Verifier:
                              timer, "svc")
         with timer("scoring"):
             pair_scorer = _Timed(self.scorer.for_pair(source, target, correspondences), timer, "scoring")
-        selection = select_hypothesis(hypotheses, pair_scorer, svc, config.max_kept, config.score_threshold,
+        selection = select_hypothesis(hypotheses, pair_scorer, svc, config.max_kept, config.stop_threshold,
                                       cancel=cancel)
         refinement = None
         if config.refinement.enabled and selection.transform is not None:

@@ -96,19 +96,32 @@ def apply_budget(source: np.ndarray, target: np.ndarray, budget: PointBudget,
     grid) limited by ``budget``; ``rng`` draws the random subset (None: the fixed scoring seed)."""
     if not budget.active:
         return source, target
+    source_kept, target_kept = budget_masks(source, target, budget, rng)
+    return np.asarray(source, np.float64)[source_kept], np.asarray(target, np.float64)[target_kept]
+
+
+def budget_masks(source: np.ndarray, target: np.ndarray, budget: PointBudget,
+                 rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Which points of each part (as for apply_budget) the budget keeps: two boolean masks."""
     source, target = np.asarray(source, np.float64), np.asarray(target, np.float64)
+    source_kept, target_kept = np.ones(len(source), bool), np.ones(len(target), bool)
+    if not budget.active:
+        return source_kept, target_kept
     if budget.radius_m:
-        source = source[np.einsum("ij,ij->i", source[:, :2], source[:, :2]) <= budget.radius_m ** 2]
-        target = target[np.einsum("ij,ij->i", target[:, :2], target[:, :2]) <= budget.radius_m ** 2]
-    if budget.meeting_cell_m and len(source) and len(target):
-        source_met = _near_other(source, target, budget.meeting_cell_m)
-        target_met = _near_other(target, source, budget.meeting_cell_m)
+        source_kept &= np.einsum("ij,ij->i", source[:, :2], source[:, :2]) <= budget.radius_m ** 2
+        target_kept &= np.einsum("ij,ij->i", target[:, :2], target[:, :2]) <= budget.radius_m ** 2
+    if budget.meeting_cell_m and source_kept.any() and target_kept.any():
+        source_met = _near_other(source[source_kept], target[target_kept], budget.meeting_cell_m)
+        target_met = _near_other(target[target_kept], source[source_kept], budget.meeting_cell_m)
         if source_met.sum() + target_met.sum() >= budget.min_points:
-            source, target = source[source_met], target[target_met]
-    total = len(source) + len(target)
+            source_kept[np.flatnonzero(source_kept)[~source_met]] = False
+            target_kept[np.flatnonzero(target_kept)[~target_met]] = False
+    total = int(source_kept.sum() + target_kept.sum())
     if budget.max_points and total > budget.max_points:
         rng = np.random.default_rng(SCORING_SEED) if rng is None else rng
         keep = np.zeros(total, bool)
         keep[rng.choice(total, budget.max_points, replace=False)] = True
-        source, target = source[keep[:len(source)]], target[keep[len(source):]]
-    return source, target
+        source_count = int(source_kept.sum())
+        source_kept[np.flatnonzero(source_kept)[~keep[:source_count]]] = False
+        target_kept[np.flatnonzero(target_kept)[~keep[source_count:]]] = False
+    return source_kept, target_kept

@@ -155,16 +155,26 @@ def select_hypothesis(hypotheses: np.ndarray, pair_scorer: PairScorer, svc=None,
         above = np.flatnonzero(batch_scores > score_threshold)
         if above.size:
             early_stopped = True
-            best = int(batch[above[0]])
             break
-    else:
-        finite = np.isfinite(scores)
-        best = int(np.flatnonzero(finite)[np.argmax(scores[finite])]) if finite.any() else None
+    best = choose(scores, np.asarray(kept, dtype=np.int64), score_threshold)
 
     return Selection(index=best, transform=None if best is None else hypotheses[best].copy(),
                      score=float("nan") if best is None else float(scores[best]), scores=scores,
                      drop_reasons=[str(reason) for reason in drop_reasons], early_stopped=early_stopped,
                      violation_ratios=violation_ratios, kept_indices=np.asarray(kept, dtype=np.int64))
+
+
+def choose(scores: np.ndarray, kept_indices: np.ndarray, score_threshold: float) -> int | None:
+    """Algorithm 1's pick from the scores of the kept hypotheses (NaN: not scored): the first kept one, in order,
+    whose score exceeds ``score_threshold``, else the best scored one; None when none has a finite score. Scoring
+    all m and choosing afterwards gives what the early stop gives (evaluate replays it so)."""
+    kept = [int(i) for i in kept_indices if np.isfinite(scores[i])]
+    if not kept:
+        return None
+    for index in kept:
+        if scores[index] > score_threshold:
+            return index
+    return max(kept, key=lambda i: scores[i])
 
 
 def raise_if_cancelled(cancel) -> None:

@@ -34,6 +34,7 @@ from dpcr_ros.data.shards import MergedCloudDataset
 from dpcr_ros.errors import CheckpointError, DatasetError
 from dpcr_ros.kpconv import ops
 from dpcr_ros.kpconv.kpcnn import KPCNNConfig, PreparedCloud, collate, prepare_tagged
+from dpcr_ros.fit_features import FitFeatures
 from dpcr_ros.point_budget import PointBudget
 from dpcr_ros.metrics import roc_auc
 from dpcr_ros.model import DecisionModel, DecisionModelConfig, class_targets, read_checkpoint, save_checkpoint
@@ -172,9 +173,10 @@ class PreparedDataset(torch.utils.data.Dataset):
     """Merged clouds -> network inputs (scaled, augmented when training); runs in DataLoader workers."""
 
     def __init__(self, dataset: MergedCloudDataset, network: KPCNNConfig, scale: float, config: TrainConfig,
-                 training: bool, budget: PointBudget | None = None):
+                 training: bool, budget: PointBudget | None = None, fit: FitFeatures | None = None):
         self.dataset, self.network, self.scale, self.config, self.training = dataset, network, scale, config, training
         self.budget = budget
+        self.fit = fit if fit is not None and fit.active else None
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -183,12 +185,37 @@ class PreparedDataset(torch.utils.data.Dataset):
     def __getitem__(self, index: int) -> PreparedCloud:
         sample = self.dataset[index]
         points = np.asarray(sample.points, dtype=np.float64) * self.scale
+        # the fit features of the merged cloud as stored (as scoring sees it), before the augmentation's jitter
+        values = None if self.fit is None else self.fit.of_merged(points, sample.tags)
         rng = None  # validation: the point budget's subset drawn as at scoring time
         if self.training:
             # a pure function of (seed, epoch, sample): resumed runs see the same augmentation
             rng = np.random.default_rng([self.config.seed, self.epoch, index])
             points = augment(points, self.config, rng)
-        return prepare_tagged(points, sample.tags, self.network, label=sample.label, budget=self.budget, rng=rng)
+        return prepare_tagged(points, sample.tags, self.network, label=sample.label, budget=self.budget, rng=rng,
+                              values=values)
+
+
+def widened_state(start: dict, fresh: dict) -> dict:
+    """The weights of ``start`` for a model whose first convolution takes more input features: a tensor whose
+    input-feature axis grew gets the new rows as zeros (so the widened model first gives the start's outputs);
+    every other tensor must match."""
+    state = {}
+    for key, value in fresh.items():
+        stored = start.get(key)
+        if stored is None:
+            raise CheckpointError(f"init_from: the start checkpoint lacks {key}")
+        if tuple(stored.shape) == tuple(value.shape):
+            state[key] = stored
+            continue
+        grown = [axis for axis in range(value.dim()) if stored.shape[axis] != value.shape[axis]]
+        if (len(grown) != 1 or stored.dim() != value.dim()
+                or stored.shape[grown[0]] > value.shape[grown[0]]):
+            raise CheckpointError(f"init_from: {key} has shape {tuple(stored.shape)}, the model {tuple(value.shape)}")
+        widened = torch.zeros_like(value)
+        widened.narrow(grown[0], 0, stored.shape[grown[0]]).copy_(stored)
+        state[key] = widened
+    return state
 
 
 def worker_context(num_workers: int) -> str | None:
@@ -329,22 +356,29 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
     elif config.init_from:
         start = read_checkpoint(config.init_from)  # CheckpointError names the file and what is wrong
         model_config = DecisionModelConfig.from_dict(start["config"])
+        fit = FitFeatures.from_dict(config.model.get("fit_features"))
+        if fit.active and not model_config.fit.active:  # the start's network, widened to take the fit features
+            model_config = DecisionModelConfig.with_fit(model_config.network, model_config.scale, model_config.budget,
+                                                        fit)
         if rank == 0:
             caps = list(model_config.network.neighbour_caps)
             print(f"train: fine-tuning {config.init_from}: its network, caps {caps} and scale {model_config.scale} "
-                  "(the config's model settings are not used)", file=sys.stderr)
+                  f"(the config's model settings are not used{', but its fit features are' if fit.active else ''})",
+                  file=sys.stderr)
     else:
-        network = KPCNNConfig.from_dict({k: v for k, v in config.model.items() if k not in ("scale", "point_budget")}
+        network = KPCNNConfig.from_dict({k: v for k, v in config.model.items()
+                                         if k not in ("scale", "point_budget", "fit_features")}
                                         | {"neighbour_caps": [40] * len(config.model["widths"])})
         scale = float(config.model.get("scale", 1.0))
         budget = PointBudget.from_dict(config.model.get("point_budget"))
         network = KPCNNConfig.from_dict({**network.to_dict(), "neighbour_caps": list(
             calibrate_caps(dataset, train_indices, network, scale, config, budget))})
-        model_config = DecisionModelConfig(network=network, scale=scale, budget=budget)
+        model_config = DecisionModelConfig.with_fit(network, scale, budget,
+                                                    FitFeatures.from_dict(config.model.get("fit_features")))
     torch.manual_seed(config.seed)
     model = DecisionModel(model_config)
     if start is not None:
-        model.load_state_dict(start["state_dict"])
+        model.load_state_dict(widened_state(start["state_dict"], model.state_dict()))
     model = model.to(device)
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     steps_per_epoch = len(epoch_batches(train_indices, labels, config, 0, rank, world))
@@ -372,9 +406,9 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
                      if config.balance == "weighted_loss" else None)
     budget = model_config.budget if model_config.budget.active else None
     training_set = PreparedDataset(dataset, model_config.network, model_config.scale, config, training=True,
-                                   budget=budget)
+                                   budget=budget, fit=model_config.fit)
     validation_set = PreparedDataset(dataset, model_config.network, model_config.scale, config, training=False,
-                                     budget=budget)
+                                     budget=budget, fit=model_config.fit)
     validation_batches = [validation_indices[s:s + config.batch_size].tolist()
                           for s in range(0, len(validation_indices), config.batch_size)][rank::world]
     loader_options = {"collate_fn": collate, "num_workers": config.num_workers, "persistent_workers": False,

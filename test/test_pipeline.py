@@ -102,3 +102,55 @@ def test_icp_scorer_verdict_keeps_hypothesis_as_selection_and_publishes_refineme
     np.testing.assert_array_equal(verdict.transform, verdict.refinement.transform)
     assert transform_errors(verdict.transform, pair.transform_gt)[0] < transform_errors(
         near_gt, pair.transform_gt)[0]
+
+
+class _Table:
+    """A scorer that scores hypothesis i (told apart by its x translation, 100 m steps) with table[i]."""
+
+    name = "table"
+
+    def __init__(self, table):
+        self.table = np.asarray(table, dtype=np.float64)
+
+    def for_pair(self, source, target, correspondences=None):
+        return self
+
+    def score(self, hypotheses):
+        return self.table[np.rint(hypotheses[:, 0, 3] / 100.0).astype(int)]
+
+
+def test_the_early_stop_never_returns_a_score_the_accept_threshold_then_rejects(pair):
+    # SC2's order: a near miss scoring between the paper's 0.6 stop and the accept threshold comes first
+    hypotheses = np.stack([make_transform(np.eye(3), [100.0 * k, 0.0, 0.0]) for k in range(3)])
+    config = _config(score_threshold=0.6, accept_threshold=0.8, use_svc=False,
+                     refinement=RefinementConfig(enabled=False))
+    assert config.stop_threshold == 0.8  # a stop below the accept threshold is raised to it
+    verdict = Verifier(config, _Table([0.7, 0.9, 0.95])).verify(pair.source, pair.target, hypotheses)
+    assert verdict.selection.index == 1 and verdict.selection.early_stopped and verdict.accepted
+    verdict = Verifier(config, _Table([0.7, 0.75, 0.6])).verify(pair.source, pair.target, hypotheses)
+    assert verdict.selection.index == 1 and not verdict.selection.early_stopped and not verdict.accepted
+
+
+def test_on_data_an_early_stop_is_an_accept_and_a_rejection_means_no_kept_score_reached_it(pair):
+    """The shipped model on a simulated pair: SC2's hypotheses and the ground truth perturbed around the label
+    boundary, in a fixed shuffled order, walked with the default stop at the accept threshold and with every
+    hypothesis scored."""
+    from dpcr_ros.model import load_decision_model
+
+    scorer = load_decision_model()
+    rng = np.random.default_rng(3)
+    hypotheses = np.stack([perturb_transform(pair.transform_gt, rng.uniform(0, 30), rng.uniform(0, 0.6), rng)
+                           for _ in range(24)])
+    for accept in (0.5, 0.8, 0.958):
+        config = _config(score_threshold=0.0, accept_threshold=accept, use_svc=False, max_kept=24,
+                         refinement=RefinementConfig(enabled=False))
+        verdict = Verifier(config, scorer).verify(pair.source, pair.target, hypotheses)
+        every = Verifier(_config(score_threshold=np.inf, accept_threshold=accept, use_svc=False, max_kept=24,
+                                 refinement=RefinementConfig(enabled=False)), scorer).verify(
+            pair.source, pair.target, hypotheses)
+        reachable = bool(np.nanmax(every.selection.scores) >= accept)
+        assert verdict.accepted == reachable
+        if verdict.selection.early_stopped:
+            assert verdict.accepted
+        else:  # nothing above the stop: the walk scored all m and returned the best
+            assert verdict.selection.index == every.selection.index

@@ -30,7 +30,8 @@ from torch import nn
 
 from dpcr_ros.kpconv import ops
 from dpcr_ros.kpconv.layers import ResnetBottleneckBlock, SimpleBlock, UnaryBlock, global_average
-from dpcr_ros.point_budget import PointBudget, apply_budget
+from dpcr_ros.fit_features import cell_means
+from dpcr_ros.point_budget import PointBudget, apply_budget, budget_masks
 
 
 @dataclass(frozen=True)
@@ -43,7 +44,7 @@ class KPCNNConfig:
     head_width: int = 256                # paper: 1024
     conv_radius_cells: float = 2.5
     kernel_extent_cells: float = 1.2
-    in_features: int = 2                 # [1, tag]
+    in_features: int = 2                 # [1, tag], and the fit features when the model has them (4)
     num_classes: int = 2                 # (v_t, v_f)
     bn_momentum: float = 0.05
     # neighbour caps per level (conv lists; pooling lists into the level use the same cap); calibrate on data
@@ -109,6 +110,7 @@ class PreparedCloud:
     pools: list[np.ndarray]        # per level l < L-1, int64 (n_{l+1}, H) into level l
     tags: np.ndarray               # uint8 (n_0,), 1 = source, 0 = target
     label: int = -1
+    extra: np.ndarray | None = None  # float32 (n_0, F): input features after [1, tag] (fit_features), or None
 
     @property
     def sizes(self) -> list[int]:
@@ -116,8 +118,9 @@ class PreparedCloud:
 
 
 def prepare_merged(part_pyramids: list[list[np.ndarray]], part_tags: list[int], config: KPCNNConfig,
-                   label: int = -1) -> PreparedCloud:
+                   label: int = -1, extras: list[np.ndarray] | None = None) -> PreparedCloud:
     """Inputs of one merged cloud from its parts' pyramids: union per level, one neighbour search per level.
+    ``extras``: per part, its first level's further input features (fit_features), or None.
 
     This is the direct path (training, and the reference the fast per-pair path of model.py must equal).
     """
@@ -131,7 +134,8 @@ def prepare_merged(part_pyramids: list[list[np.ndarray]], part_tags: list[int], 
         if level + 1 < config.num_levels:
             pools.append(ops.trim_missing_columns(index.query_indices(points[level + 1], cap)))
     tags = np.concatenate([np.full(len(pyramid[0]), tag, np.uint8) for pyramid, tag in zip(part_pyramids, part_tags)])
-    return PreparedCloud([p.astype(np.float32) for p in points], neighbours, pools, tags, label)
+    extra = None if extras is None else np.concatenate(extras).astype(np.float32)
+    return PreparedCloud([p.astype(np.float32) for p in points], neighbours, pools, tags, label, extra)
 
 
 def budgeted_pyramids(source: np.ndarray, target: np.ndarray, config: KPCNNConfig, budget: PointBudget | None,
@@ -149,15 +153,42 @@ def budgeted_pyramids(source: np.ndarray, target: np.ndarray, config: KPCNNConfi
     return [cloud_pyramid(part, config) for part in parts]  # level 0 is already on the grid: it stays as it is
 
 
+def budgeted_parts(source: np.ndarray, target: np.ndarray, config: KPCNNConfig, budget: PointBudget | None,
+                   source_values: np.ndarray, target_values: np.ndarray, rng: np.random.Generator | None = None,
+                   target_grid: tuple[np.ndarray, np.ndarray] | None = None
+                   ) -> tuple[list[list[np.ndarray]], list[np.ndarray]]:
+    """Like budgeted_pyramids, with per-point further input features (``*_values``, (N, F), fit_features): each
+    first-level cell carries the mean of its points' values, and the budget keeps the values of the cells it keeps.
+    ``target_grid``: the target's (first level, cell of each point) when already known. Returns (pyramids,
+    first-level values per part)."""
+    cell = config.cell_m(0)
+    source_level0, source_inverse = ops.grid_subsample(source, cell)
+    target_level0, target_inverse = target_grid if target_grid is not None else ops.grid_subsample(target, cell)
+    parts = [source_level0, target_level0]
+    extras = [cell_means(source_inverse, len(source_level0), source_values),
+              cell_means(target_inverse, len(target_level0), target_values)]
+    if budget is not None and budget.active:
+        masks = budget_masks(source_level0, target_level0, budget, rng)
+        parts, extras = [p[m] for p, m in zip(parts, masks)], [e[m] for e, m in zip(extras, masks)]
+    return [cloud_pyramid(part, config) for part in parts], extras
+
+
 def prepare_tagged(points: np.ndarray, tags: np.ndarray, config: KPCNNConfig, label: int = -1,
-                   budget: PointBudget | None = None, rng: np.random.Generator | None = None) -> PreparedCloud:
+                   budget: PointBudget | None = None, rng: np.random.Generator | None = None,
+                   values: np.ndarray | None = None) -> PreparedCloud:
     """Inputs of a stored merged cloud (points + tags, as in a dataset shard): split by tag, limit the parts by
-    ``budget`` (None: no limit; ``rng`` draws its random subset), subsample each part."""
+    ``budget`` (None: no limit; ``rng`` draws its random subset), subsample each part. ``values``: per point, the
+    further input features (fit_features.FitFeatures.of_merged), or None for [1, tag] alone."""
     points = np.asarray(points, dtype=np.float64)
     tags = np.asarray(tags)
     part_tags = [1, 0]  # source first, as in model.py's fast path
-    pyramids = budgeted_pyramids(points[tags == 1], points[tags == 0], config, budget, rng)
-    return prepare_merged(pyramids, part_tags, config, label)
+    if values is None:
+        pyramids = budgeted_pyramids(points[tags == 1], points[tags == 0], config, budget, rng)
+        return prepare_merged(pyramids, part_tags, config, label)
+    values = np.asarray(values, np.float32)
+    pyramids, extras = budgeted_parts(points[tags == 1], points[tags == 0], config, budget, values[tags == 1],
+                                      values[tags == 0], rng)
+    return prepare_merged(pyramids, part_tags, config, label, extras)
 
 
 @dataclass
@@ -180,9 +211,13 @@ class KPCNNBatch:
         return len(self.labels)
 
 
-def input_features(tags: torch.Tensor) -> torch.Tensor:
-    """The network's input features [1, tag] per point (paper Sec. 4) from float tags (1 = source)."""
-    return torch.stack([torch.ones_like(tags), tags], dim=1)
+def input_features(tags: torch.Tensor, extra: np.ndarray | None = None) -> torch.Tensor:
+    """The network's input features [1, tag] per point (paper Sec. 4) from float tags (1 = source), followed by
+    ``extra`` (N, F) when the model has further ones (fit_features)."""
+    features = torch.stack([torch.ones_like(tags), tags], dim=1)
+    if extra is None:
+        return features
+    return torch.cat([features, torch.from_numpy(np.ascontiguousarray(extra, dtype=np.float32))], dim=1)
 
 
 def collate(clouds: list[PreparedCloud]) -> KPCNNBatch:
@@ -201,17 +236,19 @@ def collate(clouds: list[PreparedCloud]) -> KPCNNBatch:
                                                                [s[level + 1] for s in sizes], level_sizes)))
     tags = torch.from_numpy(np.concatenate([c.tags for c in clouds]).astype(np.float32))
     labels = torch.tensor([c.label for c in clouds], dtype=torch.int64)
-    return KPCNNBatch(points, neighbours, pools, lengths, input_features(tags), labels)
+    extra = None if clouds[0].extra is None else np.concatenate([c.extra for c in clouds])
+    return KPCNNBatch(points, neighbours, pools, lengths, input_features(tags, extra), labels)
 
 
 def collate_merged(clouds: list[list[list[np.ndarray]]], part_tags: list[int], config: KPCNNConfig,
-                   labels: list[int] | None = None) -> KPCNNBatch:
+                   labels: list[int] | None = None, extras: list[list[np.ndarray]] | None = None) -> KPCNNBatch:
     """The batch of several merged clouds straight from their parts' pyramids (``clouds[b][part][level]``):
     equal to ``collate([prepare_merged(parts, part_tags, config) for parts in clouds])``, with one neighbour index
     and one search per level for the whole batch instead of one per cloud.
 
     For the search only, every cloud is moved along x to its own stretch of space, farther from the others than
     any radius, so no list reaches into another cloud; the network gets the points where they are.
+    ``extras[b][part]``: that part's first-level further input features (fit_features), or None.
     """
     num_levels = config.num_levels
     unions = [[np.concatenate([parts[i][level] for i in range(len(parts))]) for level in range(num_levels)]
@@ -238,7 +275,8 @@ def collate_merged(clouds: list[list[list[np.ndarray]]], part_tags: list[int], c
                                                             for i, tag in enumerate(part_tags)])
                                             for parts in clouds]))
     labels = torch.tensor(labels if labels is not None else [-1] * len(clouds), dtype=torch.int64)
-    return KPCNNBatch(points, neighbours, pools, lengths, input_features(tags), labels)
+    extra = None if extras is None else np.concatenate([np.concatenate(parts) for parts in extras])
+    return KPCNNBatch(points, neighbours, pools, lengths, input_features(tags, extra), labels)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -290,4 +328,4 @@ def count_parameters(module: nn.Module) -> int:
 
 
 __all__ = ["KPCNNConfig", "KPCNN", "KPCNNBatch", "PreparedCloud", "cloud_pyramid", "prepare_merged",
-           "prepare_tagged", "budgeted_pyramids", "collate", "collate_merged", "count_parameters"]
+           "prepare_tagged", "budgeted_pyramids", "budgeted_parts", "collate", "collate_merged", "count_parameters"]

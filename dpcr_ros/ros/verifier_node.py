@@ -99,8 +99,9 @@ _PARAMETERS: dict[str, tuple[Any, str, Any, bool]] = {
                "warning when absent)", None, True),
     "max_kept": (0, "Algorithm 1's m: hypotheses kept after SVC and scored; 0 = the preset's (100)",
                  _int_range(0, 10000), False),
-    "score_threshold": (0.6, "Algorithm 1's early stop for the decision model (probability); baselines always "
-                        "score all m", _float_range(0.0, 1.0), False),
+    "score_threshold": (0.0, "Algorithm 1's early stop for the decision model (probability), never below the "
+                        "accept threshold, so that an early stop is always an accept; 0 = at the accept threshold; "
+                        "baselines always score all m", _float_range(0.0, 1.0), False),
     "accept_threshold": (0.0, "A pair is accepted when the selected score >= this: a probability for the decision "
                          "model; the baseline's own units otherwise (inlier count, ICP fitness, -chamfer m, -LIO-SAM "
                          "fitness m^2, KISS-SLAM overlap); 0 = the scorer's own: the model checkpoint's "
