@@ -286,3 +286,35 @@ def test_evaluate_writes_table1_report_plots_and_registration_table(tmp_path, rn
     assert set(registration["scorers"]) == {"decision_kpcnn", "inlier_count", "icp_fitness", "chamfer"}
     assert 0.0 <= registration["top_m_rr"] <= 1.0
     assert "| decision_kpcnn |" in (out / "report.md").read_text()
+
+
+def test_a_model_with_fit_features_trains_resumes_and_describes_its_inputs(tmp_path, rng):
+    data = write_tiny_dataset(tmp_path / "data", rng, pairs=10)
+    model = json.dumps({**TINY_MODEL, "fit_features": {"near_m": 0.02, "far_m": 0.3}})
+    config = tiny_config(data, tmp_path / "fit", model=model, epochs=3)
+    run(config, progress=False)
+    best = read_checkpoint(tmp_path / "fit" / "best.pt")
+    assert best["input_features"] == ["one", "tag", "fit_near", "fit_far"]
+    assert best["config"]["fit_features"] == {"near_m": 0.02, "far_m": 0.3}
+    # the wrong clouds are views shifted 0.6-1.2 m: beyond far_m, nothing of the other part is near them
+    assert best["validation_metrics"]["roc_auc"] == 1.0
+
+
+def test_fine_tuning_with_fit_features_widens_the_start_with_zero_weights_for_the_new_inputs(tmp_path, rng):
+    data = write_tiny_dataset(tmp_path / "data", rng)
+    run(tiny_config(data, tmp_path / "first"), progress=False)
+    model = json.dumps({**TINY_MODEL, "fit_features": {"near_m": 0.02, "far_m": 0.3}})
+    run(tiny_config(data, tmp_path / "tuned", epochs=1, learning_rate=0.0, weight_decay=0.0, model=model,
+                    init_from=tmp_path / "first" / "last.pt"), progress=False)
+    first = read_checkpoint(tmp_path / "first" / "last.pt")["state_dict"]
+    tuned = read_checkpoint(tmp_path / "tuned" / "last.pt")
+    assert tuned["input_features"] == ["one", "tag", "fit_near", "fit_far"]
+    for key, value in first.items():
+        if "running_" in key or "num_batches" in key:  # batch-norm statistics still follow the data
+            continue
+        widened = tuned["state_dict"][key]
+        if widened.shape == value.shape:
+            assert torch.equal(widened, value), key
+        else:  # the first convolution (kernel points, inputs, outputs): the start's rows, then zeros
+            assert key == "network.simple.conv.weights" and widened.shape[1] == 4 and value.shape[1] == 2
+            assert torch.equal(widened[:, :2], value) and not widened[:, 2:].any()
