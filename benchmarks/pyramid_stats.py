@@ -189,7 +189,7 @@ def plot(sets: dict[str, dict], preset: dict, path: Path) -> None:
     axis.set_title("first-level cells per m of range")
     axis.legend()
     axis = axes.flat[5]
-    axis.boxplot([_flat(values["fpfh_inlier_ratio"]) for values in sets.values()], labels=list(sets))
+    axis.boxplot([_flat(values["fpfh_inlier_ratio"]) for values in sets.values()], tick_labels=list(sets))
     axis.set_title("FPFH inlier ratio of the pairs")
     figure.tight_layout()
     figure.savefig(path, dpi=100)
