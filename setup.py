@@ -18,8 +18,12 @@ setup(
         ("share/" + package_name + "/config", glob("config/*")),
         ("share/" + package_name + "/launch", glob("launch/*.py")),
     ],
-    install_requires=["setuptools", "numpy", "scipy", "pyyaml", "tqdm", "matplotlib", "open3d", "torch", "rosbags"],
-    extras_require={"test": ["pytest"], "slam": ["kiss-slam==0.0.2", "evo==1.38.1"]},
+    # what the node and the library import; the offline tools' own needs are extras (requirements-dev.txt has all)
+    install_requires=["setuptools", "numpy", "scipy", "open3d", "torch"],
+    extras_require={"train": ["pyyaml", "tqdm", "matplotlib"],  # train, build_dataset, evaluate, calibrate, plots
+                    "bags": ["rosbags"],                        # bag_replay, bag_record, demo
+                    "slam": ["kiss-slam==0.0.2", "evo==1.38.1"],  # the KISS-SLAM gate and its benchmark
+                    "test": ["pytest"]},
     zip_safe=False,
     maintainer="dpcr_ros developers",
     maintainer_email="dpcr_ros@example.org",

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Installs what dpcr_ros needs on a fresh Debian machine: Debian's libusb-1.0-0 (open3d loads it) and a virtual
-# environment in .venv with the pinned Python packages of requirements.txt, plus dpcr_ros itself (editable).
+# environment in .venv with the pinned Python packages of requirements-dev.txt (the runtime of requirements.txt, the
+# extras and the test tools), plus dpcr_ros itself (editable).
 # Idempotent: a second run with unchanged requirements does nothing. Source it (it activates the venv) or run it.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -14,12 +15,12 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
   $sudo_cmd apt-get update -qq && $sudo_cmd apt-get install -y -qq libusb-1.0-0 >/dev/null
 fi
 
-stamp="$venv/.dpcr_ros-$(cat "$root/requirements.txt" "$root/setup.py" | sha1sum | cut -c1-12)"
+stamp="$venv/.dpcr_ros-$(cat "$root/requirements.txt" "$root/requirements-dev.txt" "$root/setup.py" | sha1sum | cut -c1-12)"
 if [ ! -f "$stamp" ]; then
-  echo "[bootstrap] creating $venv with the pinned packages of requirements.txt (first run: a few minutes)"
+  echo "[bootstrap] creating $venv with the pinned packages of requirements-dev.txt (first run: a few minutes)"
   [ -x "$venv/bin/python" ] || "$python" -m venv "$venv"
   "$venv/bin/python" -m pip install -q --upgrade pip 'setuptools<80' wheel
-  "$venv/bin/python" -m pip install -q -r "$root/requirements.txt"
+  "$venv/bin/python" -m pip install -q -r "$root/requirements-dev.txt"
   "$venv/bin/python" -m pip install -q --no-deps --no-build-isolation -e "$root"
   rm -f "$venv"/.dpcr_ros-*
   touch "$stamp"

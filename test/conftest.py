@@ -12,9 +12,13 @@ _SHARED_DATA = Path(os.environ.get("DPCR_SHARED_DATA", Path(__file__).resolve().
 
 @pytest.fixture
 def shared_data() -> Path:
-    """Path of ../shared/data with its manifest; skips the test when the folder is not beside the checkout."""
+    """Path of ../shared/data with its manifest; skips the test when the folder is not beside the checkout, or
+    fails it when DPCR_REQUIRE_SHARED_DATA=1 (CI, which must see the real scans: .ci/run sets it)."""
     if not (_SHARED_DATA / "manifest.json").is_file():
-        pytest.skip(f"real scans not found at {_SHARED_DATA} (they live beside the checkout, not in it)")
+        message = f"real scans not found at {_SHARED_DATA} (they live beside the checkout, not in it)"
+        if os.environ.get("DPCR_REQUIRE_SHARED_DATA") == "1":
+            pytest.fail(message + "; DPCR_REQUIRE_SHARED_DATA=1 asks for them")
+        pytest.skip(message)
     return _SHARED_DATA
 
 
