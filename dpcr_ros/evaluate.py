@@ -342,25 +342,20 @@ def evaluate_pairs(decision: DecisionScorer, pairs: list, max_kept: int, use_svc
     scorers ranking the m hypotheses, and as the stacks run them ("... gate" rows): ICP from the front end's first
     hypothesis, the refined pose published, accepted by the stack's own rule. As scorers they rank only the first
     GATE_RANKED hypotheses SVC keeps (their ICP makes them slow)."""
-    from dpcr_ros import metrics
-    from dpcr_ros.pipeline import Verifier, VerifierConfig
-    from dpcr_ros.selection import (ChamferScorer, ICPFitnessScorer, InlierCountScorer, KissSlamOverlapScorer,
-                                    LioSamFitnessScorer, select_hypothesis)
+    from dpcr_ros import metrics, presets
+    from dpcr_ros.pipeline import Verifier
+    from dpcr_ros.selection import select_hypothesis
     from dpcr_ros.svc import SightViewConstraint
 
-    base = VerifierConfig.outdoor() if preset == "outdoor" else VerifierConfig.indoor()
-    config = dataclasses.replace(base, max_kept=max_kept, use_svc=use_svc, device=device,
-                                 score_threshold=float("inf"),  # score all m; Algorithm 1 replayed below
-                                 refinement=dataclasses.replace(base.refinement, enabled=False))
+    config = dataclasses.replace(presets.verifier_config(preset, max_kept=max_kept, device=device, use_svc=use_svc,
+                                                         refinement={"enabled": False}),
+                                 score_threshold=float("inf"))  # score all m; Algorithm 1 replayed below
     refined_name = f"{decision.name} + refinement" if refinement is not None else None
-    if preset == "outdoor":
-        gates = [LioSamFitnessScorer(), KissSlamOverlapScorer()]
-        scorers = [decision, InlierCountScorer(config.sc2.inlier_threshold), *gates]
-        criterion = metrics.RegistrationCriterion.kitti()
-    else:
-        gates = []
-        scorers = [decision, InlierCountScorer(), ICPFitnessScorer(), ChamferScorer()]
-        criterion = metrics.RegistrationCriterion()
+    baselines = ("inlier_count", "lio_sam_fitness", "kiss_slam_overlap") if preset == "outdoor" else \
+        ("inlier_count", "icp_fitness", "chamfer")
+    scorers = [decision] + [presets.make_scorer(name, config, preset) for name in baselines]
+    gates = [scorer for scorer in scorers if getattr(scorer, "accept_threshold", None) is not None]
+    criterion = metrics.RegistrationCriterion.kitti() if preset == "outdoor" else metrics.RegistrationCriterion()
     gate_names = {f"{gate.name} gate": gate for gate in gates}
     # a calibrated model is also reported as it was before calibration, from the same scores (no second scoring)
     calibrated = not decision.model.calibration.is_identity
@@ -369,11 +364,10 @@ def evaluate_pairs(decision: DecisionScorer, pairs: list, max_kept: int, use_svc
     names = ([scorer.name for scorer in scorers] + ([uncalibrated] if calibrated else [])
              + ([refined_name] if refined_name else []) + list(gate_names))
     results = {name: {"transforms": [], "seconds": [], "scores": [], "labels": [], "selected": []} for name in names}
-    accept_thresholds = {decision.name: float(decision.metadata.get("accept_threshold") or
-                                              VerifierConfig().accept_threshold)}
+    accept_thresholds = {decision.name: presets.own_accept_threshold(decision)}
     accept_thresholds.update({name: float("nan") for name in gate_names})  # the gates decide themselves
     if calibrated:
-        accept_thresholds[uncalibrated] = VerifierConfig().accept_threshold
+        accept_thresholds[uncalibrated] = presets.UNCALIBRATED_ACCEPT_THRESHOLD
     if refined_name is not None:
         accept_thresholds[refined_name] = accept_thresholds[decision.name]
     hypotheses_per_pair, front_end_s = [], []

@@ -29,6 +29,9 @@ from dpcr_ros.selection import (DROPPED_BY_SVC, INVALID, SCORED, Scorer, Selecti
 from dpcr_ros.svc import SightViewConstraint, SVCConfig, Viewpoint
 
 STAGES = ("downsample", "features", "matching", "sc2", "svc", "scoring", "refine", "total")
+# the accept threshold of a decision checkpoint that stores none (one trained but not calibrated): the indoor v3
+# model's threshold of at most 1 % false accepts on held-out simulated scenes; every shipped checkpoint stores its own
+UNCALIBRATED_ACCEPT_THRESHOLD = 0.958
 
 
 @dataclass
@@ -55,7 +58,7 @@ class VerifierConfig:
     use_svc: bool = True
     max_kept: int = 100
     score_threshold: float = 0.0     # raises the early stop above the accept threshold when set higher
-    accept_threshold: float = 0.958  # shipped model: <= 1 % false accepts on held-out simulated scenes (MODEL_CARD.md)
+    accept_threshold: float = UNCALIBRATED_ACCEPT_THRESHOLD  # presets.with_thresholds sets the scorer's own
     device: str = "cpu"
     refinement: RefinementConfig = field(default_factory=RefinementConfig.indoor)
 

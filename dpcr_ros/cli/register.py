@@ -15,7 +15,6 @@ Exit status: 0 when a hypothesis was selected, 1 when none survived, 2 on bad in
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import os
@@ -27,7 +26,7 @@ import numpy as np
 
 from dpcr_ros.errors import DpcrError
 
-SCORERS = ("inlier_count", "icp_fitness", "chamfer", "lio_sam_fitness", "kiss_slam_overlap", "decision")
+from dpcr_ros.presets import SCORERS
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -62,48 +61,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _verifier_config(args: argparse.Namespace):
-    from dpcr_ros.features import FeatureConfig
-    from dpcr_ros.pipeline import VerifierConfig
+    from dpcr_ros import presets
 
-    config = VerifierConfig.outdoor() if args.preset == "outdoor" else VerifierConfig.indoor()
-    changes: dict = {"device": args.device, "use_svc": not args.no_svc}
-    if args.voxel is not None:
-        if not (math.isfinite(args.voxel) and args.voxel > 0):
-            raise DpcrError(f"--voxel must be a distance > 0 m, got {args.voxel}")
-        changes["features"] = FeatureConfig.for_voxel(args.voxel, config.features.max_correspondences)
-    if args.max_kept is not None:
-        changes["max_kept"] = args.max_kept
-    if args.voxel is not None or args.refine is not None:
-        from dpcr_ros.refinement import RefinementConfig
-
-        refinement = (RefinementConfig.for_voxel(args.voxel) if args.voxel is not None else config.refinement)
-        changes["refinement"] = dataclasses.replace(
-            refinement, enabled=config.refinement.enabled if args.refine is None else args.refine)
-    if args.scorer != "decision":
-        # Rule-based scores are not calibrated probabilities: score all m, take the best (ARCHITECTURE.md).
-        changes["score_threshold"] = math.inf
-    return dataclasses.replace(config, **changes)
-
-
-def _scorer(args: argparse.Namespace, config):
-    """The scorer named on the command line; distances follow the preset's inlier threshold."""
-    from dpcr_ros import selection
-
-    threshold_m = config.sc2.inlier_threshold
-    if args.scorer == "inlier_count":
-        return selection.InlierCountScorer(threshold_m)
-    if args.scorer == "icp_fitness":
-        return selection.ICPFitnessScorer(threshold_m)
-    if args.scorer == "chamfer":
-        return selection.ChamferScorer(threshold_m)
-    if args.scorer == "lio_sam_fitness":
-        return selection.LioSamFitnessScorer()
-    if args.scorer == "kiss_slam_overlap":
-        return selection.KissSlamOverlapScorer()
-    # imported only when asked: it pulls in the KPConv model
-    from dpcr_ros.model import default_model_path, load_decision_model
-
-    return load_decision_model(args.model or default_model_path(args.preset), device=args.device)
+    if args.voxel is not None and not (math.isfinite(args.voxel) and args.voxel > 0):
+        raise DpcrError(f"--voxel must be a distance > 0 m, got {args.voxel}")
+    return presets.verifier_config(args.preset, args.voxel or 0.0, args.max_kept or 0, args.device, not args.no_svc,
+                                   None if args.refine is None else {"enabled": args.refine})
 
 
 def _viewpoints(args: argparse.Namespace):
@@ -131,14 +94,14 @@ def run(args: argparse.Namespace) -> dict:
     from dpcr_ros.clouds import load_cloud
     from dpcr_ros.pipeline import Verifier
 
+    from dpcr_ros import presets
+
     config = _verifier_config(args)
     started = time.perf_counter()
     source, target = load_cloud(args.source), load_cloud(args.target)
     load_s = time.perf_counter() - started
-    scorer = _scorer(args, config)
-    stored = getattr(scorer, "metadata", {}).get("accept_threshold")
-    if stored is not None:  # a calibrated checkpoint carries its own accept threshold (the shipped outdoor model)
-        config = dataclasses.replace(config, accept_threshold=float(stored))
+    scorer = presets.make_scorer(args.scorer, config, args.preset, args.model, args.device)
+    config = presets.with_thresholds(config, scorer)  # the scorer's own accept threshold; the early stop at it
     source_viewpoint, target_viewpoint = _viewpoints(args)
     verdict = Verifier(config, scorer).verify(source, target, source_viewpoint=source_viewpoint,
                                               target_viewpoint=target_viewpoint)
@@ -157,7 +120,9 @@ def run(args: argparse.Namespace) -> dict:
                       "score": _number(selection.score)},
         "refinement": _refinement_report(verdict.refinement),
         # The accept threshold is a calibrated probability: it means something for the decision model only.
-        "accepted": bool(verdict.accepted) if args.scorer == "decision" else None,
+        # an accept decision only where the threshold means something: the decision model's calibrated one, a SLAM
+        # stack's own gate
+        "accepted": bool(verdict.accepted) if presets.has_own_threshold(scorer) else None,
         "inlier_count": (None if index is None or verdict.inlier_counts is None
                          else int(verdict.inlier_counts[index])),
         "early_stopped": bool(selection.early_stopped),

@@ -240,7 +240,7 @@ def stop_node_process(process: subprocess.Popen | None, timeout_s: float = 10.0)
 
 def main(argv: list[str] | None = None) -> int:
     """Console script ``demo``."""
-    from dpcr_ros.ros.verifier_node import SCORERS
+    from dpcr_ros.presets import SCORERS, UNCALIBRATED_ACCEPT_THRESHOLD
 
     parser = argparse.ArgumentParser(prog="demo", description="Play the sample bag through verifier_node and print "
                                      "the selected transforms, confidences and their error against ground truth.")
@@ -256,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fallback-scorer", default="", help="baseline to use if the model cannot be loaded")
     parser.add_argument("--accept-threshold", type=float, default=0.0,
                         help="accept when the selected score >= this; 0 = the scorer's own (the checkpoint's, the "
-                             "stack's gate, else 0.958)")
+                             f"stack's gate, else {UNCALIBRATED_ACCEPT_THRESHOLD})")
     parser.add_argument("--no-svc", action="store_true", help="ignore the viewpoints stored in the bag")
     parser.add_argument("--rate", type=float, default=1.0, help="replay speed (0 = as fast as possible)")
     parser.add_argument("--timeout", type=float, default=600.0, help="seconds to wait for all answers")

@@ -32,7 +32,6 @@ import collections
 import contextlib
 import dataclasses
 import functools
-import math
 import os
 import signal
 import sys
@@ -59,15 +58,14 @@ from dpcr_ros.clouds import merge_clouds, voxel_downsample
 from dpcr_ros.covariance import verdict_covariance
 from dpcr_ros.errors import DpcrError, VerificationCancelled
 from dpcr_ros.geometry import make_transform, quaternion_to_rotation, transform_points
+from dpcr_ros import presets
+from dpcr_ros.presets import BASELINES, SCORERS
 from dpcr_ros.ros.conversions import (format_stamp, hypotheses_from_pose_array, ns_to_stamp,
                                       pose_with_covariance_to_msg, stamp_to_ns, transform_to_msg)
 from dpcr_ros.ros.pointcloud2 import cloud_from_msg, cloud_to_msg
 from dpcr_ros.ros.sync import Drop, Match, StampSynchronizer
 
 NODE_NAME = "verifier_node"
-SCORERS = ("decision", "inlier_count", "icp_fitness", "chamfer", "lio_sam_fitness", "kiss_slam_overlap")
-BASELINES = SCORERS[1:]
-DEFAULT_ACCEPT_THRESHOLD = 0.958  # the shipped indoor model: <= 1 % false accepts on held-out simulated scenes
 VIEWPOINT_MODELS = ("none", "pinhole", "spherical")
 SOURCE, TARGET, HYPOTHESES = "source", "target", "hypotheses"
 
@@ -105,8 +103,9 @@ _PARAMETERS: dict[str, tuple[Any, str, Any, bool]] = {
     "accept_threshold": (0.0, "A pair is accepted when the selected score >= this: a probability for the decision "
                          "model; the baseline's own units otherwise (inlier count, ICP fitness, -chamfer m, -LIO-SAM "
                          "fitness m^2, KISS-SLAM overlap); 0 = the scorer's own: the model checkpoint's "
-                         "accept_threshold (0.958 for one without), the stack's gate for lio_sam_fitness (-0.3) and "
-                         "kiss_slam_overlap (0.4), 0.958 otherwise", _float_range(-1.0e6, 1.0e6), False),
+                         f"accept_threshold ({presets.UNCALIBRATED_ACCEPT_THRESHOLD} for one without), the stack's "
+                         "gate for lio_sam_fitness (-0.3) and kiss_slam_overlap (0.4), "
+                         f"{presets.UNCALIBRATED_ACCEPT_THRESHOLD} otherwise", _float_range(-1.0e6, 1.0e6), False),
     "voxel_size": (0.0, "Voxel grid edge in metres for features, SVC and scoring; 0 = the preset's (0.05 indoor, "
                    "0.30 outdoor)", _float_range(0.0, 10.0), True),
     "scale": (0.0, "Factor applied to the merged cloud before the decision model scores it; 0 = the checkpoint's "
@@ -329,23 +328,6 @@ class _VerifierServer:
                 f"target {'latched' if self._sync.latched else 'synchronised'}")
 
     def _make_config(self):
-        from dpcr_ros.features import FeatureConfig
-        from dpcr_ros.pipeline import VerifierConfig
-
-        config = VerifierConfig.outdoor() if self._preset == "outdoor" else VerifierConfig.indoor()
-        from dpcr_ros.refinement import RefinementConfig
-
-        voxel = float(self._param("voxel_size"))
-        refinement = config.refinement
-        if voxel > 0:
-            config = dataclasses.replace(
-                config, features=FeatureConfig.for_voxel(voxel, config.features.max_correspondences))
-            refinement = RefinementConfig.for_voxel(voxel)
-        config = dataclasses.replace(config, refinement=dataclasses.replace(
-            refinement, enabled=bool(self._param("refinement.enabled")),
-            score_margin=float(self._param("refinement.score_margin")),
-            require_svc=bool(self._param("refinement.require_svc")),
-            lifts_accept=bool(self._param("refinement.lifts_accept"))))
         device = self._choice("device", ("cpu", "cuda"))
         if device == "cuda":
             import torch
@@ -353,7 +335,10 @@ class _VerifierServer:
             if not torch.cuda.is_available():
                 self._startup_problem(_WARN, "device 'cuda' requested but torch sees no CUDA device; using cpu")
                 device = "cpu"
-        return dataclasses.replace(config, device=device, use_svc=bool(self._param("svc.enabled")))
+        refinement = {key: kind(self._param(f"refinement.{key}")) for key, kind in
+                      (("enabled", bool), ("score_margin", float), ("require_svc", bool), ("lifts_accept", bool))}
+        return presets.verifier_config(self._preset, float(self._param("voxel_size")), 0, device,
+                                       bool(self._param("svc.enabled")), refinement)
 
     def _viewpoint(self, side: str):
         from dpcr_ros.svc import Viewpoint
@@ -383,56 +368,34 @@ class _VerifierServer:
         """(scorer or None, its name, the start-up error that applies to every pair or None)."""
         name = self._choice("scorer", SCORERS)
         if name != "decision":
-            return self._baseline(name), name, None
-        from dpcr_ros.model import default_model_path, load_decision_model
-
-        path = str(self._param("model_path")) or str(default_model_path(self._preset))
+            return presets.make_scorer(name, self._config, self._preset), name, None
+        path = str(self._param("model_path")) or None
         try:
-            scorer = load_decision_model(path, self._config.device)
-            scale = float(self._param("scale"))
-            if scale > 0:
-                # The checkpoint records the scale it was trained at (model.DecisionModelConfig.scale); overriding
-                # it is for experiments, e.g. a model trained indoors run on LiDAR clouds.
-                scorer.model.config = dataclasses.replace(scorer.model.config, scale=scale)
+            scorer = presets.make_scorer(name, self._config, self._preset, path, self._config.device,
+                                         float(self._param("scale")))
+            path = scorer.metadata["path"]
             # before "ready", so the first pair is answered as fast as the rest
             self.get_logger().info(f"decision model {path} loaded and warmed up in {scorer.warm_up():.2f} s")
             return scorer, "decision", None
         except Exception as error:  # noqa: BLE001 - a broken model file must not kill the node
+            from dpcr_ros.model import default_model_path
+
+            path = path or str(default_model_path(self._preset))
             message = f"cannot load the decision model from {path}: {type(error).__name__}: {error}"
             fallback = str(self._param("fallback_scorer"))
             if fallback in BASELINES:
                 self._startup_problem(_WARN, f"{message}; verifying with the fallback scorer {fallback}")
-                return self._baseline(fallback), f"{fallback} (fallback)", None
+                return presets.make_scorer(fallback, self._config, self._preset), f"{fallback} (fallback)", None
             if fallback:
                 message += f" (fallback_scorer {fallback!r} is not one of {list(BASELINES)})"
             self._startup_problem(_ERROR, message + "; every pair will be refused until the node is restarted "
                                   "(or cleaned up and configured again) with a valid model_path or a fallback_scorer")
             return None, "decision", message
 
-    def _baseline(self, name: str):
-        from dpcr_ros.selection import (ChamferScorer, ICPFitnessScorer, InlierCountScorer, KissSlamOverlapScorer,
-                                        LioSamFitnessScorer)
-
-        voxel = self._config.features.voxel_m
-        if name == "lio_sam_fitness":
-            return LioSamFitnessScorer()
-        if name == "kiss_slam_overlap":
-            return KissSlamOverlapScorer()
-        if name == "inlier_count":
-            return InlierCountScorer(inlier_threshold_m=self._config.sc2.inlier_threshold)
-        if name == "icp_fitness":
-            return ICPFitnessScorer(max_correspondence_m=2.0 * voxel)
-        return ChamferScorer(truncation_m=2.0 * voxel)
-
     def _accept_threshold(self) -> float:
-        """The accept_threshold parameter, or with 0 the scorer's own (the parameter's description)."""
+        """The accept_threshold parameter, or with 0 the scorer's own (presets.own_accept_threshold)."""
         value = float(self._param("accept_threshold"))
-        if value != 0.0:
-            return value
-        own = getattr(self._scorer, "accept_threshold", None)  # the SLAM stacks' gates
-        if own is None and self._scorer_name == "decision" and self._scorer is not None:
-            own = self._scorer.metadata.get("accept_threshold")
-        return float(own) if own is not None else DEFAULT_ACCEPT_THRESHOLD
+        return value if value != 0.0 else presets.own_accept_threshold(self._scorer)
 
     # -- start / stop ------------------------------------------------------------------------------------------
 
@@ -622,11 +585,9 @@ class _VerifierServer:
                                  "poses used (hypotheses.max_count)")
             convert_s = time.perf_counter() - started
             max_kept = int(self._param("max_kept")) or self._config.max_kept
-            baseline = self._scorer_name != "decision"
-            config = dataclasses.replace(
-                self._config, max_kept=max_kept, accept_threshold=self._accept_threshold(),
-                # Baseline scores are not probabilities: Algorithm 1's early stop is off for them (selection.py).
-                score_threshold=math.inf if baseline else float(self._param("score_threshold")))
+            # baseline scores are not probabilities: Algorithm 1's early stop is off for them (presets.py)
+            config = presets.with_thresholds(dataclasses.replace(self._config, max_kept=max_kept), self._scorer,
+                                             self._accept_threshold(), float(self._param("score_threshold")))
             verdict = Verifier(config, self._scorer).verify(source, target, hypotheses, self._source_viewpoint,
                                                            self._target_viewpoint, cancel=cancel)
         except DpcrError as error:

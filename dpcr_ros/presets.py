@@ -1,0 +1,112 @@
+"""The one way from options to a verifier: a VerifierConfig, a scorer and the accept threshold, for the node, the
+``register`` CLI, ``evaluate``, the demo and the KISS-SLAM gate alike.
+
+    config = presets.verifier_config("outdoor", voxel_m=0.0, max_kept=0, use_svc=True)
+    scorer = presets.make_scorer("decision", config, "outdoor")               # the preset's shipped model
+    config = presets.with_thresholds(config, scorer, accept_threshold=0.0, score_threshold=0.0)
+
+Options mean the same everywhere: 0 for ``voxel_m`` / ``max_kept`` is the preset's; ``accept_threshold`` 0 is the
+scorer's own (a decision checkpoint's stored threshold, the SLAM stack's gate for its check); ``score_threshold``
+is Algorithm 1's early stop for the decision model, never below the accept threshold (pipeline.VerifierConfig);
+rule-based scores are not probabilities, so a baseline scores all m and takes the best. Every shipped threshold
+lives in its checkpoint (written by ``python -m dpcr_ros.calibrate``); ``UNCALIBRATED_ACCEPT_THRESHOLD`` is only
+for a decision checkpoint that stores none.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from dpcr_ros.errors import DpcrError
+from dpcr_ros.pipeline import UNCALIBRATED_ACCEPT_THRESHOLD
+
+PRESETS = ("indoor", "outdoor")
+# the scorers Algorithm 1 can select with; the rule-based ones and the SLAM stacks' loop checks are the baselines
+SCORERS = ("decision", "inlier_count", "icp_fitness", "chamfer", "lio_sam_fitness", "kiss_slam_overlap")
+BASELINES = SCORERS[1:]
+
+
+def verifier_config(preset: str = "indoor", voxel_m: float = 0.0, max_kept: int = 0, device: str = "cpu",
+                    use_svc: bool = True, refinement: dict | None = None):
+    """The preset's VerifierConfig with the options applied: ``voxel_m`` > 0 scales FPFH and the refinement's ICP
+    to that voxel; ``max_kept`` > 0 sets m; ``refinement``: RefinementConfig fields to change (e.g. enabled)."""
+    from dpcr_ros.features import FeatureConfig
+    from dpcr_ros.pipeline import VerifierConfig
+    from dpcr_ros.refinement import RefinementConfig
+
+    if preset not in PRESETS:
+        raise DpcrError(f"unknown preset {preset!r} (use one of {PRESETS})")
+    config = VerifierConfig.outdoor() if preset == "outdoor" else VerifierConfig.indoor()
+    changes: dict = {"device": device, "use_svc": bool(use_svc)}
+    refined = config.refinement
+    if voxel_m:
+        if not (math.isfinite(voxel_m) and voxel_m > 0):
+            raise DpcrError(f"the voxel must be a distance > 0 m, got {voxel_m}")
+        changes["features"] = FeatureConfig.for_voxel(voxel_m, config.features.max_correspondences)
+        refined = RefinementConfig.for_voxel(voxel_m)
+    if max_kept:
+        changes["max_kept"] = int(max_kept)
+    changes["refinement"] = dataclasses.replace(refined, **(refinement or {}))
+    return dataclasses.replace(config, **changes)
+
+
+def make_scorer(name: str, config, preset: str = "indoor", model_path=None, device: str = "cpu",
+                scale: float = 0.0):
+    """The scorer called ``name`` (SCORERS) for pairs verified with ``config``: a baseline with its distances set
+    by the config's voxel, or the decision model of ``model_path`` (None / empty: the preset's shipped model;
+    ``scale`` > 0 overrides the checkpoint's merged-cloud scale, for experiments). Loading a model may raise
+    errors.CheckpointError."""
+    from dpcr_ros import selection
+
+    if name not in SCORERS:
+        raise DpcrError(f"unknown scorer {name!r} (use one of {SCORERS})")
+    voxel_m = config.features.voxel_m
+    if name == "lio_sam_fitness":
+        return selection.LioSamFitnessScorer()
+    if name == "kiss_slam_overlap":
+        return selection.KissSlamOverlapScorer()
+    if name == "inlier_count":
+        return selection.InlierCountScorer(inlier_threshold_m=config.sc2.inlier_threshold)
+    if name == "icp_fitness":
+        return selection.ICPFitnessScorer(max_correspondence_m=2.0 * voxel_m)
+    if name == "chamfer":
+        return selection.ChamferScorer(truncation_m=2.0 * voxel_m)
+    from dpcr_ros.model import default_model_path, load_decision_model  # only when asked: it loads torch's model
+
+    scorer = load_decision_model(model_path or default_model_path(preset), device)
+    if scale > 0:
+        # the checkpoint records the scale it was trained at; overriding it is for experiments
+        scorer.model.config = dataclasses.replace(scorer.model.config, scale=float(scale))
+    return scorer
+
+
+def own_accept_threshold(scorer) -> float:
+    """The scorer's own accept threshold: a SLAM stack's gate (its ``accept_threshold``), a decision checkpoint's
+    stored one; else UNCALIBRATED_ACCEPT_THRESHOLD (for a rule-based baseline, in its own units: set one that
+    means something, e.g. an inlier count)."""
+    own = getattr(scorer, "accept_threshold", None)
+    if own is None:
+        own = getattr(scorer, "metadata", {}).get("accept_threshold")
+    return float(own) if own is not None else UNCALIBRATED_ACCEPT_THRESHOLD
+
+
+def has_own_threshold(scorer) -> bool:
+    """Whether an accept decision of ``scorer`` means something without a threshold given: the decision model's
+    (a probability) or a SLAM stack's own gate."""
+    return is_decision_model(scorer) or getattr(scorer, "accept_threshold", None) is not None
+
+
+def is_decision_model(scorer) -> bool:
+    """Whether ``scorer`` gives the decision model's calibrated probabilities (model.DecisionScorer)."""
+    from dpcr_ros.model import DecisionScorer
+
+    return getattr(scorer, "name", None) == DecisionScorer.name
+
+
+def with_thresholds(config, scorer, accept_threshold: float = 0.0, score_threshold: float = 0.0):
+    """``config`` with the accept threshold (``accept_threshold``, 0: the scorer's own) and Algorithm 1's early stop
+    (the decision model: ``score_threshold``, raised to the accept threshold by the config; a baseline: none)."""
+    accept = float(accept_threshold) if accept_threshold else own_accept_threshold(scorer)
+    stop = float(score_threshold) if is_decision_model(scorer) else math.inf
+    return dataclasses.replace(config, accept_threshold=accept, score_threshold=stop)
