@@ -81,6 +81,42 @@ def make_scorer(name: str, config, preset: str = "indoor", model_path=None, devi
     return scorer
 
 
+@dataclasses.dataclass
+class LoadedScorer:
+    """What ``load_scorer`` gives: the scorer (None: none could be made), its name ("<baseline> (fallback)" when the
+    model did not load), the error every pair is refused with when there is no scorer, and start-up problems as
+    (severity "warning" / "error", message)."""
+
+    scorer: object | None
+    name: str
+    error: str | None = None
+    problems: list = dataclasses.field(default_factory=list)
+
+
+def load_scorer(name: str, config, preset: str = "indoor", model_path=None, device: str = "cpu", scale: float = 0.0,
+                fallback: str = "") -> LoadedScorer:
+    """make_scorer with the node's model-file policy: a decision model that cannot be loaded (missing, truncated,
+    corrupt, not a checkpoint) is replaced by the ``fallback`` baseline (a warning), or, without one, leaves no
+    scorer and an error naming the path (every pair is then refused with it); nothing raises."""
+    if name != "decision":
+        return LoadedScorer(make_scorer(name, config, preset), name)
+    try:
+        return LoadedScorer(make_scorer(name, config, preset, model_path, device, scale), name)
+    except Exception as error:  # noqa: BLE001 - a broken model file must not stop its host
+        from dpcr_ros.model import default_model_path
+
+        path = model_path or str(default_model_path(preset))
+        message = f"cannot load the decision model from {path}: {type(error).__name__}: {error}"
+        if fallback in BASELINES:
+            return LoadedScorer(make_scorer(fallback, config, preset), f"{fallback} (fallback)", None,
+                                [("warning", f"{message}; verifying with the fallback scorer {fallback}")])
+        if fallback:
+            message += f" (fallback_scorer {fallback!r} is not one of {list(BASELINES)})"
+        return LoadedScorer(None, name, message, [("error", message + "; every pair will be refused until the node "
+                                                    "is restarted (or cleaned up and configured again) with a valid "
+                                                    "model_path or a fallback_scorer")])
+
+
 def own_accept_threshold(scorer) -> float:
     """The scorer's own accept threshold: a SLAM stack's gate (its ``accept_threshold``), a decision checkpoint's
     stored one; else UNCALIBRATED_ACCEPT_THRESHOLD (for a rule-based baseline, in its own units: set one that

@@ -14,7 +14,7 @@ import numpy as np
 from builtin_interfaces.msg import Time as TimeMsg
 from geometry_msgs.msg import Pose, PoseArray, PoseWithCovarianceStamped, Transform, TransformStamped
 
-from dpcr_ros.errors import InvalidTransformError, NoHypothesesError
+from dpcr_ros.errors import DpcrError, InvalidTransformError, NoHypothesesError
 from dpcr_ros.geometry import make_transform, quaternion_to_rotation, rotation_to_quaternion
 
 # A quaternion whose norm is off by more than this is reported (it is still normalised and used).
@@ -52,6 +52,19 @@ class HypothesesFromMsg:
     invalid: list[int]  # indices whose pose has a NaN / Inf component or a zero quaternion
     normalised: list[int]  # indices whose quaternion was not unit (normalised and kept)
     problems: list[str]  # one message per refused pose (first few), for logs and diagnostics
+    received: int = 0  # poses in the message (more than used when max_count cut it)
+
+    def notes(self) -> list[str]:
+        """What was refused, repaired or left out, one line each (for the diagnostics message)."""
+        notes = []
+        if self.invalid:
+            notes.append(f"{len(self.invalid)} hypotheses refused ({'; '.join(self.problems)})")
+        if self.normalised:
+            notes.append(f"{len(self.normalised)} non-unit quaternions normalised")
+        if self.received > len(self.hypotheses):
+            notes.append(f"only the first {len(self.hypotheses)} of {self.received} poses used "
+                         "(hypotheses.max_count)")
+        return notes
 
 
 def _pose_to_transform(pose: Pose) -> tuple[np.ndarray, bool]:
@@ -91,7 +104,29 @@ def hypotheses_from_pose_array(msg: PoseArray, max_count: int | None = None) -> 
             normalised.append(index)
     if len(invalid) == len(poses):
         raise InvalidTransformError(f"none of the {len(poses)} hypothesis poses is usable ({'; '.join(problems)})")
-    return HypothesesFromMsg(hypotheses, invalid, normalised, problems)
+    return HypothesesFromMsg(hypotheses, invalid, normalised, problems, len(msg.poses))
+
+
+def check_frames(source_frame: str, target_frame: str, hypotheses_frame: str | None, expected: dict) -> None:
+    """Raise DpcrError when a cloud's frame_id is not the expected one (``expected``: "source" / "target" -> frame,
+    empty = any), or the hypotheses are not in the target cloud's frame."""
+    for stream, frame in (("source", source_frame), ("target", target_frame)):
+        if expected.get(stream) and frame != expected[stream]:
+            raise DpcrError(f"{stream}_cloud frame_id {frame!r} is not the expected frames.{stream} "
+                            f"{expected[stream]!r}")
+    if hypotheses_frame and target_frame and hypotheses_frame != target_frame:
+        raise DpcrError(f"hypotheses are in frame {hypotheses_frame!r} but the target cloud is in {target_frame!r}; "
+                        "poses must map source points into the target frame")
+
+
+def scores_to_msg(scores: np.ndarray):
+    """One Float32 per hypothesis (NaN where not scored) as a Float32MultiArray with a "hypotheses" dimension."""
+    from std_msgs.msg import Float32MultiArray, MultiArrayDimension
+
+    msg = Float32MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label="hypotheses", size=len(scores), stride=len(scores))]
+    msg.data = np.asarray(scores, dtype=np.float32).tolist()
+    return msg
 
 
 def _transform_to_pose(transform: np.ndarray) -> Pose:

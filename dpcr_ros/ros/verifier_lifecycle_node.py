@@ -20,7 +20,9 @@ from __future__ import annotations
 
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 
-from dpcr_ros.ros.verifier_node import _ERROR, NODE_NAME, SHUTDOWN_GRACE_S, _VerifierServer, run_node
+from dpcr_ros.ros.diagnostics import ERROR
+from dpcr_ros.ros.process import SHUTDOWN_GRACE_S, run_node
+from dpcr_ros.ros.verifier_node import NODE_NAME, _VerifierServer
 
 
 class VerifierLifecycleNode(_VerifierServer, LifecycleNode):
@@ -36,7 +38,7 @@ class VerifierLifecycleNode(_VerifierServer, LifecycleNode):
 
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._configure()
-        errors = [message for level, message in self._startup_problems if level == _ERROR]
+        errors = [message for level, message in self._startup_problems if level == ERROR]
         if errors:
             self._configured = False
             self._scorer = None
