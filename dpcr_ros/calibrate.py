@@ -1,5 +1,5 @@
 """`python -m dpcr_ros.calibrate`: fit the decision model's temperature on held-out labelled merged clouds and store
-it, with the accept threshold of at most 1 % false accepts there, in a new checkpoint (ALGORITHMS.md section 9).
+it, with the accept threshold of at most 1 % false accepts there, in a new checkpoint (docs/METHOD.md section 9).
 
     simulate --scenes 12 --fragments-per-scene 10 --kind indoor --seed 7000 --out sim_calib --workers 2
     build_dataset --format 3dmatch --data sim_calib --out ds_calib --workers 2 --max-per-pair 16 \

@@ -118,7 +118,7 @@ def save_cloud(path: str | os.PathLike, points: np.ndarray) -> None:
     os.replace(temporary, path)
 
 
-# Per-point tag of a merged cloud (ALGORITHMS.md section 4): the input feature that says where a point came from.
+# Per-point tag of a merged cloud (docs/METHOD.md section 4): the input feature that says where a point came from.
 SOURCE_TAG = 1
 TARGET_TAG = 0
 

@@ -199,7 +199,7 @@ def dataset_report(scores: np.ndarray, labels: np.ndarray, kinds: np.ndarray | N
         "counts": confusion_matrix(scores, labels)}, "average_precision": precision_recall(scores, labels)[2]}
     if (labels == 1).any() and (labels == 0).any():
         report["roc_auc"] = roc_auc(scores, labels == 1)
-        # the decision version (ALGORITHMS.md section 1): ONE accept threshold; what it keeps at 1 % false accepts
+        # the decision version (docs/METHOD.md section 1): ONE accept threshold; what it keeps at 1 % false accepts
         rate, threshold = accepted_at_false_accept_rate(scores, labels == 1, 0.01)
         report["accepted_at_1pct_false_accepts"] = {"correct_accepted": rate, "threshold": threshold}
     # what the node's accept_threshold would let through: shares of correct / wrong clouds scoring at or above it
@@ -325,7 +325,7 @@ class _Capturing:
         return self.pair_scorer
 
 
-# a stack's gate checks one candidate, the front end's first hypothesis (issue 11); as scorers, the stacks' checks
+# a stack's gate checks one candidate, the front end's first hypothesis; as scorers, the stacks' checks
 # (ICP first: ~0.4-0.7 s a hypothesis on a LiDAR pair) rank only the first GATE_RANKED kept hypotheses
 GATE_RANKED = 10
 
@@ -519,7 +519,7 @@ def _refinement_counts(unrefined: dict, refined: dict, refinement) -> dict:
             "wrong_to_correct": int((~before & after).sum()), "correct_to_wrong": int((before & ~after).sum())}
 
 
-# bands of a pair's overlap for the accept figures of issue 10 (3DMatch-like, 3DLoMatch-like, below)
+# bands of a pair's overlap for the accept figures (3DMatch-like, 3DLoMatch-like, below)
 ACCEPT_BANDS = {">= 0.25": (0.25, np.inf), "0.10 - 0.25": (0.10, 0.25), "< 0.10": (-np.inf, 0.10)}
 
 

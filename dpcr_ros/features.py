@@ -1,4 +1,4 @@
-"""FPFH features and feature matching: clouds -> putative correspondences (ALGORITHMS.md section 2).
+"""FPFH features and feature matching: clouds -> putative correspondences (docs/METHOD.md section 2).
 
 The front end of Decision PCR is deliberately plain: FPFH on a voxel grid, each source point matched to its nearest
 target feature (no mutual check, no ratio test), at most 8000 correspondences. Such correspondences carry many
@@ -28,7 +28,7 @@ FPFH_DIMENSION = 33
 class FeatureConfig:
     """FPFH and matching parameters; distances in metres.
 
-    Defaults are the indoor (3DMatch) values of ALGORITHMS.md section 2: 5 cm voxel, normals over 10 cm / 30
+    Defaults are the indoor (3DMatch) values of docs/METHOD.md section 2: 5 cm voxel, normals over 10 cm / 30
     neighbours, FPFH over 25 cm / 100 neighbours, at most 8000 correspondences.
     """
 
@@ -86,7 +86,7 @@ def compute_fpfh(points: np.ndarray, config: FeatureConfig, viewpoint: np.ndarra
     features = np.asarray(o3d.pipelines.registration.compute_fpfh_feature(cloud, search).data).T
     features = np.ascontiguousarray(features, dtype=np.float32)
     norms = np.linalg.norm(features, axis=1, keepdims=True)
-    # L2 normalisation (ALGORITHMS.md section 2) makes the Euclidean nearest neighbour a cosine-similarity match.
+    # L2 normalisation (docs/METHOD.md section 2) makes the Euclidean nearest neighbour a cosine-similarity match.
     np.divide(features, norms, out=features, where=norms > 0)
     return features
 
@@ -95,7 +95,7 @@ def match_features(source_features: np.ndarray, target_features: np.ndarray, max
                    rng: np.random.Generator | None = None) -> np.ndarray:
     """Nearest target feature for every source feature: (M, 2) int64 array of (source index, target index).
 
-    No mutual check (ALGORITHMS.md section 2). When there are more than ``max_correspondences`` source points, a
+    No mutual check (docs/METHOD.md section 2). When there are more than ``max_correspondences`` source points, a
     random subset of that size (drawn with ``rng``, without replacement) is kept, sorted by source index.
     """
     source_features = np.asarray(source_features, dtype=np.float32)

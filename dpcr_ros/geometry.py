@@ -6,7 +6,7 @@ Conventions used across the package:
   ``p_target = R @ p_source + t``.  A *hypothesis* is such a transform proposed by a front end; a stack of them is a
   ``(K, 4, 4)`` array.
 * Quaternions are ``(x, y, z, w)``, as in ``geometry_msgs/Quaternion``.
-* RE is in degrees, TE in metres (ALGORITHMS.md section 1).
+* RE is in degrees, TE in metres (docs/METHOD.md section 1).
 """
 
 from __future__ import annotations
@@ -97,7 +97,7 @@ def project_to_rotation(matrix: np.ndarray) -> np.ndarray:
 
 
 def rotation_error_deg(rotation: np.ndarray, rotation_gt: np.ndarray) -> np.ndarray:
-    """RE = arccos((trace(R^T R*) - 1) / 2) in degrees (ALGORITHMS.md section 1); works on stacks."""
+    """RE = arccos((trace(R^T R*) - 1) / 2) in degrees (docs/METHOD.md section 1); works on stacks."""
     rotation = np.asarray(rotation, dtype=np.float64)
     rotation_gt = np.asarray(rotation_gt, dtype=np.float64)
     trace = np.einsum("...ij,...ij->...", rotation, rotation_gt)  # trace(R^T R*)

@@ -1,4 +1,4 @@
-"""Registration metrics (ALGORITHMS.md section 1): RE / TE, RR, Top-m RR, mean errors over successful pairs, and
+"""Registration metrics (docs/METHOD.md section 1): RE / TE, RR, Top-m RR, mean errors over successful pairs, and
 the decision-version figures over pooled hypotheses (ROC-AUC, share of correct hypotheses accepted at 1 % false
 accepts). Plain numpy; state the criterion next to every table (``RegistrationCriterion.describe()``).
 """
@@ -129,7 +129,7 @@ def accepted_at_false_accept_rate(scores, labels, max_false_accept_rate: float =
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Calibration (ALGORITHMS.md section 9): is a score of 0.8 right 80 % of the time?
+# Calibration (docs/METHOD.md section 9): is a score of 0.8 right 80 % of the time?
 
 CALIBRATION_BINS = 15  # equal-width bins of the score over [0, 1], as in Guo et al. (ICML 2017)
 

@@ -1,4 +1,4 @@
-"""The decision model (paper Sec. 3.3, ALGORITHMS.md section 4): KPCNN over merged clouds, self-describing checkpoints,
+"""The decision model (paper Sec. 3.3, docs/METHOD.md section 4): KPCNN over merged clouds, self-describing checkpoints,
 and fast scoring of many hypotheses of one pair.
 
 Score = softmax(v)_t where v = (v_t, v_f) are the network's two logits (column 0 = "correct"). Input features per
@@ -13,7 +13,7 @@ its nearest ``cap``. This equals building the merged cloud's inputs from scratch
 :func:`dpcr_ros.kpconv.kpcnn.prepare_merged` (the reference path, test_model.py checks it) because the model defines
 the merged cloud's levels as the union of its parts' own subsamplings (see kpcnn.py).
 
-Calibration (ALGORITHMS.md section 9): a checkpoint may carry a temperature T fitted on held-out simulated scenes
+Calibration (docs/METHOD.md section 9): a checkpoint may carry a temperature T fitted on held-out simulated scenes
 (``python -m dpcr_ros.calibrate``); the model then gives Score = sigmoid((v_t - v_f) / T), which is softmax(v / T)_t.
 Every score the package emits goes through :meth:`DecisionModel.scores`, so every score is the calibrated one.
 """

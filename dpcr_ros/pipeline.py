@@ -8,7 +8,7 @@ Used by the ROS node, the ``register`` CLI and the evaluator, so they all make t
     verdict.selection.transform, verdict.selection.score, verdict.refinement  # Algorithm 1's pick, ICP's result
 
 SVC runs only when both viewpoints are given (and ``use_svc``): an unknown viewpoint switches it off rather than
-being guessed (ALGORITHMS.md section 3).
+being guessed (docs/METHOD.md section 3).
 """
 
 from __future__ import annotations
@@ -180,7 +180,7 @@ class Verifier:
             hypotheses, inlier_counts = generated.hypotheses, generated.inlier_counts
         elif getattr(self.scorer, "needs_correspondences", False):
             # Given hypotheses bring no correspondences, but a correspondence scorer (InlierCountScorer) needs the
-            # pair's own FPFH matches (ALGORITHMS.md section 2), the same ones SC2 would have been given.
+            # pair's own FPFH matches (docs/METHOD.md section 2), the same ones SC2 would have been given.
             correspondences = find_correspondences(source, target, config.features, None, _origin(source_viewpoint),
                                                    _origin(target_viewpoint), timer)
         raise_if_cancelled(cancel)
@@ -215,7 +215,7 @@ def fpfh_sc2_hypotheses(source: np.ndarray, target: np.ndarray, features: Featur
                         target_origin: np.ndarray | None = None,
                         timer=None) -> tuple[Correspondences, HypothesisSet]:
     """The front end on two ALREADY voxelised clouds (N x 3, metres): FPFH matches, then SC2's ranked hypotheses
-    (ALGORITHMS.md section 2). Origins: sensor positions (each in its cloud's frame) that orient the normals.
+    (docs/METHOD.md section 2). Origins: sensor positions (each in its cloud's frame) that orient the normals.
     ``timer(stage)`` (optional context manager) times "features", "matching" and "sc2"."""
     timer = timer if timer is not None else (lambda stage: nullcontext())
     correspondences = find_correspondences(source, target, features, None, source_origin, target_origin, timer)

@@ -1,5 +1,5 @@
 """The point budget of the decision model: the merged cloud limited to where the two scans meet, at a size that
-scores within a loop-closure budget (issue 11). The model is trained with the budget of its checkpoint and scores
+scores within a loop-closure budget. The model is trained with the budget of its checkpoint and scores
 with the same one, so training and scoring see the same kind of cloud.
 
 A LiDAR scan reaches 100 m and holds tens of thousands of points even at the model's first cell; most of it is

@@ -1,7 +1,7 @@
 """Refinement of the selected hypothesis: coarse-to-fine ICP (open3d), re-scored by the scorer that selected it.
 
 Algorithm 1 picks one of the front end's hypotheses; a hypothesis is only as precise as the correspondences behind
-it, and a near miss (5-30 deg, 0.15-0.6 m off) often lies in the basin of the right pose (ALGORITHMS.md section 9).
+it, and a near miss (5-30 deg, 0.15-0.6 m off) often lies in the basin of the right pose (docs/METHOD.md section 9).
 ``refine`` runs ICP from the selected transform over a schedule of levels, coarse to fine (each level: a voxel
 size for both clouds, a maximum correspondence distance, a number of iterations), point-to-plane with normals
 estimated by open3d on the target, then scores the refined transform with the SAME pair scorer Algorithm 1 used,
@@ -179,7 +179,7 @@ def should_publish(refinement: Refinement, unrefined_score: float, config: Refin
                    passes_svc: bool | None) -> bool:
     """The publishing policy: the refined transform replaces the selection when it passes SVC (``passes_svc``; None
     when SVC did not run, then only without ``config.require_svc``: ICP may slide a cloud into the other's free
-    space, and that is not a pose the sensors allow, ALGORITHMS.md section 3) and its score is at least the
+    space, and that is not a pose the sensors allow, docs/METHOD.md section 3) and its score is at least the
     unrefined one's minus ``config.score_margin``."""
     svc_ok = (not config.require_svc) if passes_svc is None else bool(passes_svc)
     return bool(svc_ok and refinement.score >= unrefined_score - config.score_margin)

@@ -1,6 +1,6 @@
 """SC2-PCR (Chen et al., CVPR 2022): putative correspondences -> ALL rigid hypotheses, ranked by inlier count.
 
-Implements ALGORITHMS.md section 2 in PyTorch (CPU by default, ``device="cuda"`` when asked):
+Implements docs/METHOD.md section 2 in PyTorch (CPU by default, ``device="cuda"`` when asked):
 
 1. pairwise length consistency d_ij = | ||p_i - p_j|| - ||q_i - q_j|| | of every two correspondences; soft
    S_ij = max(0, 1 - d_ij^2 / d_thr^2), hard C_ij = [d_ij < d_thr], tight C'_ij = [d_ij < d_thr / 2];
@@ -61,7 +61,7 @@ class SC2Config:
     power_iterations: power-iteration steps for the global seed scores (10 indoor, 20 outdoor).
     seed_ratio: fraction of the correspondences that become seeds (one hypothesis each).
     k1, k2: sizes of the first and second consensus sets around a seed.
-    refine: refine every hypothesis on its inliers (ALGORITHMS.md section 2, "optional refinement").
+    refine: refine every hypothesis on its inliers (docs/METHOD.md section 2, "optional refinement").
     max_refine_iterations: cap on refinement iterations.
     max_refined: how many hypotheses (the best by their first inlier count) are refined; the rest stay as Kabsch
         gave them. Refinement turns near-correct hypotheses into accurate ones and leaves wrong ones wrong.
@@ -319,7 +319,7 @@ def _consensus_sets(second_order: torch.Tensor, seeds: torch.Tensor, source: tor
     k2 = min(config.k2, k1)
     # Stage 1: the k1 most SC2-compatible correspondences of each seed (the seed itself first).
     candidates = _top_with_seed_first(second_order, seeds, k1)
-    # Stage 2: SC2 ranking of the seed's row computed inside the k1 set (ALGORITHMS.md section 2).
+    # Stage 2: SC2 ranking of the seed's row computed inside the k1 set (docs/METHOD.md section 2).
     consistency = _pairwise_consistency(source[candidates], target[candidates])  # K x k1 x k1
     hard = (consistency < config.d_thr).float()
     tight = (consistency < config.d_thr / 2.0).float()
@@ -404,7 +404,7 @@ def _inlier_counts(transforms: torch.Tensor, source: torch.Tensor, target: torch
 
 def _refine(transforms: torch.Tensor, source: torch.Tensor, target: torch.Tensor, config: SC2Config) -> torch.Tensor:
     """Iteratively reweighted Kabsch of every hypothesis on its inliers, weights 1 / (1 + (d / tau)^2) with tau =
-    inlier_threshold (ALGORITHMS.md section 2), until its inlier set stops changing. A hypothesis whose inliers
+    inlier_threshold (docs/METHOD.md section 2), until its inlier set stops changing. A hypothesis whose inliers
     become fewer than 3 or collinear keeps its last good transform.
 
     ``source`` / ``target`` are float64 (M, 3); residuals are evaluated in float32 (centred coordinates: sub-micron

@@ -1,6 +1,6 @@
 """Algorithm 1 of Decision PCR (hypothesis selection) over an abstract scorer, and rule-based baseline scorers.
 
-Algorithm 1 (paper Sec. 3.3, ALGORITHMS.md section 6): walk the hypotheses in the front end's order (SC2: by inlier
+Algorithm 1 (paper Sec. 3.3, docs/METHOD.md section 6): walk the hypotheses in the front end's order (SC2: by inlier
 count), keep those the sight-view constraint passes until ``max_kept`` (the paper's m) are kept, score the kept ones
 in order, return at once the first whose score exceeds ``score_threshold``, else the best-scored one.
 
@@ -310,7 +310,7 @@ class _ICPPairScorer:
 
 
 # ----------------------------------------------------------------------------------- LiDAR SLAM stacks' own gates
-# The checks two ROS LiDAR SLAM stacks run on a loop-closure candidate, with their defaults (issue 11). Each is a
+# The checks two ROS LiDAR SLAM stacks run on a loop-closure candidate, with their defaults. Each is a
 # scorer (Algorithm 1 can rank hypotheses by it) and a gate (``accepts``: the stack's own accept rule on one
 # candidate). Both refine the candidate by ICP first; as with ICPFitnessScorer, Algorithm 1 returns the hypothesis
 # itself, and ``refined(hypothesis)`` gives the pose the stack would put into its pose graph.

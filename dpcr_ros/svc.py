@@ -1,6 +1,6 @@
 """Sight-view constraint (SVC): reject hypotheses that put one cloud inside the free space the other sensor saw.
 
-ALGORITHMS.md section 3 (our design; the SVC paper's exact test is not public). A sensor sees through free space:
+docs/METHOD.md section 3 (our design; the SVC paper's exact test is not public). A sensor sees through free space:
 along each viewing direction, everything nearer than the first surface it measured is empty. If a hypothesis moves
 source points into that empty space of the target sensor, the hypothesis is physically impossible, whatever the
 correspondences say. SVC only REJECTS such impossibilities; it never picks a winner (paper Alg. 1 filters with it).
@@ -154,7 +154,7 @@ class Viewpoint:
 
 @dataclass(frozen=True)
 class SVCConfig:
-    """Parameters of the sight-view constraint (ALGORITHMS.md section 3).
+    """Parameters of the sight-view constraint (docs/METHOD.md section 3).
 
     margin_m: delta, metres a point must be in FRONT of the observed surface to violate free space (noise, GT error,
         multi-frame fusion). margin_per_range: extra margin per metre of the observed range (dimensionless; depth

@@ -1,4 +1,4 @@
-"""`train`: train the decision model on a Decision PCR dataset (paper Sec. 3.3; ALGORITHMS.md sections 4-5).
+"""`train`: train the decision model on a Decision PCR dataset (paper Sec. 3.3; docs/METHOD.md sections 4-5).
 
     train --data DATASET_DIR --out RUN_DIR [--config config/train_default.yaml] [--set key=value ...]
     torchrun --nproc_per_node 2 -m dpcr_ros.train --data ... --out ...       (DistributedDataParallel)

@@ -8,7 +8,7 @@ its ICP refinement with the refined score (``--no-refine`` skips it), the publis
 and whether it is accepted, and the seconds spent in each stage. SVC needs the sensor viewpoint of each cloud; this
 command assumes each cloud is expressed in its own sensor frame (the 3DMatch fragment / KITTI scan convention:
 sensor at the origin, a pinhole camera looking along +z indoors, a spinning LiDAR outdoors). When that is not true,
-pass ``--no-svc``: an unknown viewpoint must switch SVC off rather than be guessed (ALGORITHMS.md section 3).
+pass ``--no-svc``: an unknown viewpoint must switch SVC off rather than be guessed (docs/METHOD.md section 3).
 Exit status: 0 when a hypothesis was selected, 1 when none survived, 2 on bad input.
 """
 

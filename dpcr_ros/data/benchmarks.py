@@ -1,4 +1,4 @@
-"""Registration benchmarks on disk: one small adapter per format, all behind one interface (ALGORITHMS.md section 8).
+"""Registration benchmarks on disk: one small adapter per format, all behind one interface (docs/METHOD.md section 8).
 
 Every loader is a sequence of :class:`RegistrationPair`: ``len(loader)``, ``loader[i]`` (loads the two clouds), and
 ``loader.entries[i]`` (a :class:`PairEntry`: name, ground truth and overlap, without touching the clouds, so that a

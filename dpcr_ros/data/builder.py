@@ -1,4 +1,4 @@
-"""The Decision PCR dataset builder (paper Sec. 3.2, ALGORITHMS.md section 5).
+"""The Decision PCR dataset builder (paper Sec. 3.2, docs/METHOD.md section 5).
 
 For every pair with more than ``min_overlap`` overlap: voxelise, FPFH correspondences (deliberately weak, to get
 hard negatives), SC2-PCR hypotheses ranked by inlier count, labels by RE / TE against the ground truth, and a capped,
@@ -21,7 +21,7 @@ with ground-truth-jittered transforms when SC2 finds too few), the rest wrong, s
 Within a kind, hypotheses are drawn favouring high inlier counts (those are what a verifier sees first and must
 reject), skipping near duplicates; a kind SC2 did not produce passes its quota on to the others, and small-error
 kinds may be topped up with near-miss perturbations of the ground truth (``near_miss_fill``). Optionally a share
-of pairs that do not overlap at all (false loop closures, ALGORITHMS.md section 1) contribute wrong samples only;
+of pairs that do not overlap at all (false loop closures, docs/METHOD.md section 1) contribute wrong samples only;
 ``non_overlap_share`` 1 makes every non-overlapping pair a false loop and uses no overlapping pair (a benchmark of
 self-similar false loops, ``simulate --fragments-per-scene 0 --self-similar-loops K``).
 

@@ -1,5 +1,6 @@
-"""A real LiDAR validation set built by recipe from ../shared/data (issue 11): the two real HDL-64E scans in KITTI
-format (``kitti_like``), as the whole pair, as low-overlap pairs and as false loops. For reporting, not fitting.
+"""A real LiDAR validation set built by recipe from the shared real scans (docs/REAL_DATA.md): the two real HDL-64E
+scans in KITTI format (``kitti_like``), as the whole pair, as low-overlap pairs and as false loops. For reporting,
+not fitting.
 
     python -m dpcr_ros.data.real_lidar_validation --shared ../shared/data --out real_lidar_val --seed 0
     evaluate --checkpoint dpcr_ros/weights/decision_kpcnn_outdoor.pt --preset outdoor --pairs real_lidar_val

@@ -1,5 +1,6 @@
-"""A real validation set built by recipe from ../shared/data (issue 10, item 5): real RGB-D pairs of low overlap and
-false loop closures, each with its exact (narrowed) viewpoints so that SVC can stay on. For reporting, not fitting.
+"""A real validation set built by recipe from the shared real scans (docs/REAL_DATA.md): real RGB-D pairs of low
+overlap and false loop closures, each with its exact (narrowed) viewpoints so that SVC can stay on. For reporting,
+not fitting.
 
     python -m dpcr_ros.data.real_validation --shared ../shared/data --out real_val --seed 0
     evaluate --checkpoint dpcr_ros/weights/decision_kpcnn.pt --pairs real_val [--no-svc]

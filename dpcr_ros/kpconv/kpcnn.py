@@ -1,4 +1,4 @@
-"""KPCNN over merged clouds (ALGORITHMS.md section 4; KPConv's ModelNet40 classifier, paper Sec. 3.3).
+"""KPCNN over merged clouds (docs/METHOD.md section 4; KPConv's ModelNet40 classifier, paper Sec. 3.3).
 
 Architecture (levels l = 0 .. L-1, cell of level l = first_cell_m * 2^l, conv radius 2.5 cells, kernel extent 1.2
 cells)::

@@ -1,4 +1,4 @@
-"""KPConv layers in pure PyTorch (Thomas et al., ICCV 2019; ALGORITHMS.md section 4): rigid kernel point convolution,
+"""KPConv layers in pure PyTorch (Thomas et al., ICCV 2019; docs/METHOD.md section 4): rigid kernel point convolution,
 unary / simple / resnetb / resnetb_strided blocks, max pooling and the global average per cloud.
 
 A layer sees its points only through index arrays made by ops.py: ``neighbours`` (M, H) rows into the support points,

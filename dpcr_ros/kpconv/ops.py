@@ -1,4 +1,4 @@
-"""Point operations KPConv needs, in numpy + scipy (ALGORITHMS.md section 4): grid subsampling and radius neighbours.
+"""Point operations KPConv needs, in numpy + scipy (docs/METHOD.md section 4): grid subsampling and radius neighbours.
 
 Everything here runs on the CPU before the network (in DataLoader workers during training, once per pair plus a
 little per hypothesis during scoring); the network itself (layers.py) only gathers with the index arrays made here.

@@ -32,7 +32,7 @@ from dpcr_ros.ros.conversions import hypotheses_from_pose_array
 
 NAMESPACE = "dpcr_demo"
 PRESETS = ("indoor", "outdoor")
-# The correctness criterion per preset (ALGORITHMS.md section 1): 3DMatch's indoors, KITTI's outdoors.
+# The correctness criterion per preset (docs/METHOD.md section 1): 3DMatch's indoors, KITTI's outdoors.
 CRITERIA = {"indoor": RegistrationCriterion(), "outdoor": RegistrationCriterion.kitti()}
 
 

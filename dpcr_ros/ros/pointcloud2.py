@@ -7,7 +7,7 @@ malformed message raises :class:`dpcr_ros.errors.InvalidCloudError` with the off
 
 Writing produces float32 x, y, z (plus an optional uint8 ``tag``, the merged-cloud tag of clouds.merge_clouds) and
 assigns ``msg.data = array.tobytes()``: rclpy copies an ndarray element by element (~110 ms for 120k points) but a
-bytes object in one go (~3 ms; ROS.md "PointCloud2 <-> numpy").
+bytes object in one go (~3 ms).
 """
 
 from __future__ import annotations

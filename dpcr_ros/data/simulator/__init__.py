@@ -1,13 +1,13 @@
 """Procedural scenes scanned by simulated sensors: training scans with exact poses and viewpoints.
 
-3DMatch cannot be downloaded here, so the Decision PCR dataset (paper Sec. 3.2, ALGORITHMS.md section 5) is built
+3DMatch cannot be downloaded here, so the Decision PCR dataset (paper Sec. 3.2, docs/METHOD.md section 5) is built
 from scans of procedural scenes instead:
 
 * indoor scenes: rooms of varied size (walls with doors and windows, floor, ceiling, wall fixtures) furnished with
   cabinets, tables, desks, shelves, chairs, sofas, beds, cylinders, organic "blobs" (plants, cushions, bags) and
   clutter; scanned by a hand-held RGB-D camera (Kinect-like pinhole, fx = 585 at 640 x 480) moving along a smooth
   trajectory. A stretch of frames is fused into one fragment expressed in the frame of its FIRST camera, like a
-  3DMatch fragment (ALGORITHMS.md section 3: its viewpoint is the origin looking along +z).
+  3DMatch fragment (docs/METHOD.md section 3: its viewpoint is the origin looking along +z).
 * outdoor scenes: a road through ground with relief, building facades with fixtures, trees, bushes, poles, parked
   cars; scanned by a spinning LiDAR (HDL-64E-like by default) driven along the road; one fragment is one scan in the
   sensor frame (x forward, y left, z up), like a KITTI scan.

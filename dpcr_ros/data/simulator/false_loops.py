@@ -15,7 +15,7 @@ from dpcr_ros.data.simulator.pairs import SimulatedPair
 from dpcr_ros.data.simulator.scene import Scene, _yaw_matrix
 from dpcr_ros.errors import DpcrError
 
-# False loop closures a verifier must refuse although the two clouds look alike (ALGORITHMS.md section 1): scans of
+# False loop closures a verifier must refuse although the two clouds look alike (docs/METHOD.md section 1): scans of
 # two identical rooms (repeated offices: same layout and furniture), and two halves of one scan placed apart.
 SELF_SIMILAR_PLACES = ("twin_room", "room_halves")
 # Outdoors: a parallel street lined like this one (repeated facades, the same rows of parked cars), and a street
