@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dpcr_ros import files
+
 from dpcr_ros.errors import InvalidCloudError
 
 # Refuse clouds larger than this before allocating anything for them (a 64-beam LiDAR scan is ~130k points,
@@ -102,20 +104,19 @@ def save_cloud(path: str | os.PathLike, points: np.ndarray) -> None:
     """Write an N x 3 cloud atomically (temp file + rename) as .ply / .pcd (open3d) or .npy."""
     path = Path(path)
     points = validate_cloud(points)
-    temporary = path.with_name(f".{path.name}.tmp{path.suffix}")
     suffix = path.suffix.lower()
-    if suffix in (".ply", ".pcd"):
-        import open3d as o3d
-
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-        if not o3d.io.write_point_cloud(str(temporary), cloud):
-            raise OSError(f"open3d could not write {temporary}")
-    elif suffix == ".npy":
-        with open(temporary, "wb") as handle:
-            np.save(handle, points.astype(np.float32))
-    else:
+    if suffix not in (".ply", ".pcd", ".npy"):
         raise InvalidCloudError(f"cannot write clouds as {suffix!r} (use .ply, .pcd or .npy)")
-    os.replace(temporary, path)
+    with files.atomic_path(path, suffix=path.suffix) as temporary:  # open3d picks the format by the extension
+        if suffix == ".npy":
+            with open(temporary, "wb") as handle:
+                np.save(handle, points.astype(np.float32))
+        else:
+            import open3d as o3d
+
+            cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+            if not o3d.io.write_point_cloud(str(temporary), cloud):
+                raise OSError(f"open3d could not write {temporary}")
 
 
 # Per-point tag of a merged cloud (docs/METHOD.md section 4): the input feature that says where a point came from.

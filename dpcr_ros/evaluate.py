@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dpcr_ros import files
 from dpcr_ros.errors import CheckpointError, DatasetError, DpcrError
 from dpcr_ros.metrics import CALIBRATION_BINS
 from dpcr_ros.model import DecisionScorer, TemperatureCalibration, load_checkpoint
@@ -164,9 +165,8 @@ def plot_reliability(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: Pat
 
 
 def _save_figure(figure, path: Path) -> None:
-    temporary = path.with_name(f".{path.stem}.tmp.png")
-    figure.savefig(temporary, dpi=110)
-    os.replace(temporary, path)
+    with files.atomic_path(path, suffix=".png") as temporary:
+        figure.savefig(temporary, dpi=110)
 
 
 def _kind_rows(scores: np.ndarray, labels: np.ndarray, kinds: np.ndarray, overlaps: np.ndarray) -> list[dict]:
@@ -591,9 +591,7 @@ def pairs_markdown(report: dict) -> str:
 
 
 def _write_atomic(path: Path, text: str) -> None:
-    temporary = path.with_name(f".{path.name}.tmp")
-    temporary.write_text(text)
-    os.replace(temporary, path)
+    files.write_text(path, text)
 
 
 def main(argv: list[str] | None = None) -> int:

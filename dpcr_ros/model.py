@@ -32,6 +32,7 @@ import torch
 from torch import nn
 
 import dpcr_ros
+from dpcr_ros import files
 from dpcr_ros.clouds import validate_cloud
 from dpcr_ros.errors import CheckpointError, DpcrError, InvalidTransformError
 from dpcr_ros.kpconv import ops
@@ -295,15 +296,9 @@ def save_checkpoint(path: str | os.PathLike, model: DecisionModel, training_data
 
 def write_payload(path: str | os.PathLike, payload: dict) -> None:
     """Write a checkpoint payload atomically (temp file + fsync + os.replace)."""
-    path = Path(path)
     buffer = io.BytesIO()
     torch.save(payload, buffer)
-    temporary = path.with_name(f".{path.name}.tmp")
-    with open(temporary, "wb") as handle:
-        handle.write(buffer.getvalue())
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(temporary, path)
+    files.write_bytes(path, buffer.getvalue(), sync=True)
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:

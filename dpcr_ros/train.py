@@ -30,6 +30,7 @@ import numpy as np
 import torch
 import yaml
 
+from dpcr_ros import files
 from dpcr_ros.data.shards import MergedCloudDataset
 from dpcr_ros.errors import CheckpointError, DatasetError
 from dpcr_ros.kpconv import ops
@@ -315,15 +316,11 @@ def predict(model: torch.nn.Module, loader, device: torch.device) -> tuple[np.nd
 
 
 def _write_metrics(out: Path, history: list[dict]) -> None:
-    temporary = out / ".metrics.json.tmp"
-    temporary.write_text(json.dumps(history, indent=1))
-    os.replace(temporary, out / "metrics.json")
-    temporary = out / ".metrics.csv.tmp"
-    with open(temporary, "w", newline="") as handle:
+    files.write_text(out / "metrics.json", json.dumps(history, indent=1))
+    with files.atomic_path(out / "metrics.csv") as temporary, open(temporary, "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(history[0]))
         writer.writeheader()
         writer.writerows(history)
-    os.replace(temporary, out / "metrics.csv")
 
 
 def run(config: TrainConfig, stop_after_iterations: int | None = None, progress: bool = True) -> dict:

@@ -15,9 +15,7 @@ Exit status: 0 when a hypothesis was selected, 1 when none survived, 2 on bad in
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -25,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from dpcr_ros.errors import DpcrError
+from dpcr_ros import files
 
 from dpcr_ros.presets import SCORERS
 
@@ -200,9 +199,7 @@ def format_report(report: dict) -> str:
 
 
 def _write_json(path: Path, report: dict) -> None:
-    temporary = path.with_name(f".{path.name}.tmp")
-    temporary.write_text(json.dumps(report, indent=2) + "\n")
-    os.replace(temporary, path)
+    files.write_json(path, report, indent=2)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -122,9 +122,9 @@ def _plain(value):
 
 
 def _write_json(path: Path, value) -> None:
-    temporary = path.with_name(f".{path.name}.tmp")
-    temporary.write_text(json.dumps(value, indent=1))
-    os.replace(temporary, path)
+    from dpcr_ros import files
+
+    files.write_text(path, json.dumps(value, indent=1))
 
 
 def main(argv: list[str] | None = None) -> int:

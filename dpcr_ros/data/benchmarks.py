@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dpcr_ros import files
 from dpcr_ros.clouds import MAX_CLOUD_POINTS, load_cloud, validate_cloud
 from dpcr_ros.errors import DatasetError
 from dpcr_ros.geometry import invert_transform, make_transform, project_to_rotation, validate_transform
@@ -197,9 +198,7 @@ def write_overlap_log(path: str | os.PathLike, overlaps: dict[tuple[int, int], f
 
 
 def _write_atomic(path: Path, text: str) -> None:
-    temporary = path.with_name(f".{path.name}.tmp")
-    temporary.write_text(text)
-    os.replace(temporary, path)
+    files.write_text(path, text)
 
 
 # ------------------------------------------------------------------------------------------------ pickles

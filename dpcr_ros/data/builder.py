@@ -52,6 +52,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from dpcr_ros import files
 from dpcr_ros.clouds import merge_clouds, voxel_downsample
 from dpcr_ros.data.overlap import overlap_ratio, overlap_ratios
 from dpcr_ros.data.shards import KIND_NAMES, MergedCloud, write_manifest, write_shard
@@ -361,9 +362,7 @@ def _run_one(task) -> dict:
     result = build_pair(loader[loader_index], pair_id, config, false_loop)
     write_shard(_shard_path(out, pair_id), result.samples)
     sidecar = _sidecar_path(out, pair_id)  # written last: its presence means the pair is done
-    temporary = sidecar.with_name(f".{sidecar.name}.tmp")
-    temporary.write_text(json.dumps(result.summary))
-    os.replace(temporary, sidecar)
+    files.write_text(sidecar, json.dumps(result.summary))
     return result.summary
 
 

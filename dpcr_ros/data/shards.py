@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dpcr_ros import files
+
 from dpcr_ros.errors import DatasetError
 
 FORMAT_NAME = "dpcr-merged-clouds"
@@ -74,10 +76,8 @@ def write_shard(path: str | os.PathLike, samples: list[MergedCloud]) -> None:
         "overlap": np.array([s.overlap for s in samples], np.float32),
         "pair_ids": np.array([s.pair_id for s in samples], np.int32),
     }
-    temporary = path.with_name(f".{path.name}.tmp")
-    with open(temporary, "wb") as handle:
+    with files.atomic_path(path) as temporary, open(temporary, "wb") as handle:
         np.savez(handle, **arrays)
-    os.replace(temporary, path)
 
 
 def read_shard(path: str | os.PathLike) -> dict[str, np.ndarray]:
@@ -95,9 +95,7 @@ def write_manifest(root: str | os.PathLike, manifest: dict) -> None:
     """Write manifest.json atomically, stamping the format name and version."""
     root = Path(root)
     manifest = {"format": FORMAT_NAME, "version": FORMAT_VERSION, **manifest}
-    temporary = root / ".manifest.json.tmp"
-    temporary.write_text(json.dumps(manifest, indent=1))
-    os.replace(temporary, root / "manifest.json")
+    files.write_text(root / "manifest.json", json.dumps(manifest, indent=1))
 
 
 def read_manifest(root: str | os.PathLike) -> dict:
