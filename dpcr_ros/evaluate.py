@@ -338,7 +338,7 @@ def evaluate_pairs(decision: DecisionScorer, pairs: list, max_kept: int, use_svc
     ("<model> + refinement": the published transform and score) beside the unrefined one.
 
     ``preset`` outdoor: the outdoor front end (30 cm voxel), KITTI's criterion (5 deg / 60 cm), and as baselines
-    the LiDAR SLAM stacks' own checks (selection.LioSamFitnessScorer, KissSlamOverlapScorer), twice each: as
+    the LiDAR SLAM stacks' own checks (scorers.stack_gates), twice each: as
     scorers ranking the m hypotheses, and as the stacks run them ("... gate" rows): ICP from the front end's first
     hypothesis, the refined pose published, accepted by the stack's own rule. As scorers they rank only the first
     GATE_RANKED hypotheses SVC keeps (their ICP makes them slow)."""

@@ -57,21 +57,21 @@ def make_scorer(name: str, config, preset: str = "indoor", model_path=None, devi
     by the config's voxel, or the decision model of ``model_path`` (None / empty: the preset's shipped model;
     ``scale`` > 0 overrides the checkpoint's merged-cloud scale, for experiments). Loading a model may raise
     errors.CheckpointError."""
-    from dpcr_ros import selection
+    from dpcr_ros.scorers import baselines, stack_gates
 
     if name not in SCORERS:
         raise DpcrError(f"unknown scorer {name!r} (use one of {SCORERS})")
     voxel_m = config.features.voxel_m
     if name == "lio_sam_fitness":
-        return selection.LioSamFitnessScorer()
+        return stack_gates.LioSamFitnessScorer()
     if name == "kiss_slam_overlap":
-        return selection.KissSlamOverlapScorer()
+        return stack_gates.KissSlamOverlapScorer()
     if name == "inlier_count":
-        return selection.InlierCountScorer(inlier_threshold_m=config.sc2.inlier_threshold)
+        return baselines.InlierCountScorer(inlier_threshold_m=config.sc2.inlier_threshold)
     if name == "icp_fitness":
-        return selection.ICPFitnessScorer(max_correspondence_m=2.0 * voxel_m)
+        return baselines.ICPFitnessScorer(max_correspondence_m=2.0 * voxel_m)
     if name == "chamfer":
-        return selection.ChamferScorer(truncation_m=2.0 * voxel_m)
+        return baselines.ChamferScorer(truncation_m=2.0 * voxel_m)
     from dpcr_ros.model import default_model_path, load_decision_model  # only when asked: it loads torch's model
 
     scorer = load_decision_model(model_path or default_model_path(preset), device)

@@ -9,7 +9,7 @@ from dpcr_ros.features import FeatureConfig
 from dpcr_ros.geometry import make_transform, perturb_transform, transform_errors
 from dpcr_ros.pipeline import STAGES, Verifier, VerifierConfig
 from dpcr_ros.refinement import RefinementConfig
-from dpcr_ros.selection import ChamferScorer, ICPFitnessScorer, InlierCountScorer
+from dpcr_ros.scorers.baselines import ChamferScorer, ICPFitnessScorer, InlierCountScorer
 from dpcr_ros.svc import Viewpoint
 
 

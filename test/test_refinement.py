@@ -12,7 +12,8 @@ from dpcr_ros.features import FeatureConfig
 from dpcr_ros.geometry import perturb_transform, transform_errors
 from dpcr_ros.pipeline import STAGES, Verifier, VerifierConfig
 from dpcr_ros.refinement import RefinementConfig, refine, refine_and_check
-from dpcr_ros.selection import ChamferScorer, ICPFitnessScorer, select_hypothesis
+from dpcr_ros.scorers.baselines import ChamferScorer, ICPFitnessScorer
+from dpcr_ros.selection import select_hypothesis
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""Algorithm 1 (select_hypothesis) and the rule-based scorers."""
+"""Algorithm 1 (select_hypothesis) and the rule-based scorers (scorers.baselines)."""
 
 import threading
 
@@ -9,8 +9,8 @@ from dpcr_ros.errors import (DegenerateCorrespondencesError, DpcrError, InvalidT
                              VerificationCancelled)
 from dpcr_ros.features import Correspondences
 from dpcr_ros.geometry import make_transform, perturb_transform, random_rotation, transform_points
-from dpcr_ros.selection import (ChamferScorer, ICPFitnessScorer, InlierCountScorer, PairScorer, Scorer,
-                                select_hypothesis)
+from dpcr_ros.scorers.baselines import ChamferScorer, ICPFitnessScorer, InlierCountScorer
+from dpcr_ros.selection import PairScorer, Scorer, select_hypothesis
 
 
 def _translations(count: int) -> np.ndarray:

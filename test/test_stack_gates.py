@@ -1,4 +1,4 @@
-"""The LiDAR SLAM stacks' loop checks (selection.LioSamFitnessScorer, KissSlamOverlapScorer) on simulated scans."""
+"""The LiDAR SLAM stacks' loop checks (scorers.stack_gates: LioSamFitnessScorer, KissSlamOverlapScorer) on simulated scans."""
 
 import numpy as np
 import pytest
@@ -6,7 +6,7 @@ from scipy.spatial import cKDTree
 
 from dpcr_ros.clouds import voxel_downsample
 from dpcr_ros.data import simulator
-from dpcr_ros.selection import KissSlamOverlapScorer, LioSamFitnessScorer
+from dpcr_ros.scorers.stack_gates import KissSlamOverlapScorer, LioSamFitnessScorer
 
 _LIDAR = simulator.LIDAR_MODELS["hdl64"]  # KITTI's: sparser scans fail LIO-SAM's 0.3 m^2 even 1 m apart
 

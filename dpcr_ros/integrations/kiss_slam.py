@@ -131,7 +131,7 @@ class DecisionGate:
     """dpcr_ros's verdict as the closure check.
 
     The hypotheses are MapClosures' guess and the pose KISS-SLAM's own check would judge: point-to-plane ICP from
-    the guess on ``icp_voxel_m`` voxels (selection.KissSlamOverlapScorer's ICP, which is validate_closure's).
+    the guess on ``icp_voxel_m`` voxels (scorers.stack_gates.KissSlamOverlapScorer's ICP, which is validate_closure's).
     MapClosures' guess is a bird's-eye-view alignment, often a few decimetres off, which the model rightly scores
     lower. The decision model was trained on single scans in their sensor frame, so the pair is put in such a
     frame: the pose of the query map's scan nearest to where the two maps meet (reference points within
@@ -145,7 +145,7 @@ class DecisionGate:
     def __init__(self, scorer, verifier_config=None, icp_voxel_m: float = 0.5, accept_threshold: float | None = None,
                  accept_on: str = "selection_and_published"):
         from dpcr_ros.pipeline import Verifier, VerifierConfig
-        from dpcr_ros.selection import KissSlamOverlapScorer
+        from dpcr_ros.scorers.stack_gates import KissSlamOverlapScorer
 
         self.icp = KissSlamOverlapScorer(voxel_m=icp_voxel_m)
         config = verifier_config or VerifierConfig.outdoor()
