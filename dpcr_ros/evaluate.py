@@ -28,6 +28,7 @@ import torch
 
 from dpcr_ros import files
 from dpcr_ros.errors import CheckpointError, DatasetError, DpcrError
+from dpcr_ros import metrics
 from dpcr_ros.metrics import CALIBRATION_BINS
 from dpcr_ros.model import DecisionScorer, TemperatureCalibration, load_checkpoint
 from dpcr_ros.selection import choose
@@ -42,25 +43,6 @@ OVERLAP_BANDS = {"< 0.1": (-np.inf, 0.1), "0.1 - 0.3": (0.1, 0.3), ">= 0.3": (0.
 
 # ---------------------------------------------------------------------------------------------------------------
 # Labelled merged clouds
-
-
-def precision_recall(scores: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """Precision and recall of "correct" for every threshold (descending scores) and the average precision."""
-    order = np.argsort(-scores, kind="mergesort")
-    positives = labels[order] == 1
-    true_positives = np.cumsum(positives)
-    precision = true_positives / np.arange(1, len(scores) + 1)
-    recall = true_positives / max(1, positives.sum())
-    average_precision = float(np.sum(precision[positives]) / max(1, positives.sum()))
-    return precision, recall, average_precision
-
-
-def confusion_matrix(scores: np.ndarray, labels: np.ndarray, threshold: float = THRESHOLD) -> list[list[int]]:
-    """[[correct judged correct, correct judged wrong], [wrong judged correct, wrong judged wrong]] at threshold."""
-    predicted = scores > threshold
-    correct = labels == 1
-    return [[int((predicted & correct).sum()), int((~predicted & correct).sum())],
-            [int((predicted & ~correct).sum()), int((~predicted & ~correct).sum())]]
 
 
 def score_dataset(model, config_payload: dict, data: list[str], split: str, batch_size: int, num_workers: int,
@@ -118,7 +100,7 @@ def plot_dataset(scores: np.ndarray, labels: np.ndarray, out: Path) -> None:
     axis.legend()
     figure.tight_layout()
     _save_figure(figure, out / "scores_histogram.png")
-    precision, recall, average_precision = precision_recall(scores, labels)
+    precision, recall, average_precision = metrics.precision_recall(scores, labels)
     figure, axis = plt.subplots(figsize=(5, 5))
     axis.plot(recall, precision)
     axis.set_xlabel("recall (correct)")
@@ -192,11 +174,11 @@ def _kind_rows(scores: np.ndarray, labels: np.ndarray, kinds: np.ndarray, overla
 def dataset_report(scores: np.ndarray, labels: np.ndarray, kinds: np.ndarray | None = None,
                    overlaps: np.ndarray | None = None, uncalibrated_scores: np.ndarray | None = None) -> dict:
     from dpcr_ros.metrics import accepted_at_false_accept_rate, roc_auc
-    from dpcr_ros.train import table1_metrics
 
-    report = {"table1": table1_metrics(scores, labels, THRESHOLD), "confusion_matrix_at_0.5": {
+    report = {"table1": metrics.table1_metrics(scores, labels, THRESHOLD), "confusion_matrix_at_0.5": {
         "rows": ["true correct", "true wrong"], "columns": ["judged correct", "judged wrong"],
-        "counts": confusion_matrix(scores, labels)}, "average_precision": precision_recall(scores, labels)[2]}
+        "counts": metrics.confusion_matrix(scores, labels, THRESHOLD)},
+        "average_precision": metrics.precision_recall(scores, labels)[2]}
     if (labels == 1).any() and (labels == 0).any():
         report["roc_auc"] = roc_auc(scores, labels == 1)
         # the decision version (docs/METHOD.md section 1): ONE accept threshold; what it keeps at 1 % false accepts

@@ -162,3 +162,40 @@ def expected_calibration_error(scores, labels, bins: int = CALIBRATION_BINS) -> 
     filled = figures["counts"] > 0
     gaps = np.abs(figures["fraction_correct"][filled] - figures["mean_score"][filled])
     return float(np.sum(figures["counts"][filled] * gaps) / figures["counts"].sum())
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Labelled merged clouds (paper Table 1): class accuracies at a threshold, precision / recall
+
+
+def table1_metrics(scores: np.ndarray, labels: np.ndarray, threshold: float = 0.5) -> dict[str, float]:
+    """Correct accuracy (correct merged clouds scored > threshold), wrong accuracy (wrong ones <= threshold) and the
+    paper's "average", which is the accuracy over all samples (91.7 / 98.2 / 96.8 % at 1 : 3.7); also the balanced
+    mean of the two class accuracies."""
+    predicted = scores > threshold
+    correct, wrong = labels == 1, labels == 0
+    correct_accuracy = float(predicted[correct].mean()) if correct.any() else float("nan")
+    wrong_accuracy = float((~predicted[wrong]).mean()) if wrong.any() else float("nan")
+    return {"correct_accuracy": correct_accuracy, "wrong_accuracy": wrong_accuracy,
+            "average_accuracy": float((predicted == correct).mean()) if len(labels) else float("nan"),
+            "balanced_accuracy": float(np.nanmean([correct_accuracy, wrong_accuracy])),
+            "samples": int(len(labels)), "correct_samples": int(correct.sum()), "wrong_samples": int(wrong.sum())}
+
+
+def precision_recall(scores: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Precision and recall of "correct" for every threshold (descending scores) and the average precision."""
+    order = np.argsort(-scores, kind="mergesort")
+    positives = labels[order] == 1
+    true_positives = np.cumsum(positives)
+    precision = true_positives / np.arange(1, len(scores) + 1)
+    recall = true_positives / max(1, positives.sum())
+    average_precision = float(np.sum(precision[positives]) / max(1, positives.sum()))
+    return precision, recall, average_precision
+
+
+def confusion_matrix(scores: np.ndarray, labels: np.ndarray, threshold: float = 0.5) -> list[list[int]]:
+    """[[correct judged correct, correct judged wrong], [wrong judged correct, wrong judged wrong]] at threshold."""
+    predicted = scores > threshold
+    correct = labels == 1
+    return [[int((predicted & correct).sum()), int((~predicted & correct).sum())],
+            [int((predicted & ~correct).sum()), int((~predicted & ~correct).sum())]]

@@ -37,6 +37,7 @@ from dpcr_ros.kpconv import ops
 from dpcr_ros.kpconv.kpcnn import KPCNNConfig, PreparedCloud, collate, prepare_tagged
 from dpcr_ros.fit_features import FitFeatures
 from dpcr_ros.point_budget import PointBudget
+from dpcr_ros import metrics as metrics_module
 from dpcr_ros.metrics import roc_auc
 from dpcr_ros.model import DecisionModel, DecisionModelConfig, class_targets, read_checkpoint, save_checkpoint
 
@@ -263,20 +264,6 @@ def calibrate_caps(dataset: MergedCloudDataset, indices: np.ndarray, network: KP
 # Metrics (paper Table 1)
 
 
-def table1_metrics(scores: np.ndarray, labels: np.ndarray, threshold: float = 0.5) -> dict[str, float]:
-    """Correct accuracy (correct merged clouds scored > threshold), wrong accuracy (wrong ones <= threshold) and the
-    paper's "average", which is the accuracy over all samples (91.7 / 98.2 / 96.8 % at 1 : 3.7); also the balanced
-    mean of the two class accuracies."""
-    predicted = scores > threshold
-    correct, wrong = labels == 1, labels == 0
-    correct_accuracy = float(predicted[correct].mean()) if correct.any() else float("nan")
-    wrong_accuracy = float((~predicted[wrong]).mean()) if wrong.any() else float("nan")
-    return {"correct_accuracy": correct_accuracy, "wrong_accuracy": wrong_accuracy,
-            "average_accuracy": float((predicted == correct).mean()) if len(labels) else float("nan"),
-            "balanced_accuracy": float(np.nanmean([correct_accuracy, wrong_accuracy])),
-            "samples": int(len(labels)), "correct_samples": int(correct.sum()), "wrong_samples": int(wrong.sum())}
-
-
 def format_table(rows: list[dict]) -> str:
     header = "| epoch | iteration | train loss | correct acc % | wrong acc % | average % | balanced % | ROC-AUC |"
     lines = [header, "|" + "---|" * 8]
@@ -476,7 +463,7 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
             scores = np.concatenate([g[0] for g in gathered])
             val_labels = np.concatenate([g[1] for g in gathered])
         metrics = {"epoch": epoch, "iteration": iteration, "train_loss": float(np.mean(losses)) if losses else
-                   float("nan"), **table1_metrics(scores, val_labels),
+                   float("nan"), **metrics_module.table1_metrics(scores, val_labels),
                    "roc_auc": roc_auc(scores, val_labels == 1) if 0 < val_labels.sum() < len(val_labels) else math.nan}
         history.append(metrics)
         if step_in_epoch >= steps_per_epoch:  # a run ended early (step cap, time budget) resumes mid-epoch

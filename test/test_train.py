@@ -10,7 +10,8 @@ import torch
 
 from dpcr_ros.data.shards import MergedCloud, MergedCloudDataset, write_manifest, write_shard
 from dpcr_ros.model import load_checkpoint, read_checkpoint
-from dpcr_ros.train import DEFAULT_CONFIG, load_config, main, run, split_indices, table1_metrics
+from dpcr_ros.metrics import table1_metrics
+from dpcr_ros.train import DEFAULT_CONFIG, load_config, main, run, split_indices
 
 torch.set_num_threads(1)
 
