@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from dpcr_ros.covariance import verdict_covariance
     from dpcr_ros.geometry import transform_errors
-    from dpcr_ros.model import load_decision_model
+    from dpcr_ros.scoring import load_decision_model
     from dpcr_ros.pipeline import Verifier, VerifierConfig
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])

@@ -32,7 +32,8 @@ import torch
 
 from dpcr_ros.clouds import voxel_downsample
 from dpcr_ros.geometry import perturb_transform
-from dpcr_ros.model import default_model_path, load_decision_model
+from dpcr_ros.checkpoint import default_model_path
+from dpcr_ros.scoring import load_decision_model
 from dpcr_ros.pipeline import Verifier, VerifierConfig, fpfh_sc2_hypotheses
 from dpcr_ros.scorers.stack_gates import KissSlamOverlapScorer, LioSamFitnessScorer
 

@@ -220,7 +220,7 @@ def _measure(bag_pairs, parameters, repeats: int, in_process: bool, timeout_s: f
 
 
 def main() -> None:
-    from dpcr_ros.model import default_model_path
+    from dpcr_ros.checkpoint import default_model_path
     from dpcr_ros.ros import bag_tools
     from dpcr_ros.ros.demo import _node_parameters, default_sample_bag
 

@@ -257,7 +257,7 @@ def main() -> int:
         return 0
     import torch
 
-    from dpcr_ros.model import load_decision_model
+    from dpcr_ros.scoring import load_decision_model
 
     torch.set_num_threads(args.threads)
     scorer = load_decision_model(args.model)

@@ -4,10 +4,10 @@ reuse path and the naive path, in the same run.
 The pair is redkitchen_1_to_0 of ../shared/data (3DMatch fragments 1 -> 0) voxelised to 5 cm; hypotheses are the
 ground truth perturbed (a third small: correct, the rest 5-60 deg / 0.1-1.5 m), seeded. Paths:
 
-* default (model.MergedPairScorer, what the node and `register` use): the merged cloud of each hypothesis prepared as
+* default (scoring.MergedPairScorer, what the node and `register` use): the merged cloud of each hypothesis prepared as
   training prepares it (each part subsampled on its own grid in the target frame); the target's pyramid once per
   pair, a batch's neighbours searched at once (kpcnn.collate_merged);
-* reuse   (model.DecisionPairScorer): each cloud's subsampling, own neighbour lists and indices once per pair; per
+* reuse   (scoring.DecisionPairScorer): each cloud's subsampling, own neighbour lists and indices once per pair; per
   hypothesis only the moved source and the cross-cloud neighbours; the source grid lies in the source frame;
 * naive: per hypothesis merge the moved source with the target, subsample both parts and search all neighbours
   (kpcnn.prepare_tagged), then collate, as a training sample is prepared.
@@ -39,7 +39,9 @@ from dpcr_ros.geometry import perturb_transform
 from dpcr_ros.kpconv import ops
 from dpcr_ros.kpconv.kpcnn import KPCNNConfig, cloud_pyramid, collate, collate_merged, count_parameters, \
     prepare_tagged
-from dpcr_ros.model import DecisionModel, DecisionModelConfig, DecisionScorer, default_model_path, load_checkpoint
+from dpcr_ros.checkpoint import default_model_path, load_checkpoint
+from dpcr_ros.model import DecisionModel, DecisionModelConfig
+from dpcr_ros.scoring import DecisionScorer
 
 SHARED = Path(os.environ.get("DPCR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 

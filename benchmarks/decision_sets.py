@@ -35,7 +35,7 @@ from dpcr_ros import metrics
 from dpcr_ros.clouds import voxel_downsample
 from dpcr_ros.errors import DegenerateCorrespondencesError
 from dpcr_ros.evaluate import load_pairs
-from dpcr_ros.model import load_decision_model
+from dpcr_ros.scoring import load_decision_model
 from dpcr_ros.pipeline import VerifierConfig, fpfh_sc2_hypotheses
 from dpcr_ros.selection import choose
 from dpcr_ros.svc import SightViewConstraint

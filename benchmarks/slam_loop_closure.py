@@ -53,7 +53,7 @@ def make_gate(name: str, config, model_path: str | None, kind: str):
         return NoClosureGate()
     icp_voxel_m = config.loop_closer.detector.density_map_resolution  # KISS-SLAM's own check's voxel
     if model_path:
-        from dpcr_ros.model import load_decision_model
+        from dpcr_ros.scoring import load_decision_model
 
         return DecisionGate(load_decision_model(model_path), icp_voxel_m=icp_voxel_m)  # its stored threshold
     # LiDAR: the outdoor model, also for the corridors (see the model card)

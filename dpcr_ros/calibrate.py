@@ -13,8 +13,8 @@ it, with the accept threshold of at most 1 % false accepts there, in a new check
 The data must be scenes the model never saw (neither its training nor its validation split), and not the sets its
 figures are reported on. ``--data``: every merged cloud of those datasets. ``--pairs``: the first m hypotheses of
 the front end on every pair, pooled, as a verifier meets them (a false loop's all wrong): what a score means at
-the node. Temperature scaling (model.fit_temperature: one scalar on the logit margin) or Platt scaling
-(model.fit_platt: slope and intercept, for a prior shift a temperature cannot fix), both by NLL, change no ranking,
+the node. Temperature scaling (calibration.fit_temperature: one scalar on the logit margin) or Platt scaling
+(calibration.fit_platt: slope and intercept, for a prior shift a temperature cannot fix), both by NLL, change no ranking,
 so the threshold at 1 % false accepts keeps the same samples either way; what changes is what a score means. The
 new checkpoint holds plain values only (torch.load(weights_only=True)): ``calibration`` {method, its parameters,
 fitted_on {...}} and ``accept_threshold`` with ``accept_threshold_fitted_on``.
@@ -54,7 +54,9 @@ def pair_margins(model, pairs: list, preset: str, max_kept: int = 100, use_svc: 
     from tqdm import tqdm
 
     from dpcr_ros import metrics
-    from dpcr_ros.model import DecisionModel, DecisionScorer, TemperatureCalibration
+    from dpcr_ros.calibration import TemperatureCalibration
+    from dpcr_ros.model import DecisionModel
+    from dpcr_ros.scoring import DecisionScorer
     from dpcr_ros.pipeline import Verifier, VerifierConfig
 
     raw = DecisionModel(model.config, TemperatureCalibration())  # margins before any calibration
@@ -83,8 +85,8 @@ def calibrate(checkpoint: str, data: list[str], out: str, max_false_accept_rate:
     both may be given, and are then pooled together."""
     from dpcr_ros import metrics
     from dpcr_ros.evaluate import dataset_margins, load_pairs
-    from dpcr_ros.model import TemperatureCalibration, fit_platt, fit_temperature, load_checkpoint, read_checkpoint, \
-        write_payload
+    from dpcr_ros.calibration import TemperatureCalibration, fit_platt, fit_temperature
+    from dpcr_ros.checkpoint import load_checkpoint, read_checkpoint, write_payload
 
     if method not in ("temperature", "platt"):
         raise DpcrError(f"calibration method must be temperature or platt, got {method!r}")

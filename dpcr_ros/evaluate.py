@@ -30,7 +30,9 @@ from dpcr_ros import files
 from dpcr_ros.errors import CheckpointError, DatasetError, DpcrError
 from dpcr_ros import metrics
 from dpcr_ros.metrics import CALIBRATION_BINS
-from dpcr_ros.model import DecisionScorer, TemperatureCalibration, load_checkpoint
+from dpcr_ros.calibration import TemperatureCalibration
+from dpcr_ros.checkpoint import load_checkpoint
+from dpcr_ros.scoring import DecisionScorer
 from dpcr_ros.selection import choose
 
 THRESHOLD = 0.5  # the paper's decision threshold for Table 1 and the confusion matrix (Sec. 4.6)

@@ -13,7 +13,7 @@ points' features. ``near_m`` is about the voxel (surfaces that coincide), ``far_
 criterion (a near miss). Distances are in the model's units (after its ``scale``).
 
 The features depend only on the merged cloud, so training (train.py, on stored merged clouds) and scoring
-(model.MergedPairScorer, per hypothesis) compute them alike; a checkpoint carries its two distances.
+(scoring.MergedPairScorer, per hypothesis) compute them alike; a checkpoint carries its two distances.
 """
 
 from __future__ import annotations

@@ -72,7 +72,8 @@ def make_scorer(name: str, config, preset: str = "indoor", model_path=None, devi
         return baselines.ICPFitnessScorer(max_correspondence_m=2.0 * voxel_m)
     if name == "chamfer":
         return baselines.ChamferScorer(truncation_m=2.0 * voxel_m)
-    from dpcr_ros.model import default_model_path, load_decision_model  # only when asked: it loads torch's model
+    from dpcr_ros.checkpoint import default_model_path
+    from dpcr_ros.scoring import load_decision_model  # only when asked: it loads torch's model
 
     scorer = load_decision_model(model_path or default_model_path(preset), device)
     if scale > 0:
@@ -103,7 +104,7 @@ def load_scorer(name: str, config, preset: str = "indoor", model_path=None, devi
     try:
         return LoadedScorer(make_scorer(name, config, preset, model_path, device, scale), name)
     except Exception as error:  # noqa: BLE001 - a broken model file must not stop its host
-        from dpcr_ros.model import default_model_path
+        from dpcr_ros.checkpoint import default_model_path
 
         path = model_path or str(default_model_path(preset))
         message = f"cannot load the decision model from {path}: {type(error).__name__}: {error}"
@@ -134,8 +135,8 @@ def has_own_threshold(scorer) -> bool:
 
 
 def is_decision_model(scorer) -> bool:
-    """Whether ``scorer`` gives the decision model's calibrated probabilities (model.DecisionScorer)."""
-    from dpcr_ros.model import DecisionScorer
+    """Whether ``scorer`` gives the decision model's calibrated probabilities (scoring.DecisionScorer)."""
+    from dpcr_ros.scoring import DecisionScorer
 
     return getattr(scorer, "name", None) == DecisionScorer.name
 

@@ -5,7 +5,7 @@ count), keep those the sight-view constraint passes until ``max_kept`` (the pape
 in order, return at once the first whose score exceeds ``score_threshold``, else the best-scored one.
 
 A :class:`Scorer` does its per-pair work once in ``for_pair`` (KD-trees, subsampling); the returned
-:class:`PairScorer` scores batches of hypotheses in rank order. The decision model (model.py) is one scorer; the
+:class:`PairScorer` scores batches of hypotheses in rank order. The decision model (scoring.DecisionScorer) is one scorer; the
 rule-based baselines and the SLAM stacks' loop checks are in scorers/. Their scores are not calibrated
 probabilities, so run them with ``score_threshold=inf`` ("score all m, take the best"); only the decision model's
 calibrated score makes the early stop meaningful.

@@ -39,7 +39,8 @@ from dpcr_ros.fit_features import FitFeatures
 from dpcr_ros.point_budget import PointBudget
 from dpcr_ros import metrics as metrics_module
 from dpcr_ros.metrics import roc_auc
-from dpcr_ros.model import DecisionModel, DecisionModelConfig, class_targets, read_checkpoint, save_checkpoint
+from dpcr_ros.checkpoint import read_checkpoint, save_checkpoint
+from dpcr_ros.model import DecisionModel, DecisionModelConfig, class_targets
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "config" / "train_default.yaml"
 # validation figures that can pick best.pt; all are "higher is better"

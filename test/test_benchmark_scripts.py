@@ -13,7 +13,8 @@ from dpcr_ros.data.benchmarks import viewpoint_to_dict
 from dpcr_ros.data.shards import MergedCloud, write_manifest, write_shard
 from dpcr_ros.data.simulator.box_views import outdoor_scan_pair
 from dpcr_ros.kpconv.kpcnn import KPCNNConfig
-from dpcr_ros.model import DecisionModel, DecisionModelConfig, save_checkpoint
+from dpcr_ros.checkpoint import save_checkpoint
+from dpcr_ros.model import DecisionModel, DecisionModelConfig
 from dpcr_ros.fit_features import FitFeatures
 from dpcr_ros.point_budget import PointBudget
 from dpcr_ros.svc import Viewpoint

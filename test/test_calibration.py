@@ -9,8 +9,10 @@ import torch
 
 from dpcr_ros.kpconv.kpcnn import KPCNNConfig
 from dpcr_ros.metrics import expected_calibration_error, reliability_bins
-from dpcr_ros.model import (DecisionModel, DecisionModelConfig, TemperatureCalibration, fit_temperature,
-                            load_checkpoint, load_decision_model, save_checkpoint)
+from dpcr_ros.calibration import TemperatureCalibration, fit_temperature
+from dpcr_ros.checkpoint import load_checkpoint, save_checkpoint
+from dpcr_ros.model import DecisionModel, DecisionModelConfig
+from dpcr_ros.scoring import load_decision_model
 
 torch.set_num_threads(1)
 
@@ -78,7 +80,7 @@ def test_a_calibrated_checkpoint_loads_weights_only_and_its_scores_are_the_calib
 
 def test_an_invalid_calibration_is_refused_at_load(tmp_path):
     from dpcr_ros.errors import CheckpointError
-    from dpcr_ros.model import read_checkpoint, write_payload
+    from dpcr_ros.checkpoint import read_checkpoint, write_payload
 
     save_checkpoint(tmp_path / "model.pt", tiny_model())
     payload = read_checkpoint(tmp_path / "model.pt")

@@ -14,7 +14,8 @@ from dpcr_ros.cli import simulate
 from dpcr_ros.data import simulator
 from dpcr_ros.evaluate import load_pairs, main as evaluate_main
 from dpcr_ros.kpconv.kpcnn import KPCNNConfig
-from dpcr_ros.model import DecisionModel, DecisionModelConfig, save_checkpoint
+from dpcr_ros.checkpoint import save_checkpoint
+from dpcr_ros.model import DecisionModel, DecisionModelConfig
 
 
 @pytest.fixture(scope="module")

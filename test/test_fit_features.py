@@ -10,7 +10,9 @@ from dpcr_ros.errors import DpcrError
 from dpcr_ros.fit_features import FitFeatures, cell_means
 from dpcr_ros.geometry import make_transform, perturb_transform, transform_points
 from dpcr_ros.kpconv.kpcnn import KPCNNConfig, collate, prepare_tagged
-from dpcr_ros.model import DecisionModel, DecisionModelConfig, MergedPairScorer, save_checkpoint, load_checkpoint
+from dpcr_ros.checkpoint import save_checkpoint, load_checkpoint
+from dpcr_ros.model import DecisionModel, DecisionModelConfig
+from dpcr_ros.scoring import MergedPairScorer
 from dpcr_ros.point_budget import PointBudget
 from dpcr_ros.train import widened_state
 

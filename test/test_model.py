@@ -9,8 +9,9 @@ from dpcr_ros.clouds import voxel_downsample
 from dpcr_ros.errors import CheckpointError, InvalidTransformError
 from dpcr_ros.geometry import make_transform, perturb_transform
 from dpcr_ros.kpconv.kpcnn import KPCNNConfig, cloud_pyramid, collate, prepare_merged
-from dpcr_ros.model import DecisionModel, DecisionModelConfig, DecisionScorer, default_model_path, \
-    load_checkpoint, load_decision_model, save_checkpoint
+from dpcr_ros.checkpoint import default_model_path, load_checkpoint, save_checkpoint
+from dpcr_ros.model import DecisionModel, DecisionModelConfig
+from dpcr_ros.scoring import DecisionScorer, load_decision_model
 from dpcr_ros.selection import Scorer
 
 torch.set_num_threads(1)
@@ -189,7 +190,7 @@ def test_shipped_model_ranks_the_aligned_merged_cloud_above_a_misaligned_one(sha
 
 def test_each_preset_has_its_shipped_model_file():
     from dpcr_ros.errors import DpcrError
-    from dpcr_ros.model import SHIPPED_MODELS, default_model_path
+    from dpcr_ros.checkpoint import SHIPPED_MODELS, default_model_path
 
     assert default_model_path().name == SHIPPED_MODELS["indoor"] == default_model_path("indoor").name
     assert default_model_path("outdoor").name == "decision_kpcnn_outdoor.pt"

@@ -135,7 +135,7 @@ def test_on_data_an_early_stop_is_an_accept_and_a_rejection_means_no_kept_score_
     """The shipped model on a simulated pair: SC2's hypotheses and the ground truth perturbed around the label
     boundary, in a fixed shuffled order, walked with the default stop at the accept threshold and with every
     hypothesis scored."""
-    from dpcr_ros.model import load_decision_model
+    from dpcr_ros.scoring import load_decision_model
 
     scorer = load_decision_model()
     rng = np.random.default_rng(3)

@@ -6,7 +6,8 @@ import torch
 
 from dpcr_ros.errors import DpcrError
 from dpcr_ros.kpconv.kpcnn import KPCNNConfig, collate, prepare_tagged
-from dpcr_ros.model import DecisionModel, DecisionModelConfig, MergedPairScorer
+from dpcr_ros.model import DecisionModel, DecisionModelConfig
+from dpcr_ros.scoring import MergedPairScorer
 from dpcr_ros.point_budget import PointBudget, apply_budget
 
 

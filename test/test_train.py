@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from dpcr_ros.data.shards import MergedCloud, MergedCloudDataset, write_manifest, write_shard
-from dpcr_ros.model import load_checkpoint, read_checkpoint
+from dpcr_ros.checkpoint import load_checkpoint, read_checkpoint
 from dpcr_ros.metrics import table1_metrics
 from dpcr_ros.train import DEFAULT_CONFIG, load_config, main, run, split_indices
 
@@ -247,7 +247,8 @@ def test_distributed_training_with_gloo_on_two_processes(tmp_path, rng):
 def test_evaluate_writes_table1_report_plots_and_registration_table(tmp_path, rng):
     from dpcr_ros.evaluate import main as evaluate_main
     from dpcr_ros.kpconv.kpcnn import KPCNNConfig
-    from dpcr_ros.model import DecisionModel, DecisionModelConfig, save_checkpoint
+    from dpcr_ros.checkpoint import save_checkpoint
+    from dpcr_ros.model import DecisionModel, DecisionModelConfig
 
     data = write_tiny_dataset(tmp_path / "data", rng)
     network = KPCNNConfig(first_cell_m=0.15, widths=(8, 16), head_width=16, blocks_per_level=1,

@@ -422,7 +422,8 @@ def test_corrupt_model_file_falls_back_to_the_named_baseline(context, pair, tmp_
     else:  # a diverged training run: a well-formed checkpoint whose every score would be NaN
         import torch
 
-        from dpcr_ros.model import DecisionModel, save_checkpoint
+        from dpcr_ros.checkpoint import save_checkpoint
+        from dpcr_ros.model import DecisionModel
 
         model = DecisionModel()
         with torch.no_grad():
@@ -443,7 +444,8 @@ def test_corrupt_model_file_falls_back_to_the_named_baseline(context, pair, tmp_
 
 
 def test_decision_model_checkpoint_is_loaded_and_scores_in_unit_interval(context, pair, tmp_path):
-    from dpcr_ros.model import DecisionModel, save_checkpoint
+    from dpcr_ros.checkpoint import save_checkpoint
+    from dpcr_ros.model import DecisionModel
 
     path = tmp_path / "untrained.pt"
     save_checkpoint(path, DecisionModel())
@@ -461,7 +463,7 @@ def test_decision_model_checkpoint_is_loaded_and_scores_in_unit_interval(context
 
 
 def test_shipped_decision_model_selects_the_correct_hypothesis(context, pair):
-    from dpcr_ros.model import default_model_path
+    from dpcr_ros.checkpoint import default_model_path
 
     if not default_model_path().is_file():
         pytest.skip(f"the shipped model {default_model_path()} is not there yet")

@@ -166,7 +166,8 @@ class DecisionGate:
                 accept_on: str = "selection_and_published") -> "DecisionGate":
         """The gate with the shipped decision model of ``preset``, accepting at ``accept_threshold`` (default: the
         model's threshold on local maps, LOCAL_MAP_ACCEPT_THRESHOLDS, else the checkpoint's stored one)."""
-        from dpcr_ros.model import default_model_path, load_decision_model
+        from dpcr_ros.checkpoint import default_model_path
+        from dpcr_ros.scoring import load_decision_model
 
         if accept_threshold is None:
             accept_threshold = LOCAL_MAP_ACCEPT_THRESHOLDS.get(preset)

@@ -12,8 +12,8 @@ The paper's network is ``KPCNNConfig.paper()``: 5 cm, widths 64 -> 1024, head 10
 Inputs, and the one design choice that makes per-pair reuse exact: a merged cloud is made of *parts* (the moved source
 and the target), and every part is grid-subsampled ON ITS OWN at every level; a level of the merged cloud is the
 union of its parts' points at that level. Neighbour lists are searched over the union. Training (train.py) and
-scoring (model.py) both build inputs this way, so there is no train / test mismatch; and because a rigid motion of
-the source does not change the source's own subsampling or its own neighbour lists, model.py computes those once per
+scoring (scoring.py) both build inputs this way, so there is no train / test mismatch; and because a rigid motion of
+the source does not change the source's own subsampling or its own neighbour lists, scoring.py computes those once per
 pair (in the source frame) and searches only the cross-cloud neighbours per hypothesis. Training sees the source
 subsampled on a grid aligned with the target frame (randomly rotated by the augmentation), scoring on a grid aligned
 with the source frame: the grid's pose relative to the surface is arbitrary in both, so the inputs have the same
@@ -122,7 +122,7 @@ def prepare_merged(part_pyramids: list[list[np.ndarray]], part_tags: list[int], 
     """Inputs of one merged cloud from its parts' pyramids: union per level, one neighbour search per level.
     ``extras``: per part, its first level's further input features (fit_features), or None.
 
-    This is the direct path (training, and the reference the fast per-pair path of model.py must equal).
+    This is the direct path (training, and the reference the fast per-pair path of scoring.py must equal).
     """
     points, neighbours, pools = [], [], []
     for level in range(config.num_levels):
@@ -181,7 +181,7 @@ def prepare_tagged(points: np.ndarray, tags: np.ndarray, config: KPCNNConfig, la
     further input features (fit_features.FitFeatures.of_merged), or None for [1, tag] alone."""
     points = np.asarray(points, dtype=np.float64)
     tags = np.asarray(tags)
-    part_tags = [1, 0]  # source first, as in model.py's fast path
+    part_tags = [1, 0]  # source first, as in scoring.py's fast path
     if values is None:
         pyramids = budgeted_pyramids(points[tags == 1], points[tags == 0], config, budget, rng)
         return prepare_merged(pyramids, part_tags, config, label)

@@ -286,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
 
     preset = bag_preset(read_info(args.bag), args.outdoor)
     if args.scorer == "decision" and args.model_path is None and not args.fallback_scorer:
-        from dpcr_ros.model import default_model_path
+        from dpcr_ros.checkpoint import default_model_path
 
         if not default_model_path(preset).is_file():  # say so now rather than after the node's start-up
             print(f"demo: the shipped {preset} model {default_model_path(preset)} is not installed; pass "
