@@ -33,7 +33,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dpcr_ros.clouds import voxel_downsample  # noqa: E402
-from dpcr_ros.data import benchmarks  # noqa: E402
+from dpcr_ros.data.datasets import ConcatenatedPairs, PairList, RegistrationPair, SharedSamples  # noqa: E402
+from dpcr_ros.data.datasets.threedmatch import three_d_match_scenes  # noqa: E402
 from dpcr_ros.data.overlap import overlap_ratio  # noqa: E402
 from dpcr_ros.errors import DegenerateCorrespondencesError  # noqa: E402
 from dpcr_ros.features import FeatureConfig, find_correspondences  # noqa: E402
@@ -43,7 +44,7 @@ from dpcr_ros.sc2 import SC2Config, generate_hypotheses  # noqa: E402
 VOXEL_M = 0.05
 
 
-def pair_statistics(pair: benchmarks.RegistrationPair, rng: np.random.Generator) -> dict:
+def pair_statistics(pair: RegistrationPair, rng: np.random.Generator) -> dict:
     """Points at 5 cm, overlap, FPFH inlier ratio and SC2 Top-m success of one pair."""
     import torch
 
@@ -73,7 +74,7 @@ def pair_statistics(pair: benchmarks.RegistrationPair, rng: np.random.Generator)
             "top100": bool(correct[:100].any()), "hypotheses": len(hypotheses), "seconds": time.perf_counter() - started}
 
 
-def _surface_noise(pair: benchmarks.RegistrationPair) -> float:
+def _surface_noise(pair: RegistrationPair) -> float:
     """Median distance (m) of the source's 1 cm points to the target's under the ground truth, over those within
     5 cm (the overlap): how thick a surface seen by both clouds is."""
     from scipy.spatial import cKDTree
@@ -154,19 +155,19 @@ def main(argv: list[str] | None = None) -> int:
                        str(args.fragments_per_scene), "--seed", str(args.seed), "--out", str(sim_roots[0])])
     columns = {}
     for sim_root in sim_roots:
-        simulated = benchmarks.ConcatenatedPairs(benchmarks.three_d_match_scenes(sim_root))
+        simulated = ConcatenatedPairs(three_d_match_scenes(sim_root))
         columns[f"sim {sim_root.name}"] = describe(collect(simulated, args.max_pairs, args.seed, sim_root.name,
                                                            args.min_overlap))
     if (args.real / "manifest.json").is_file():
         for label, group in (("real fragments", "3dmatch_redkitchen"), ("real frames", "3dmatch_rgbd")):
-            real = benchmarks.SharedSamples(args.real, groups=(group,))
+            real = SharedSamples(args.real, groups=(group,))
             columns[label] = describe(collect(real, 10, args.seed, label, args.min_overlap))
     else:
         print(f"no real scans at {args.real}: simulated columns only", file=sys.stderr)
     for manifest in args.real_pairs:
         from dpcr_ros.evaluate import load_pairs
 
-        real = benchmarks.PairList([pair for pair in load_pairs(manifest, args.min_overlap)])
+        real = PairList([pair for pair in load_pairs(manifest, args.min_overlap)])
         label = manifest.parent.name
         columns[f"real {label}"] = describe(collect(real, args.max_pairs, args.seed, label, args.min_overlap))
     keys = list(next(iter(columns.values())).keys())

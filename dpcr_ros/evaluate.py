@@ -275,10 +275,11 @@ def _false_accept_line(report: dict) -> str:
 def load_pairs(path: str | os.PathLike, min_overlap: float = 0.0) -> list:
     """Registration pairs from a manifest.json in the layout of ../shared/data (clouds as .npy, pairs with src,
     tgt, T_src_to_tgt, optionally viewpoints and ``false_loop``, as dpcr_ros.data.real_validation writes), or any
-    other layout dpcr_ros.data.benchmarks.load_pairs reads (a 3DMatch scene folder, a root of such scenes; there a
+    other layout dpcr_ros.data.load_pairs reads (a 3DMatch scene folder, a root of such scenes; there a
     pair of overlap below FALSE_LOOP_MAX_OVERLAP is a false loop). ``min_overlap``: keep pairs with at least this
     overlap (unknown overlap only at 0)."""
-    from dpcr_ros.data import benchmarks
+    from dpcr_ros.data.datasets import load_pairs
+    from dpcr_ros.data.datasets.shared import SharedSamples
 
     path = Path(path)
     manifest_path = path / "manifest.json" if path.is_dir() else path
@@ -286,11 +287,11 @@ def load_pairs(path: str | os.PathLike, min_overlap: float = 0.0) -> list:
         manifest = json.loads(manifest_path.read_text())
         if "pairs" in manifest and "clouds" in manifest:  # the shared-samples layout: its pairs say false_loop
             try:  # viewpoints only where a pair has its own: SVC runs on exact views, never on guesses
-                return list(benchmarks.SharedSamples(manifest_path.parent, min_overlap=min_overlap,
+                return list(SharedSamples(manifest_path.parent, min_overlap=min_overlap,
                                                      group_viewpoints=False))
             except (KeyError, OSError) as error:
                 raise DatasetError(f"pairs of {manifest_path}: {error}") from error
-    pairs = list(benchmarks.load_pairs(path, min_overlap=min_overlap))
+    pairs = list(load_pairs(path, min_overlap=min_overlap))
     for pair in pairs:  # layouts without a false_loop flag: a pair that does not overlap is a false loop closure
         pair.false_loop = bool(pair.overlap < FALSE_LOOP_MAX_OVERLAP)  # NaN (unknown) is not
     return pairs

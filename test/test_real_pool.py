@@ -8,7 +8,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from dpcr_ros.clouds import voxel_downsample
-from dpcr_ros.data.benchmarks import SharedSamples
+from dpcr_ros.data.datasets.shared import SharedSamples
 from dpcr_ros.data.overlap import overlap_ratio
 from dpcr_ros.data.real_pool import PoolRecipe, build_pool_pairs, split_of_scans, load_pool, write_pool_pairs
 from dpcr_ros.data.simulator.box_views import outdoor_scan_pair

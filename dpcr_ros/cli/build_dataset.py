@@ -23,24 +23,29 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")  # before torch / open3d: one thre
 
 
 def _loader(args):
-    from dpcr_ros.data import benchmarks
+    from dpcr_ros.data.datasets.base import ConcatenatedPairs
+    from dpcr_ros.data.datasets.eth import ETHScene
+    from dpcr_ros.data.datasets.kitti import KittiPairs
+    from dpcr_ros.data.datasets.predator import PredatorSplit
+    from dpcr_ros.data.datasets.shared import SharedSamples
+    from dpcr_ros.data.datasets.threedmatch import three_d_match_scenes
 
     if args.format == "3dmatch":
         # every listed pair (min_overlap 0): the builder selects, and may use non-overlapping ones as false loops
-        return benchmarks.ConcatenatedPairs(benchmarks.three_d_match_scenes(args.data, trust_pickle=args.trust_pickle))
+        return ConcatenatedPairs(three_d_match_scenes(args.data, trust_pickle=args.trust_pickle))
     if args.format == "predator":
         if args.split is None:
             raise SystemExit("--format predator needs --split (3DMatch.pkl / 3DLoMatch.pkl)")
-        return benchmarks.PredatorSplit(args.split, args.data, trust_pickle=args.trust_pickle)
+        return PredatorSplit(args.split, args.data, trust_pickle=args.trust_pickle)
     if args.format == "eth":
         folders = [args.data] if (args.data / "gt.log").is_file() else sorted(
             f for f in args.data.iterdir() if (f / "gt.log").is_file())
-        return benchmarks.ConcatenatedPairs([benchmarks.ETHScene(f) for f in folders])
+        return ConcatenatedPairs([ETHScene(f) for f in folders])
     if args.format == "kitti":
         if args.poses is None:
             raise SystemExit("--format kitti needs --poses (and usually --calib)")
-        return benchmarks.KittiPairs(args.data, args.poses, args.calib, args.pairs)
-    return benchmarks.SharedSamples(args.data)
+        return KittiPairs(args.data, args.poses, args.calib, args.pairs)
+    return SharedSamples(args.data)
 
 
 def _shard(text: str) -> tuple[int, int]:

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from dpcr_ros.clouds import voxel_downsample
-from dpcr_ros.data.benchmarks import viewpoint_to_dict
+from dpcr_ros.data.datasets.base import viewpoint_to_dict
 from dpcr_ros.data.overlap import OUTDOOR_OVERLAP_DISTANCE_M, overlap_ratio
 from dpcr_ros.data.real_validation import replace_folder
 from dpcr_ros.errors import DatasetError

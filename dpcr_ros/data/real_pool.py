@@ -49,7 +49,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from dpcr_ros.clouds import voxel_downsample
-from dpcr_ros.data.benchmarks import viewpoint_to_dict
+from dpcr_ros.data.datasets.base import viewpoint_to_dict
 from dpcr_ros.errors import DatasetError
 from dpcr_ros.geometry import invert_transform, make_transform, project_to_rotation, random_rotation, transform_points
 from dpcr_ros.svc import Viewpoint

@@ -87,7 +87,7 @@ def write_sample_bag(path: str | os.PathLike, pairs: Sequence, storage: str = "m
                      start_ns: int = 1_000_000_000, period_s: float = 1.0, source_frame: str = "camera",
                      target_frame: str = "map", overwrite: bool = False, preset: str = "indoor") -> Path:
     """Write simulated pairs (objects with ``source``, ``target``, ``transform_gt`` and optionally ``name``,
-    ``overlap``, ``source_viewpoint``, ``target_viewpoint``: data.benchmarks.RegistrationPair) as a bag.
+    ``overlap``, ``source_viewpoint``, ``target_viewpoint``: data.datasets.RegistrationPair) as a bag.
 
     Clouds are voxelised at ``voxel_m`` (keeps the bag small). Hypotheses: ``hypotheses[k]`` (K, 4, 4) when given,
     else FPFH + SC2 on the voxelised clouds with the ``preset``'s front end (indoor or outdoor, at ``voxel_m``), the
@@ -182,7 +182,7 @@ def make_sample_bag(path: str | os.PathLike, seed: int | None = None, kind: str 
 
 
 def outdoor_sample_pairs(seed: int = 101, lidar: str = "hdl32", style: str = "street") -> list:
-    """Four LiDAR loop-closure candidates (data.benchmarks.RegistrationPair) of one simulated drive through
+    """Four LiDAR loop-closure candidates (data.datasets.RegistrationPair) of one simulated drive through
     ``make_outdoor_scene(seed, style)``, scanned by LIDAR_MODELS[``lidar``]:
 
     * ``loop_same_direction``: the place revisited driving the same way (high overlap, ~0.7 asked);
@@ -193,7 +193,7 @@ def outdoor_sample_pairs(seed: int = 101, lidar: str = "hdl32", style: str = "st
 
     Training scenes come from SeedSequence-drawn seeds, so a small seed passed straight to the scene is not one of
     them. Overlaps are measured (source points within the outdoor overlap distance of the target)."""
-    from dpcr_ros.data.benchmarks import RegistrationPair
+    from dpcr_ros.data.datasets.base import RegistrationPair
     from dpcr_ros.data.simulator import (LIDAR_MODELS, FragmentConfig, make_outdoor_scene, make_pair_with_overlap,
                                          make_plane_cut_pair, make_self_similar_pair)
 
