@@ -7,7 +7,8 @@ sample bag. Bags are read and written with the pure-Python ``rosbags`` package, 
 * ``bag_record BAG [--storage mcap|sqlite3] [--topics ...]``: subscribes the node's outputs raw and writes them.
 * :func:`write_sample_bag`: a small bag of simulated pairs (source / target clouds, SC2 hypotheses as a PoseArray,
   ground truth as a TransformStamped on ``ground_truth``, a JSON ``sample_info`` with the sensor models, the preset
-  and its correctness criterion); :func:`make_sample_bag` makes the demo's indoor (RGB-D) or outdoor (LiDAR) one.
+  and its correctness criterion); :func:`make_sample_bag` writes the demo's indoor (RGB-D) or outdoor (LiDAR) one
+  (its pairs and their SC2 hypotheses: data.sample_pairs).
 
 Topics in a sample bag (absolute, stamps equal per pair): /source_cloud, /target_cloud, /hypotheses, /ground_truth,
 /sample_info.
@@ -30,6 +31,8 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from dpcr_ros.data.sample_pairs import SAMPLE_DEFAULTS, SAMPLE_KINDS, sample_pairs, sc2_hypotheses
+
 SOURCE_TOPIC, TARGET_TOPIC, HYPOTHESES_TOPIC = "/source_cloud", "/target_cloud", "/hypotheses"
 GROUND_TRUTH_TOPIC, INFO_TOPIC = "/ground_truth", "/sample_info"
 OUTPUT_TOPICS = ("selected_transform", "confidence", "accepted", "hypothesis_scores", "/diagnostics")
@@ -37,10 +40,6 @@ _OUTPUT_TYPES = {"selected_transform": "geometry_msgs/msg/TransformStamped", "co
                  "accepted": "std_msgs/msg/Bool", "hypothesis_scores": "std_msgs/msg/Float32MultiArray",
                  "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray", "merged_cloud": "sensor_msgs/msg/PointCloud2"}
 STORAGES = ("mcap", "sqlite3")
-SAMPLE_KINDS = ("indoor", "outdoor")  # = the node's presets
-# per kind: the bundled sample's seed, the voxel (m) its clouds are stored and its front end runs at, and the SC2
-# hypotheses kept per pair
-_SAMPLE_DEFAULTS = {"indoor": (0, 0.05, 200), "outdoor": (101, 0.30, 100)}
 
 
 def _typestore():
@@ -130,7 +129,7 @@ def write_sample_bag(path: str | os.PathLike, pairs: Sequence, storage: str = "m
         for k, pair in enumerate(pairs):
             stamp_ns = int(start_ns + round(k * period_s * 1e9))
             source, target = voxel_downsample(pair.source, voxel_m), voxel_downsample(pair.target, voxel_m)
-            stack = np.asarray(hypotheses[k]) if hypotheses is not None else _sc2_hypotheses(
+            stack = np.asarray(hypotheses[k]) if hypotheses is not None else sc2_hypotheses(
                 source, target, voxel_m, max_hypotheses, preset, _origin(getattr(pair, "source_viewpoint", None)),
                 _origin(getattr(pair, "target_viewpoint", None)))
             stamp = ns_to_stamp(stamp_ns)
@@ -161,73 +160,18 @@ def make_sample_bag(path: str | os.PathLike, seed: int | None = None, kind: str 
 
     ``kind`` indoor: data.simulator.make_sample_pairs(seed) (a 3DMatch-like, two 3DLoMatch-like and one
     non-overlapping pair of RGB-D fragments, pinhole viewpoints), at 5 cm, at most 200 hypotheses each.
-    ``kind`` outdoor: :func:`outdoor_sample_pairs` (LiDAR loop closures: a revisit the same way, one the other way,
-    a low-overlap plane cut and a false loop in a look-alike street, spherical viewpoints), at 30 cm with the
-    outdoor front end, at most 100 hypotheses each. ``seed`` / ``voxel_m`` / ``max_hypotheses`` None = the kind's
+    ``kind`` outdoor: data.sample_pairs.outdoor_sample_pairs (LiDAR loop closures: a revisit the same way, one
+    the other way, a low-overlap plane cut and a false loop in a look-alike street, spherical viewpoints), at 30 cm
+    with the outdoor front end, at most 100 hypotheses each. ``seed`` / ``voxel_m`` / ``max_hypotheses`` None = the kind's
     (the bundled samples: indoor seed 0, outdoor seed 101).
     A few minutes on 2 CPU cores (SC2 dominates)."""
     if kind not in SAMPLE_KINDS:
         raise ValueError(f"kind must be one of {SAMPLE_KINDS}, got {kind!r}")
-    default_seed, default_voxel_m, default_max = _SAMPLE_DEFAULTS[kind]
-    seed = default_seed if seed is None else seed
-    if kind == "indoor":
-        from dpcr_ros.data.simulator import make_sample_pairs
-
-        pairs = make_sample_pairs(seed)
-    else:
-        pairs = outdoor_sample_pairs(seed)
+    default_seed, default_voxel_m, default_max = SAMPLE_DEFAULTS[kind]
+    pairs = sample_pairs(kind, seed)
     return write_sample_bag(path, pairs, storage=storage, voxel_m=default_voxel_m if voxel_m is None else voxel_m,
                             max_hypotheses=default_max if max_hypotheses is None else max_hypotheses,
                             overwrite=overwrite, preset=kind, source_frame="lidar" if kind == "outdoor" else "camera")
-
-
-def outdoor_sample_pairs(seed: int = 101, lidar: str = "hdl32", style: str = "street") -> list:
-    """Four LiDAR loop-closure candidates (data.datasets.RegistrationPair) of one simulated drive through
-    ``make_outdoor_scene(seed, style)``, scanned by LIDAR_MODELS[``lidar``]:
-
-    * ``loop_same_direction``: the place revisited driving the same way (high overlap, ~0.7 asked);
-    * ``loop_other_direction``: revisited driving the other way, one lane over (~0.5 asked);
-    * ``plane_cut``: two nearby scans cut apart by a vertical plane (low overlap, ~0.2 asked);
-    * ``false_loop_twin_street``: a scan of a look-alike parallel street; the ground truth puts it 300 m away
-      (overlap 0), so any transform a verifier accepts is a false loop closure.
-
-    Training scenes come from SeedSequence-drawn seeds, so a small seed passed straight to the scene is not one of
-    them. Overlaps are measured (source points within the outdoor overlap distance of the target)."""
-    from dpcr_ros.data.datasets.base import RegistrationPair
-    from dpcr_ros.data.simulator import (LIDAR_MODELS, FragmentConfig, make_outdoor_scene, make_pair_with_overlap,
-                                         make_plane_cut_pair, make_self_similar_pair)
-
-    scene = make_outdoor_scene(seed, style)
-    config = FragmentConfig(lidar=LIDAR_MODELS[lidar])
-    rng = np.random.default_rng([seed, 3])
-    simulated = [("loop_same_direction", make_pair_with_overlap(scene, 0.7, rng, config)),
-                 ("loop_other_direction", make_pair_with_overlap(scene, 0.5, rng, config, reverse=True)),
-                 ("plane_cut", make_plane_cut_pair(scene, 0.2, rng, config)),
-                 ("false_loop_twin_street", make_self_similar_pair(scene, "twin_street", rng, config))]
-    return [RegistrationPair(name=name, source=pair.source.points, target=pair.target.points,
-                             transform_gt=pair.transform_gt, overlap=pair.overlap,
-                             source_viewpoint=pair.source.viewpoint(), target_viewpoint=pair.target.viewpoint(),
-                             false_loop=name.startswith("false_loop"))
-            for name, pair in simulated]
-
-
-def _sc2_hypotheses(source: np.ndarray, target: np.ndarray, voxel_m: float, max_hypotheses: int,
-                    preset: str = "indoor", source_origin: np.ndarray | None = None,
-                    target_origin: np.ndarray | None = None) -> np.ndarray:
-    """SC2's best ``max_hypotheses`` for two voxelised clouds: the pipeline's own front end of ``preset`` at
-    ``voxel_m`` (outdoor: the outdoor correspondence count and SC2 thresholds), normals oriented to the sensors."""
-    from dpcr_ros.features import FeatureConfig
-    from dpcr_ros.pipeline import fpfh_sc2_hypotheses
-    from dpcr_ros.sc2 import SC2Config
-
-    if preset == "outdoor":
-        features = FeatureConfig.for_voxel(voxel_m, FeatureConfig.outdoor().max_correspondences)
-        sc2 = SC2Config.outdoor()
-    else:
-        features, sc2 = FeatureConfig.for_voxel(voxel_m), SC2Config.indoor()
-    _, generated = fpfh_sc2_hypotheses(source, target, features, sc2, source_origin=source_origin,
-                                       target_origin=target_origin)
-    return generated.hypotheses[:max_hypotheses]
 
 
 def _origin(viewpoint) -> np.ndarray | None:
