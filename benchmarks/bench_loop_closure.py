@@ -75,16 +75,16 @@ def _time(call) -> float:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", default=None, help="default: the shipped outdoor model")
-    parser.add_argument("--pairs", default=None, help="pairs folder (evaluate.load_pairs); default: simulated")
+    parser.add_argument("--pairs", default=None, help="pairs folder (evaluate.pairs.load_pair_list); default: simulated")
     parser.add_argument("--simulated", type=int, default=6, help="simulated pairs without --pairs (default 6)")
     parser.add_argument("--seed", type=int, default=4242, help="scene seed of the simulated pairs")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--indoor-model", action="store_true", help="also time the shipped indoor model")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    from dpcr_ros.evaluate import load_pairs
+    from dpcr_ros.evaluate.pairs import load_pair_list
 
-    pairs = load_pairs(args.pairs) if args.pairs else simulated_pairs(args.simulated, args.seed)
+    pairs = load_pair_list(args.pairs) if args.pairs else simulated_pairs(args.simulated, args.seed)
     config = dataclasses.replace(VerifierConfig.outdoor(), refinement=dataclasses.replace(
         VerifierConfig.outdoor().refinement, enabled=False))
     checkpoint = args.checkpoint or str(default_model_path("outdoor"))

@@ -108,12 +108,12 @@ def real_pairs() -> list[dict]:
 def listed_pairs(folder: Path, max_overlap: float) -> list[dict]:
     """The pairs of a folder evaluate --pairs reads (simulate's scenes, real_validation's manifest) of overlap 5 %
     up to ``max_overlap``, and its false loop closures (no correct hypothesis), false loops first."""
-    from dpcr_ros.evaluate import load_pairs
+    from dpcr_ros.evaluate.pairs import load_pair_list
 
     pairs = [dict(name=p.name, source=p.source, target=p.target, transform_gt=p.transform_gt, overlap=p.overlap,
                   source_viewpoint=p.source_viewpoint, target_viewpoint=p.target_viewpoint,
                   false_loop=getattr(p, "false_loop", False))
-             for p in load_pairs(folder) if getattr(p, "false_loop", False) or 0.05 <= p.overlap <= max_overlap]
+             for p in load_pair_list(folder) if getattr(p, "false_loop", False) or 0.05 <= p.overlap <= max_overlap]
     return sorted(pairs, key=lambda pair: (not pair["false_loop"], pair["overlap"]))
 
 

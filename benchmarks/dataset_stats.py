@@ -165,9 +165,9 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print(f"no real scans at {args.real}: simulated columns only", file=sys.stderr)
     for manifest in args.real_pairs:
-        from dpcr_ros.evaluate import load_pairs
+        from dpcr_ros.evaluate.pairs import load_pair_list
 
-        real = PairList([pair for pair in load_pairs(manifest, args.min_overlap)])
+        real = PairList([pair for pair in load_pair_list(manifest, args.min_overlap)])
         label = manifest.parent.name
         columns[f"real {label}"] = describe(collect(real, args.max_pairs, args.seed, label, args.min_overlap))
     keys = list(next(iter(columns.values())).keys())

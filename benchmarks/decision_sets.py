@@ -34,7 +34,7 @@ import torch
 from dpcr_ros import metrics
 from dpcr_ros.clouds import voxel_downsample
 from dpcr_ros.errors import DegenerateCorrespondencesError
-from dpcr_ros.evaluate import load_pairs
+from dpcr_ros.evaluate.pairs import load_pair_list
 from dpcr_ros.scoring import load_decision_model
 from dpcr_ros.pipeline import VerifierConfig, fpfh_sc2_hypotheses
 from dpcr_ros.selection import choose
@@ -216,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     for item in args.sets:
         name, _, folder = item.partition("=")
-        pairs = load_pairs(folder)
+        pairs = load_pair_list(folder)
         if args.max_pairs:
             pairs = pairs[:: max(1, len(pairs) // args.max_pairs)][:args.max_pairs]
         cache = None if args.cache is None else args.cache / f"{args.preset}_{name}"

@@ -84,7 +84,8 @@ def calibrate(checkpoint: str, data: list[str], out: str, max_false_accept_rate:
     labelled merged clouds; ``pairs``: pair folders whose front-end hypotheses are scored and pooled (pair_margins);
     both may be given, and are then pooled together."""
     from dpcr_ros import metrics
-    from dpcr_ros.evaluate import dataset_margins, load_pairs
+    from dpcr_ros.evaluate.merged_clouds import dataset_margins
+    from dpcr_ros.evaluate.pairs import load_pair_list
     from dpcr_ros.calibration import TemperatureCalibration, fit_platt, fit_temperature
     from dpcr_ros.checkpoint import load_checkpoint, read_checkpoint, write_payload
 
@@ -99,7 +100,7 @@ def calibrate(checkpoint: str, data: list[str], out: str, max_false_accept_rate:
         parts_labels.append(labels)
         sources.append({"data": [str(Path(d).resolve()) for d in data], "merged_clouds": int(len(labels))})
     if pairs:
-        loaded = [pair for folder in pairs for pair in load_pairs(folder)]
+        loaded = [pair for folder in pairs for pair in load_pair_list(folder)]
         margins, labels, owners = pair_margins(model, loaded, preset, max_kept, use_svc, device)
         parts_margins.append(margins)
         parts_labels.append(labels)

@@ -94,7 +94,7 @@ def test_calibrate_stores_the_temperature_and_the_threshold_of_one_percent_false
     from test_train import write_tiny_dataset
 
     from dpcr_ros.calibrate import main as calibrate_main
-    from dpcr_ros.evaluate import dataset_margins
+    from dpcr_ros.evaluate.merged_clouds import dataset_margins
     from dpcr_ros.metrics import accepted_at_false_accept_rate
 
     data = write_tiny_dataset(tmp_path / "data", rng, pairs=6, per_pair=4)
@@ -113,7 +113,7 @@ def test_calibrate_stores_the_temperature_and_the_threshold_of_one_percent_false
 
 
 def test_the_dataset_report_gives_the_ece_of_the_scores_and_of_the_uncalibrated_ones(rng):
-    from dpcr_ros.evaluate import dataset_report
+    from dpcr_ros.evaluate.merged_clouds import dataset_report
 
     margins = rng.normal(0.0, 6.0, 2000)
     labels = (rng.random(margins.size) < 1.0 / (1.0 + np.exp(-margins / 2.0))).astype(int)

@@ -12,7 +12,8 @@ import torch
 
 from dpcr_ros.cli import simulate
 from dpcr_ros.data import simulator
-from dpcr_ros.evaluate import load_pairs, main as evaluate_main
+from dpcr_ros.evaluate.pairs import load_pair_list
+from dpcr_ros.evaluate import main as evaluate_main
 from dpcr_ros.kpconv.kpcnn import KPCNNConfig
 from dpcr_ros.checkpoint import save_checkpoint
 from dpcr_ros.model import DecisionModel, DecisionModelConfig
@@ -29,9 +30,9 @@ def test_evaluate_reads_a_three_d_match_scene_folder_end_to_end(scene, tmp_path)
                           neighbour_caps=(20, 20))
     torch.manual_seed(0)
     save_checkpoint(tmp_path / "model.pt", DecisionModel(DecisionModelConfig(network=network)))
-    pairs = load_pairs(scene)
+    pairs = load_pair_list(scene)
     assert len(pairs) == 1 and pairs[0].source_viewpoint.model == "pinhole"
-    assert load_pairs(scene, min_overlap=min(1.0, pairs[0].overlap + 0.01)) == []
+    assert load_pair_list(scene, min_overlap=min(1.0, pairs[0].overlap + 0.01)) == []
     out = tmp_path / "report"
     code = evaluate_main(["--checkpoint", str(tmp_path / "model.pt"), "--pairs", str(scene), "--out", str(out),
                           "--threads", "1", "--max-kept", "5"])
@@ -52,7 +53,7 @@ def test_evaluate_reports_an_unknown_pairs_layout(tmp_path, capsys):
 
 
 def test_dataset_report_gives_the_one_threshold_at_one_percent_false_accepts():
-    from dpcr_ros.evaluate import dataset_report
+    from dpcr_ros.evaluate.merged_clouds import dataset_report
 
     labels = np.array([1] * 20 + [0] * 200)
     scores = np.concatenate([np.linspace(0.7, 1.0, 20), np.linspace(0.0, 0.8, 200)])
@@ -63,7 +64,8 @@ def test_dataset_report_gives_the_one_threshold_at_one_percent_false_accepts():
 
 
 def test_dataset_report_tabulates_what_each_accept_threshold_lets_through():
-    from dpcr_ros.evaluate import dataset_markdown, dataset_report
+    from dpcr_ros.evaluate.report import dataset_markdown
+    from dpcr_ros.evaluate.merged_clouds import dataset_report
 
     labels = np.array([1] * 4 + [0] * 10)
     scores = np.array([0.99, 0.96, 0.85, 0.4] + [0.97] + [0.1] * 9)
@@ -76,7 +78,8 @@ def test_dataset_report_tabulates_what_each_accept_threshold_lets_through():
 
 
 def test_dataset_report_breaks_results_down_by_kind_and_pair_overlap():
-    from dpcr_ros.evaluate import dataset_markdown, dataset_report
+    from dpcr_ros.evaluate.report import dataset_markdown
+    from dpcr_ros.evaluate.merged_clouds import dataset_report
 
     # correct clouds of a 3DMatch-like pair (two right), of a 3DLoMatch-like pair (one of two right); two wrong
     # large-overlap / large-error clouds of a false loop closure, one scored high enough to be accepted
@@ -124,7 +127,7 @@ def test_evaluate_outdoor_reports_the_slam_stacks_gates_beside_the_model(tmp_pat
                           neighbour_caps=(20, 20))
     torch.manual_seed(0)
     save_checkpoint(tmp_path / "model.pt", DecisionModel(DecisionModelConfig(network=network)))
-    pairs = load_pairs(out / "scene_0000")
+    pairs = load_pair_list(out / "scene_0000")
     assert sorted(pair.false_loop for pair in pairs) == [False, True]
     report = tmp_path / "report"
     code = evaluate_main(["--checkpoint", str(tmp_path / "model.pt"), "--pairs", str(out / "scene_0000"),

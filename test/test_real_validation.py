@@ -77,11 +77,11 @@ def test_the_recipe_is_deterministic_from_its_seed(small_set):
 
 
 def test_the_written_set_reads_back_through_evaluate_with_viewpoints_and_false_loops(small_set, tmp_path):
-    from dpcr_ros.evaluate import load_pairs
+    from dpcr_ros.evaluate.pairs import load_pair_list
 
     shared, pairs = small_set
     write_real_validation(pairs, tmp_path / "real_val", SMALL, shared)
-    loaded = load_pairs(tmp_path / "real_val")
+    loaded = load_pair_list(tmp_path / "real_val")
     assert [p.false_loop for p in loaded] == [False, True, True]
     for read, made in zip(loaded, pairs):
         assert read.source_viewpoint == made.source_viewpoint and read.target_viewpoint == made.target_viewpoint

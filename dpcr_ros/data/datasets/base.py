@@ -17,6 +17,10 @@ CLOUD_SUFFIXES = (".ply", ".npy", ".npz", ".pcd")
 MAX_LOG_BYTES = 256 * 1024 * 1024
 
 
+# a pair whose overlap is under this does not overlap: a false loop closure (layouts without a false_loop flag)
+FALSE_LOOP_MAX_OVERLAP = 0.01
+
+
 @dataclass
 class RegistrationPair:
     """A pair of clouds with ground truth: ``transform_gt`` maps ``source`` points into the ``target`` frame."""

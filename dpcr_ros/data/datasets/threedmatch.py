@@ -18,7 +18,7 @@ import numpy as np
 
 from dpcr_ros import files
 from dpcr_ros.clouds import load_cloud, validate_cloud
-from dpcr_ros.data.datasets.base import (CLOUD_SUFFIXES, PairEntry, RegistrationPair, _PairLoader, read_text,
+from dpcr_ros.data.datasets.base import (CLOUD_SUFFIXES, FALSE_LOOP_MAX_OVERLAP, PairEntry, RegistrationPair, _PairLoader, read_text,
                                          viewpoint_from_dict)
 from dpcr_ros.errors import DatasetError
 from dpcr_ros.geometry import project_to_rotation, validate_transform
@@ -203,7 +203,8 @@ class ThreeDMatchScene(_PairLoader):
     def _load_pair(self, entry: PairEntry) -> RegistrationPair:
         return RegistrationPair(entry.name, self.load_fragment(entry.source), self.load_fragment(entry.target),
                                 entry.transform_gt.copy(), entry.overlap, self.viewpoint(entry.source),
-                                self.viewpoint(entry.target))
+                                self.viewpoint(entry.target),
+                                false_loop=bool(entry.overlap < FALSE_LOOP_MAX_OVERLAP))  # NaN (unknown) is not
 
 
 def three_d_match_scenes(root: str | os.PathLike, **options) -> list[ThreeDMatchScene]:
