@@ -184,13 +184,16 @@ class MergedPairScorer(_BatchedPairScorer):
     def _fitted_parts(self, transform: np.ndarray) -> tuple[list[list[np.ndarray]], list[np.ndarray]]:
         """The pyramids and first-level fit features of the moved source and of the target for one hypothesis."""
         scale = self.model.config.scale
-        moved = self._as_stored(self.source @ transform[:3, :3].T + transform[:3, 3])
-        # the target's points in the source frame (model units): R^T (q - t s)
-        target_in_source = (self.stored_target - transform[:3, 3] * scale) @ transform[:3, :3]
-        source_values = self.fit.values(self.fit.distances(moved, self.target_tree))
-        target_values = self.fit.values(self.fit.distances(target_in_source, self.source_tree))
-        return budgeted_parts(moved, self.stored_target, self.model.config.network, self.budget, source_values,
-                              target_values, target_grid=self.target_grid)
+        rotation, shift = transform[:3, :3], transform[:3, 3] * scale
+        moved = self._as_stored(self.source @ rotation.T + transform[:3, 3])
+        fit = self.fit
+
+        def target_values(kept: np.ndarray) -> np.ndarray:  # searched in the source frame: R^T (q - t s)
+            return fit.values(fit.distances((self.stored_target[kept] - shift) @ rotation, self.source_tree))
+
+        return budgeted_parts(moved, self.stored_target, self.model.config.network, self.budget,
+                              lambda kept: fit.values(fit.distances(moved[kept], self.target_tree)), target_values,
+                              target_grid=self.target_grid)
 
     def prepare_batch(self, transforms: np.ndarray) -> KPCNNBatch:
         if self.fit is not None:

@@ -154,22 +154,29 @@ def budgeted_pyramids(source: np.ndarray, target: np.ndarray, config: KPCNNConfi
 
 
 def budgeted_parts(source: np.ndarray, target: np.ndarray, config: KPCNNConfig, budget: PointBudget | None,
-                   source_values: np.ndarray, target_values: np.ndarray, rng: np.random.Generator | None = None,
+                   source_values, target_values, rng: np.random.Generator | None = None,
                    target_grid: tuple[np.ndarray, np.ndarray] | None = None
                    ) -> tuple[list[list[np.ndarray]], list[np.ndarray]]:
-    """Like budgeted_pyramids, with per-point further input features (``*_values``, (N, F), fit_features): each
-    first-level cell carries the mean of its points' values, and the budget keeps the values of the cells it keeps.
-    ``target_grid``: the target's (first level, cell of each point) when already known. Returns (pyramids,
-    first-level values per part)."""
+    """Like budgeted_pyramids, with per-point further input features (fit_features): each first-level cell carries
+    the mean of its points' values, and the budget keeps the values of the cells it keeps. ``*_values``: the
+    values, (N, F), or a function of point indices giving the values of those points only, so that a scorer
+    computes them just for the points of the cells the budget keeps (the same figures: a kept cell's mean is over
+    all its points). ``target_grid``: the target's (first level, cell of each point) when already known. Returns
+    (pyramids, first-level values per part)."""
     cell = config.cell_m(0)
-    source_level0, source_inverse = ops.grid_subsample(source, cell)
-    target_level0, target_inverse = target_grid if target_grid is not None else ops.grid_subsample(target, cell)
-    parts = [source_level0, target_level0]
-    extras = [cell_means(source_inverse, len(source_level0), source_values),
-              cell_means(target_inverse, len(target_level0), target_values)]
+    grids = [ops.grid_subsample(source, cell),
+             target_grid if target_grid is not None else ops.grid_subsample(target, cell)]
     if budget is not None and budget.active:
-        masks = budget_masks(source_level0, target_level0, budget, rng)
-        parts, extras = [p[m] for p, m in zip(parts, masks)], [e[m] for e, m in zip(extras, masks)]
+        masks = budget_masks(grids[0][0], grids[1][0], budget, rng)
+    else:
+        masks = [np.ones(len(level0), bool) for level0, _ in grids]
+    parts, extras = [], []
+    for (level0, inverse), mask, values in zip(grids, masks, (source_values, target_values)):
+        kept_points = np.flatnonzero(mask[inverse])  # the points of the kept cells
+        kept_values = values(kept_points) if callable(values) else np.asarray(values)[kept_points]
+        renumbered = np.cumsum(mask) - 1  # a kept cell's index among the kept ones
+        parts.append(level0[mask])
+        extras.append(cell_means(renumbered[inverse[kept_points]], int(mask.sum()), kept_values))
     return [cloud_pyramid(part, config) for part in parts], extras
 
 
