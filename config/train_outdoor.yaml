@@ -1,5 +1,7 @@
-# Training config of the OUTDOOR (LiDAR) decision model: train_default.yaml with the network's cells and the point
-# budget set for spinning-LiDAR scans (issue 11). Build its data with the outdoor preset (30 cm voxel, 5 deg / 60 cm):
+# Training config of the OUTDOOR (LiDAR) decision model: train_default.yaml with the network's cells, the point
+# budget and the fit features set for spinning-LiDAR scans (MODEL_CARD.md has the shipped model's exact commands).
+# Build its data with the outdoor preset (30 cm voxel, 5 deg / 60 cm), from real scans (docs/REAL_DATA.md) and
+# simulated drives:
 #   simulate --kind outdoor --lidar mixed --plane-cuts 4 --self-similar-loops 2 ... --out sim_outdoor
 #   build_dataset --data sim_outdoor --preset outdoor ... --out data_outdoor
 #   train --config config/train_outdoor.yaml --data data_outdoor --out run_outdoor
@@ -43,14 +45,16 @@ device: auto                 # auto | cpu | cuda | cuda:N
 calibration_samples: 100
 cap_percentile: 90.0
 
-# network (KPCNN) for LiDAR: 1 m first cell (a 64-beam scan within 35 m is ~2.6k cells), the shipped indoor
-# network's widths; scale 1 (cells in metres). The point budget (dpcr_ros/point_budget.py) keeps the merged cloud
-# within 35 m of the target's sensor, where the two scans meet (2 m columns), and at most 2,000 points: what a
-# 2-core CPU scores at ~25 ms per hypothesis (bench_scoring.py --outdoor).
+# network (KPCNN) for LiDAR: 1 m first cell (a 64-beam scan within 35 m is ~2.6k cells), widths 48 -> 384 (chosen by
+# the measured step budget: benchmarks/bench_train_step.py, 0.80 s a step on 2 cores against 0.66 s for 32 -> 256
+# and 1.29 s for 64 -> 512), scale 1 (cells in metres). The point budget (dpcr_ros/point_budget.py) keeps the merged
+# cloud within 35 m of the target's sensor, where the two scans meet (2 m columns), and at most 2,000 points. The fit
+# features (dpcr_ros/fit_features.py) give each point the distance to the other scan at the 30 cm the clouds are
+# scored at: 1 - d / 45 cm and 1 - d / 1.2 m (twice KITTI's 60 cm), clipped at 0.
 model:
   first_cell_m: 1.0
-  widths: [32, 64, 128, 256]
-  head_width: 256
+  widths: [48, 96, 192, 384]
+  head_width: 384
   blocks_per_level: 2
   scale: 1.0
   point_budget:
@@ -58,3 +62,6 @@ model:
     meeting_cell_m: 2.0
     max_points: 2000
     min_points: 200
+  fit_features:
+    near_m: 0.45
+    far_m: 1.2
