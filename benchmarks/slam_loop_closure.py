@@ -9,8 +9,9 @@ a plot of the trajectories.
 
 Drives (dpcr_ros.data.simulator.drives / building): ``town:SEED`` (a town block lapped both ways and a twin of its
 first street, HDL-32E), ``corridors:SEED`` (a building's corridor ring and a twin wing, VLP-16). Needs the pip
-extra ``slam`` (kiss-slam, evo). Each (drive, gate) run is saved under --out as it finishes and skipped when run
-again, so an interrupted benchmark resumes.
+extra ``slam`` (kiss-slam, evo). Each (drive, gate) run is saved under --out as it finishes, named by a key of the
+gate, the model checkpoint's bytes, the configuration and the code version (common.cache_key), and skipped when run
+again with the same key, so an interrupted benchmark resumes and a changed one runs again.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+from common import cache_key
 
 GATES = ("stock", "dpcr", "none")
 DEFAULT_DRIVES = ("town:0", "town:1", "corridors:0")
@@ -72,6 +74,15 @@ def _write_atomic(path: Path, write) -> None:
             os.remove(temporary)
 
 
+def run_stem(out: Path, drive_name: str, gate_name: str, model_path, kind: str) -> Path:
+    """Where a (drive, gate) run is saved: named by a key of everything it depends on (the gate, the model's bytes,
+    the local-map length, the code version), so that a changed gate or model is run again, not reprinted."""
+    from dpcr_ros.checkpoint import default_model_path
+
+    model = (model_path or default_model_path("outdoor")) if gate_name == "dpcr" else None
+    return out / f"{drive_name}_{gate_name}_{cache_key([drive_name, gate_name, LOCAL_MAP_M[kind]], model)}"
+
+
 def run_or_load(out: Path, drive, kind: str, gate_name: str, model_path, scans) -> dict:
     """The saved run of (drive, gate) under ``out``, or a new run saved there."""
     from dpcr_ros.integrations.kiss_slam import kiss_slam_config
@@ -79,7 +90,7 @@ def run_or_load(out: Path, drive, kind: str, gate_name: str, model_path, scans) 
 
     from dpcr_ros.integrations.slam_evaluation import DriveRun
 
-    stem = out / f"{drive.name}_{gate_name}"
+    stem = run_stem(out, drive.name, gate_name, model_path, kind)
     if stem.with_suffix(".json").exists() and stem.with_suffix(".npy").exists():
         stored = json.loads(stem.with_suffix(".json").read_text())
         run = DriveRun(drive.name, gate_name, np.load(stem.with_suffix(".npy")), stored["proposals"],
@@ -185,7 +196,7 @@ def main(argv=None) -> int:
         scans = None
         runs[drive.name] = {}
         for gate in args.gates:
-            stem = out / f"{drive.name}_{gate}"
+            stem = run_stem(out, drive.name, gate, args.model, kind)
             if scans is None and not stem.with_suffix(".json").exists():
                 from tqdm import tqdm
 
@@ -193,7 +204,8 @@ def main(argv=None) -> int:
             record = run_or_load(out, drive, kind, gate, args.model, scans)
             runs[drive.name][gate] = record
             rows.append(record["figures"])
-        planted_path = out / f"{drive.name}_planted.json"
+        key = run_stem(out, drive.name, "dpcr", args.model, kind).name.rsplit("_", 1)[-1]
+        planted_path = out / f"{drive.name}_planted_{key}.json"
         if not planted_path.exists():
             scored = planted_rows(drive, kind, args.model, scans)
             _write_atomic(planted_path, lambda name: Path(name).write_text(json.dumps(scored, indent=1)))
