@@ -7,9 +7,13 @@ differ), and the planted closures of their look-alikes (slam_evaluation.planted_
 original, and the real revisits), and prints the scores of right and false closures and, for each of the gate's
 accept rules (kiss_slam.ACCEPT_RULES), the lowest threshold that accepts none of the false ones.
 
-    python benchmarks/slam_gate_calibration.py --out slam_calibration
+    python benchmarks/slam_gate_calibration.py --out slam_calibration [--model CHECKPOINT] \
+        [--write CHECKPOINT_OUT]
 
-Each drive is saved under --out as it finishes and skipped when run again.
+``--write`` stores the threshold of the kept rule (selection_and_published) in a copy of the model checkpoint as
+``local_map_accept_threshold`` with what it was fitted on (``local_map_accept_threshold_fitted_on``): the
+threshold DecisionGate.shipped uses. Each drive is saved under --out as it finishes, keyed by the model's bytes
+and the code version (common.cache_key), and skipped when run again.
 """
 
 from __future__ import annotations
@@ -23,21 +27,26 @@ import numpy as np
 
 from dpcr_ros.integrations.kiss_slam import ACCEPT_RULES
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from slam_loop_closure import LOCAL_MAP_M, _write_atomic, make_drive  # noqa: E402
+from common import cache_key
+from slam_loop_closure import LOCAL_MAP_M, _write_atomic, make_drive
 
 HELD_OUT_DRIVES = ("town:10", "town:11", "town:12", "corridors:10")
 MARGIN = 0.02  # above the highest false closure's score
 
 
-def score_drive(spec: str) -> list[dict]:
+def score_drive(spec: str, model_path: str | None = None) -> list[dict]:
     from dpcr_ros.integrations.kiss_slam import DecisionGate, StockGate, kiss_slam_config
     from dpcr_ros.integrations.slam_evaluation import planted_closures, run_drive
 
     drive, kind = make_drive(spec)
     config = kiss_slam_config(kind, LOCAL_MAP_M[kind])
     voxel_m = config.loop_closer.detector.density_map_resolution
-    gate = DecisionGate.shipped("outdoor", icp_voxel_m=voxel_m, accept_threshold=float("inf"))  # accept none
+    if model_path:
+        from dpcr_ros.scoring import load_decision_model
+
+        gate = DecisionGate(load_decision_model(model_path), icp_voxel_m=voxel_m, accept_threshold=float("inf"))
+    else:
+        gate = DecisionGate.shipped("outdoor", icp_voxel_m=voxel_m, accept_threshold=float("inf"))  # accept none
     stock = StockGate(config)
     scans = [drive.scan(k) for k in range(len(drive))]
     run = run_drive(drive, gate, config, scans, progress=True)
@@ -56,14 +65,19 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="slam_calibration")
     parser.add_argument("--drives", nargs="+", default=list(HELD_OUT_DRIVES))
+    parser.add_argument("--model", default=None, help="decision model checkpoint (default: the shipped outdoor)")
+    parser.add_argument("--write", default=None, help="write a copy of the checkpoint with the fitted threshold")
     args = parser.parse_args(argv)
+    from dpcr_ros.checkpoint import default_model_path
+
+    model_path = args.model or str(default_model_path("outdoor"))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     for spec in args.drives:
-        path = out / f"{spec.replace(':', '_')}.json"
+        path = out / f"{spec.replace(':', '_')}_{cache_key([spec, LOCAL_MAP_M], model_path)}.json"
         if not path.exists():
-            scored = score_drive(spec)
+            scored = score_drive(spec, model_path)
             _write_atomic(path, lambda name: Path(name).write_text(json.dumps(scored, indent=1)))
         rows.extend(json.loads(path.read_text()))
     for r in rows:  # the score each accept rule compares (kiss_slam.ACCEPT_RULES)
@@ -85,6 +99,19 @@ def main(argv=None) -> int:
                          "right_accepted_at_0.722": int((right >= 0.722).sum())}
     print(json.dumps(summary, indent=1))
     _write_atomic(out / "summary.json", lambda name: Path(name).write_text(json.dumps(summary, indent=1)))
+    if args.write:
+        from dpcr_ros.checkpoint import read_checkpoint, write_payload
+
+        kept = "selection_and_published"  # DecisionGate's default accept rule
+        payload = read_checkpoint(model_path)
+        payload["local_map_accept_threshold"] = summary[kept]["threshold"]
+        payload["local_map_accept_threshold_fitted_on"] = {
+            "drives": list(args.drives), "right": summary["right"], "false": summary["false"], "accept_rule": kept,
+            "highest_false": summary[kept]["highest_false"], "right_accepted": summary[kept]["right_accepted"],
+            "rule": f"the highest false closure's score plus {MARGIN}: every closure KISS-SLAM checked on the "
+                    "drives and their planted closures (benchmarks/slam_gate_calibration.py)"}
+        write_payload(args.write, payload)
+        print(f"wrote {args.write} with local_map_accept_threshold {payload['local_map_accept_threshold']:.3f}")
     return 0
 
 

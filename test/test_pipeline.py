@@ -132,25 +132,23 @@ def test_the_early_stop_never_returns_a_score_the_accept_threshold_then_rejects(
 
 
 def test_on_data_an_early_stop_is_an_accept_and_a_rejection_means_no_kept_score_reached_it(pair):
-    """The shipped model on a simulated pair: SC2's hypotheses and the ground truth perturbed around the label
-    boundary, in a fixed shuffled order, walked with the default stop at the accept threshold and with every
-    hypothesis scored."""
+    """The shipped model on a simulated pair: the ground truth perturbed around the label boundary, in a fixed
+    shuffled order, walked with the default stop (at the accept threshold) and with every hypothesis scored."""
     from dpcr_ros.scoring import load_decision_model
 
     scorer = load_decision_model()
     rng = np.random.default_rng(3)
     hypotheses = np.stack([perturb_transform(pair.transform_gt, rng.uniform(0, 30), rng.uniform(0, 0.6), rng)
-                           for _ in range(24)])
+                           for _ in range(16)])
+    off = RefinementConfig(enabled=False)
+    every = Verifier(_config(score_threshold=np.inf, use_svc=False, max_kept=16, refinement=off), scorer).verify(
+        pair.source, pair.target, hypotheses).selection
+    assert np.nanmin(every.scores) < 0.5 < np.nanmax(every.scores)  # the walk has something to decide
     for accept in (0.5, 0.8, 0.958):
-        config = _config(score_threshold=0.0, accept_threshold=accept, use_svc=False, max_kept=24,
-                         refinement=RefinementConfig(enabled=False))
+        config = _config(score_threshold=0.0, accept_threshold=accept, use_svc=False, max_kept=16, refinement=off)
         verdict = Verifier(config, scorer).verify(pair.source, pair.target, hypotheses)
-        every = Verifier(_config(score_threshold=np.inf, accept_threshold=accept, use_svc=False, max_kept=24,
-                                 refinement=RefinementConfig(enabled=False)), scorer).verify(
-            pair.source, pair.target, hypotheses)
-        reachable = bool(np.nanmax(every.selection.scores) >= accept)
-        assert verdict.accepted == reachable
+        assert verdict.accepted == bool(np.nanmax(every.scores) >= accept)
         if verdict.selection.early_stopped:
             assert verdict.accepted
         else:  # nothing above the stop: the walk scored all m and returned the best
-            assert verdict.selection.index == every.selection.index
+            assert verdict.selection.index == every.index

@@ -40,14 +40,6 @@ except ImportError as error:  # an optional extra: say how to get it
                     f"(or pip install kiss-slam) ({error})") from error
 
 MEETING_DISTANCE_M = 1.0  # source-map points this close to the target map count as where the two maps meet
-# The shipped models' accept thresholds on KISS-SLAM's local maps (DecisionGate.shipped's default). The outdoor
-# model's stored 0.722 was set on single scans; on local maps right closures score lower. 0.64 is the highest score
-# of a false closure on held-out simulated drives (0.616: 5 false, 34 right closures on town:10-12 and
-# corridors:10; `python benchmarks/slam_gate_calibration.py`) plus 0.02; it accepts 27 of the 34 right ones (the
-# stored 0.722: 21), comparing the selection's and the published score (accept_on="selection_and_published"; on
-# the published score alone it needs 0.68 and accepts 26). Not calibrated for the indoor (RGB-D) model, which
-# keeps its stored threshold.
-LOCAL_MAP_ACCEPT_THRESHOLDS = {"outdoor": 0.64}
 ACCEPT_RULES = ("selection_and_published", "published")
 
 
@@ -165,14 +157,16 @@ class DecisionGate:
     def shipped(cls, preset: str = "outdoor", icp_voxel_m: float = 0.5, accept_threshold: float | None = None,
                 accept_on: str = "selection_and_published") -> "DecisionGate":
         """The gate with the shipped decision model of ``preset``, accepting at ``accept_threshold`` (default: the
-        model's threshold on local maps, LOCAL_MAP_ACCEPT_THRESHOLDS, else the checkpoint's stored one)."""
+        checkpoint's threshold on KISS-SLAM's local maps, ``local_map_accept_threshold``, written by
+        benchmarks/slam_gate_calibration.py --write on held-out drives; else its stored accept threshold, which
+        was set on single scans, where right closures score higher than on local maps)."""
         from dpcr_ros.checkpoint import default_model_path
         from dpcr_ros.scoring import load_decision_model
 
+        scorer = load_decision_model(default_model_path(preset))
         if accept_threshold is None:
-            accept_threshold = LOCAL_MAP_ACCEPT_THRESHOLDS.get(preset)
-        return cls(load_decision_model(default_model_path(preset)), icp_voxel_m=icp_voxel_m,
-                   accept_threshold=accept_threshold, accept_on=accept_on)
+            accept_threshold = scorer.metadata.get("local_map_accept_threshold")
+        return cls(scorer, icp_voxel_m=icp_voxel_m, accept_threshold=accept_threshold, accept_on=accept_on)
 
     def check(self, reference, query, initial_guess: np.ndarray, query_trajectory) -> ClosureCheck:
         started = time.perf_counter()
