@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 from pathlib import Path
 from typing import Iterator
 
@@ -41,3 +42,16 @@ def write_bytes(path: str | os.PathLike, data: bytes, sync: bool = False) -> Non
 
 def write_json(path: str | os.PathLike, value, indent: int | None = 1) -> None:
     write_text(path, json.dumps(value, indent=indent) + ("\n" if indent is not None else ""))
+
+
+def replace_folder(temporary: Path, out: Path) -> None:
+    """Move a complete folder into place; an existing ``out`` is replaced only once the new one is there."""
+    if out.exists():
+        old = out.with_name(f".{out.name}.old")
+        if old.exists():
+            shutil.rmtree(old)
+        os.replace(out, old)
+        os.replace(temporary, out)
+        shutil.rmtree(old)
+    else:
+        os.replace(temporary, out)

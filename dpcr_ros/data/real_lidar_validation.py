@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -37,8 +36,8 @@ import numpy as np
 
 from dpcr_ros.clouds import voxel_downsample
 from dpcr_ros.data.datasets.base import viewpoint_to_dict
+from dpcr_ros.data.datasets.shared import write_pair_folder
 from dpcr_ros.data.overlap import OUTDOOR_OVERLAP_DISTANCE_M, overlap_ratio
-from dpcr_ros.data.real_validation import replace_folder
 from dpcr_ros.errors import DatasetError
 from dpcr_ros.svc import Viewpoint
 
@@ -133,34 +132,18 @@ def build_lidar_validation(shared_root: str | Path, recipe: LidarRecipe = LidarR
 
 
 def write_lidar_validation(pairs: list[LidarPair], out: str | Path, recipe: LidarRecipe, shared_root) -> Path:
-    """A pairs folder that ``evaluate --pairs`` reads (the layout of ../shared/data), written atomically."""
-    import dpcr_ros
-
-    out = Path(out)
-    temporary = out.with_name(f".{out.name}.partial")
-    if temporary.exists():
-        shutil.rmtree(temporary)
-    (temporary / "clouds").mkdir(parents=True)
+    """A pairs folder that ``evaluate --pairs`` reads (the shared-samples layout), written atomically."""
     viewpoint = viewpoint_to_dict(Viewpoint.spherical())  # each scan is in its scanner's frame
-    manifest = {"recipe": {"module": "dpcr_ros.data.real_lidar_validation", "package_version": dpcr_ros.__version__,
-                           "shared_data": str(Path(shared_root).resolve()), **json.loads(json.dumps(asdict(recipe)))},
-                "clouds": {}, "pairs": []}
-    for pair in pairs:
-        for role, points, sector in (("source", pair.source, pair.source_sector),
-                                     ("target", pair.target, pair.target_sector)):
-            file = f"clouds/{pair.name}_{role}.npy"
-            np.save(temporary / file, np.ascontiguousarray(points, dtype=np.float32))
-            manifest["clouds"][f"{pair.name}/{role}"] = {
-                "dataset": "derived from ../shared/data by dpcr_ros.data.real_lidar_validation",
-                "sector_deg": list(sector), "n_points": int(len(points)), "file": file}
-        manifest["pairs"].append({
-            "name": pair.name, "group": f"real_lidar_validation/{pair.kind}", "kind": pair.kind,
-            "false_loop": pair.false_loop, "src": f"{pair.name}/source", "tgt": f"{pair.name}/target",
-            "T_src_to_tgt": pair.transform_gt.tolist(), "overlap_gt": {"45cm": round(float(pair.overlap), 4)},
-            "source_viewpoint": viewpoint, "target_viewpoint": viewpoint})
-    (temporary / "manifest.json").write_text(json.dumps(manifest, indent=1))
-    replace_folder(temporary, out)
-    return out / "manifest.json"
+    dataset = "derived from the shared real scans by dpcr_ros.data.real_lidar_validation"
+    return write_pair_folder(out, {"module": "dpcr_ros.data.real_lidar_validation",
+                                   "shared_data": str(Path(shared_root).resolve()),
+                                   **json.loads(json.dumps(asdict(recipe)))}, (
+        ({"name": pair.name, "group": f"real_lidar_validation/{pair.kind}", "kind": pair.kind,
+          "false_loop": pair.false_loop, "T_src_to_tgt": pair.transform_gt.tolist(),
+          "overlap_gt": {"45cm": round(float(pair.overlap), 4)}, "source_viewpoint": viewpoint,
+          "target_viewpoint": viewpoint},
+         pair.source, pair.target, {"dataset": dataset, "sector_deg": list(pair.source_sector)},
+         {"dataset": dataset, "sector_deg": list(pair.target_sector)}) for pair in pairs))
 
 
 def main(argv: list[str] | None = None) -> int:

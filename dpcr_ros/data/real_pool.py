@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -50,6 +49,7 @@ from scipy.spatial import cKDTree
 
 from dpcr_ros.clouds import voxel_downsample
 from dpcr_ros.data.datasets.base import viewpoint_to_dict
+from dpcr_ros.data.datasets.shared import write_pair_folder
 from dpcr_ros.errors import DatasetError
 from dpcr_ros.geometry import invert_transform, make_transform, project_to_rotation, random_rotation, transform_points
 from dpcr_ros.svc import Viewpoint
@@ -531,35 +531,16 @@ def build_pool_pairs(pool_root: str | Path, recipe: PoolRecipe, progress: bool =
 
 def write_pool_pairs(pairs: list[PoolPair], out: str | Path, recipe: PoolRecipe, pool_root) -> Path:
     """A pairs folder in the layout ``evaluate --pairs`` and ``build_dataset --format shared`` read, atomically."""
-    import dpcr_ros
-    from dpcr_ros.data.real_validation import replace_folder
-
-    out = Path(out)
-    temporary = out.with_name(f".{out.name}.partial")
-    if temporary.exists():
-        shutil.rmtree(temporary)
-    (temporary / "clouds").mkdir(parents=True)
-    manifest = {"recipe": {"module": "dpcr_ros.data.real_pool", "package_version": dpcr_ros.__version__,
-                           "pool": str(Path(pool_root).resolve()), **json.loads(json.dumps(asdict(recipe)))},
-                "warning": "clouds derived from third-party scans: do not ship them", "clouds": {}, "pairs": []}
-    for pair in pairs:
-        stem = pair.name.replace("/", "__")
-        for role, points, scan, view in (("source", pair.source, pair.source_scan, pair.source_view),
-                                         ("target", pair.target, pair.target_scan, pair.target_view)):
-            file = f"clouds/{stem}_{role}.npy"
-            np.save(temporary / file, np.ascontiguousarray(points, dtype=np.float32))
-            manifest["clouds"][f"{pair.name}/{role}"] = {"scan": scan, "view": asdict(view),
-                                                         "n_points": int(len(points)), "file": file}
-        manifest["pairs"].append({
-            "name": pair.name, "group": pair.group, "kind": pair.kind, "false_loop": pair.false_loop,
-            "quality": pair.quality, "src": f"{pair.name}/source", "tgt": f"{pair.name}/target",
-            "T_src_to_tgt": np.asarray(pair.transform_gt).tolist(),
-            "overlap_gt": {recipe.overlap_key: round(float(pair.overlap), 4)},
-            "source_viewpoint": viewpoint_to_dict(pair.source_viewpoint),
-            "target_viewpoint": viewpoint_to_dict(pair.target_viewpoint)})
-    (temporary / "manifest.json").write_text(json.dumps(manifest, indent=1))
-    replace_folder(temporary, out)
-    return out / "manifest.json"
+    return write_pair_folder(out, {"module": "dpcr_ros.data.real_pool", "pool": str(Path(pool_root).resolve()),
+                                   "warning": "clouds derived from third-party scans: do not ship them",
+                                   **json.loads(json.dumps(asdict(recipe)))}, (
+        ({"name": pair.name, "group": pair.group, "kind": pair.kind, "false_loop": pair.false_loop,
+          "quality": pair.quality, "T_src_to_tgt": np.asarray(pair.transform_gt).tolist(),
+          "overlap_gt": {recipe.overlap_key: round(float(pair.overlap), 4)},
+          "source_viewpoint": viewpoint_to_dict(pair.source_viewpoint),
+          "target_viewpoint": viewpoint_to_dict(pair.target_viewpoint)},
+         pair.source, pair.target, {"scan": pair.source_scan, "view": asdict(pair.source_view)},
+         {"scan": pair.target_scan, "view": asdict(pair.target_view)}) for pair in pairs))
 
 
 def summary(pairs: list[PoolPair]) -> str:

@@ -46,7 +46,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -56,6 +55,7 @@ from scipy.spatial import cKDTree
 
 from dpcr_ros.clouds import load_cloud, voxel_downsample
 from dpcr_ros.data.datasets.base import viewpoint_to_dict
+from dpcr_ros.data.datasets.shared import write_pair_folder
 from dpcr_ros.data.overlap import INDOOR_OVERLAP_DISTANCE_M, overlap_ratio
 from dpcr_ros.errors import DatasetError
 from dpcr_ros.geometry import invert_transform, make_transform, project_to_rotation, random_rotation, transform_points
@@ -348,52 +348,18 @@ def _one_scan_false_loop(rng, config, clouds, searchable, number):
 
 def write_real_validation(pairs: list[RealValidationPair], out: str | os.PathLike, config: RecipeConfig,
                           shared_root: str | os.PathLike) -> Path:
-    """A pairs folder that ``evaluate --pairs`` reads: clouds/*.npy and manifest.json in the layout of
-    ../shared/data, plus per pair its viewpoints, ``false_loop`` and how it was made. Written to a temporary
-    folder, then renamed into place (an existing ``out`` is replaced only once the new one is complete)."""
-    import dpcr_ros
-
-    out = Path(out)
-    temporary = out.with_name(f".{out.name}.partial")
-    if temporary.exists():
-        shutil.rmtree(temporary)
-    (temporary / "clouds").mkdir(parents=True)
-    manifest = {"recipe": {"module": "dpcr_ros.data.real_validation", "package_version": dpcr_ros.__version__,
-                           "shared_data": str(Path(shared_root).resolve()), **json.loads(json.dumps(asdict(config)))},
-                "clouds": {}, "pairs": []}
-    for pair in pairs:
-        for role, points, origin, band in (("source", pair.source, pair.source_cloud, pair.source_band),
-                                           ("target", pair.target, pair.target_cloud, pair.target_band)):
-            key = f"{pair.name}/{role}"
-            file = f"clouds/{pair.name}_{role}.npy"
-            np.save(temporary / file, np.ascontiguousarray(points, dtype=np.float32))
-            manifest["clouds"][key] = {"dataset": "derived from ../shared/data by dpcr_ros.data.real_validation",
-                                       "from": origin, "band": asdict(band), "n_points": int(len(points)),
-                                       "file": file}
-        manifest["pairs"].append({
-            "name": pair.name, "group": f"real_validation/{pair.kind}", "kind": pair.kind,
-            "false_loop": pair.false_loop, "src": f"{pair.name}/source", "tgt": f"{pair.name}/target",
-            "T_src_to_tgt": np.asarray(pair.transform_gt).tolist(),
-            "overlap_gt": {"5cm": round(float(pair.overlap), 4)},
-            "source_viewpoint": viewpoint_to_dict(pair.source_viewpoint),
-            "target_viewpoint": viewpoint_to_dict(pair.target_viewpoint),
-            "offset": np.asarray(pair.offset).tolist()})
-    (temporary / "manifest.json").write_text(json.dumps(manifest, indent=1))
-    replace_folder(temporary, out)
-    return out / "manifest.json"
-
-
-def replace_folder(temporary: Path, out: Path) -> None:
-    """Move a complete folder into place; an existing ``out`` is replaced only once the new one is there."""
-    if out.exists():
-        old = out.with_name(f".{out.name}.old")
-        if old.exists():
-            shutil.rmtree(old)
-        os.replace(out, old)
-        os.replace(temporary, out)
-        shutil.rmtree(old)
-    else:
-        os.replace(temporary, out)
+    """A pairs folder that ``evaluate --pairs`` reads (the shared-samples layout), plus per pair its viewpoints,
+    ``false_loop`` and how it was made; written atomically (datasets.shared.write_pair_folder)."""
+    recipe = {"module": "dpcr_ros.data.real_validation", "shared_data": str(Path(shared_root).resolve()),
+              **json.loads(json.dumps(asdict(config)))}
+    dataset = "derived from the shared real scans by dpcr_ros.data.real_validation"
+    return write_pair_folder(out, recipe, (
+        ({"name": pair.name, "group": f"real_validation/{pair.kind}", "kind": pair.kind, "false_loop": pair.false_loop,
+          "T_src_to_tgt": np.asarray(pair.transform_gt).tolist(), "overlap_gt": {"5cm": round(float(pair.overlap), 4)},
+          "source_viewpoint": viewpoint_to_dict(pair.source_viewpoint),
+          "target_viewpoint": viewpoint_to_dict(pair.target_viewpoint), "offset": np.asarray(pair.offset).tolist()},
+         pair.source, pair.target, {"dataset": dataset, "from": pair.source_cloud, "band": asdict(pair.source_band)},
+         {"dataset": dataset, "from": pair.target_cloud, "band": asdict(pair.target_band)}) for pair in pairs))
 
 
 def summary(pairs: list[RealValidationPair], bands=((0.0, 0.10), (0.10, 0.25), (0.25, 1.01))) -> str:

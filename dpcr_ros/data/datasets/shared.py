@@ -85,3 +85,33 @@ class SharedSamples(_PairLoader):
         return RegistrationPair(entry.name, load_cloud(self.root / clouds[entry.source]["file"]),
                                 load_cloud(self.root / clouds[entry.target]["file"]), entry.transform_gt.copy(),
                                 entry.overlap, source_viewpoint, target_viewpoint, bool(pair.get("false_loop", False)))
+
+
+def write_pair_folder(out: str | os.PathLike, recipe: dict, pairs) -> Path:
+    """Write pairs in the shared-samples layout (what SharedSamples, ``evaluate --pairs`` and ``build_dataset
+    --format shared`` read), into a temporary folder renamed into place once complete (an existing ``out`` is
+    replaced only then). ``recipe``: how the pairs were made (stored as the manifest's ``recipe``). ``pairs``: per
+    pair (entry, source points, target points, source cloud info, target cloud info); the entry holds the pair's
+    manifest fields (``name``, ``T_src_to_tgt``, ``overlap_gt``, ``false_loop``, viewpoints, ...) and gets ``src`` /
+    ``tgt``; each cloud is written as float32 ``clouds/<name>_<role>.npy`` with its info beside it."""
+    import shutil
+
+    import dpcr_ros
+    from dpcr_ros import files
+
+    out = Path(out)
+    temporary = out.with_name(f".{out.name}.partial")
+    if temporary.exists():
+        shutil.rmtree(temporary)
+    (temporary / "clouds").mkdir(parents=True)
+    manifest = {"recipe": {"package_version": dpcr_ros.__version__, **recipe}, "clouds": {}, "pairs": []}
+    for entry, source, target, source_info, target_info in pairs:
+        name, stem = entry["name"], entry["name"].replace("/", "__")
+        for role, points, info in (("source", source, source_info), ("target", target, target_info)):
+            file = f"clouds/{stem}_{role}.npy"
+            np.save(temporary / file, np.ascontiguousarray(points, dtype=np.float32))
+            manifest["clouds"][f"{name}/{role}"] = {**info, "n_points": int(len(points)), "file": file}
+        manifest["pairs"].append({**entry, "src": f"{name}/source", "tgt": f"{name}/target"})
+    (temporary / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    files.replace_folder(temporary, out)
+    return out / "manifest.json"
