@@ -54,13 +54,14 @@ class FitFeatures:
         scales = np.array([self.near_m, self.far_m])[None]
         return (1.0 - np.minimum(distances / scales, 1.0)).astype(np.float32)
 
-    def distances(self, queries: np.ndarray, tree: cKDTree) -> np.ndarray:
-        """Distance of each query to the nearest point of ``tree`` (inf beyond far_m)."""
+    def distances(self, queries: np.ndarray, tree: cKDTree, workers: int = 1) -> np.ndarray:
+        """Distance of each query to the nearest point of ``tree`` (inf beyond far_m); ``workers`` threads (-1: all
+        cores; a scorer's latency, not a training data worker's, which shares the cores with the network)."""
         if len(queries) == 0:
             return np.zeros(0)
         if tree.n == 0:
             return np.full(len(queries), np.inf)
-        distances, _ = tree.query(queries, k=1, distance_upper_bound=self.far_m)
+        distances, _ = tree.query(queries, k=1, distance_upper_bound=self.far_m, workers=workers)
         return distances
 
     def of_parts(self, source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
