@@ -27,7 +27,11 @@ def scans(drive):
 
 @pytest.fixture(scope="module")
 def config():
-    return kiss_slam_config("outdoor", local_map_m=40.0)  # local maps of 40 m: a short drive gets closures proposed
+    # local maps of 40 m, and checks from 3 BEV inliers (KISS-SLAM's default: 5): a short drive gets closures that
+    # the gate must decide (with MapClosures 2.2.0, two proposals of 3 inliers, one at a revisited place)
+    config = kiss_slam_config("outdoor", local_map_m=40.0)
+    config.loop_closer.detector.inliers_threshold = 3
+    return config
 
 
 @pytest.fixture(scope="module")
