@@ -15,7 +15,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import qos_profile_sensor_data
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from ros_support import Probe, room_pair, spin_until, wait_for_subscribers  # noqa: E402
+from ros_support import Probe, first_answer, room_pair, spin_until, wait_for_subscribers  # noqa: E402
 
 from dpcr_ros.geometry import transform_errors  # noqa: E402
 from dpcr_ros.ros.conversions import transform_from_msg  # noqa: E402
@@ -39,6 +39,9 @@ def main() -> None:
                                                  args.timeout),
               "source_bytes": len(cloud_to_msg(pair.source, "lidar").data),
               "target_bytes": len(cloud_to_msg(pair.target, "map").data), "answered": 0, "errors": []}
+    if result["discovered"]:  # a first pair until answered: best-effort samples sent right after discovery can
+        # be lost on a loaded machine; the counted pairs below are the ones the transport must all get through
+        result["warm_up_answered"] = first_answer(executor, probe, pair, 500_000_000) is not None
     for k in range(args.pairs):
         before = len(probe.out.transforms)
         probe.publish_pair(pair, (k + 1) * 1_000_000_000)

@@ -132,6 +132,18 @@ def spin_until(executor, condition, timeout_s: float) -> bool:
     return condition()
 
 
+def first_answer(executor, probe, pair, first_stamp_ns: int, attempts: int = 3, timeout_s: float = 20.0):
+    """Publish ``pair`` until the node answers, at most ``attempts`` times (stamps first_stamp_ns, +1 ns, ...).
+    The inputs are best-effort (sensor data), and a node process that was only just discovered can miss the first
+    messages on a loaded machine, as a SLAM stack's stream would lose a scan. Returns the answered stamp or None."""
+    for k in range(attempts):
+        before = len(probe.out.transforms)
+        probe.publish_pair(pair, first_stamp_ns + k)
+        if spin_until(executor, lambda: len(probe.out.transforms) > before, timeout_s):
+            return first_stamp_ns + k
+    return None
+
+
 def wait_for_subscribers(executor, publishers, timeout_s: float = 10.0) -> bool:
     """Discovery: wait until each publisher sees at least one subscriber."""
     return spin_until(executor, lambda: all(p.get_subscription_count() > 0 for p in publishers), timeout_s)

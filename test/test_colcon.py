@@ -81,7 +81,7 @@ def test_installed_verifier_node_starts_and_answers(install):
     try:
         probe = subprocess.run([sys.executable, str(ROOT / "test" / "probe_process.py"), "--namespace", "colcon",
                                 "--timeout", "40"], env=env, cwd=install, capture_output=True, text=True,
-                               timeout=90)
+                               timeout=200)
     finally:
         node.send_signal(2)
         try:

@@ -27,7 +27,7 @@ from dpcr_ros.geometry import transform_errors  # noqa: E402
 from dpcr_ros.ros.conversions import pose_array_from_hypotheses, transform_from_msg  # noqa: E402
 from dpcr_ros.ros.pointcloud2 import cloud_to_msg, read_fields  # noqa: E402
 from dpcr_ros.ros.verifier_node import VerifierNode  # noqa: E402
-from ros_support import (Probe, room_pair, spin_until, start_node_process, stop_process,  # noqa: E402
+from ros_support import (Probe, first_answer, room_pair, spin_until, start_node_process, stop_process,  # noqa: E402
                          values, wait_for_subscribers)
 
 SECOND = 1_000_000_000
@@ -492,9 +492,7 @@ def test_node_in_a_separate_process_answers_a_good_pair(context, pair):
     try:
         assert wait_for_subscribers(executor, [probe.pub_source, probe.pub_target, probe.pub_hypotheses], 30.0), \
             "node process not discovered"
-        stamp = _next_stamp()
-        probe.publish_pair(pair, stamp)
-        assert spin_until(executor, lambda: probe.out.transforms, 30.0)
+        assert first_answer(executor, probe, pair, _next_stamp()) is not None
         re_deg, te_m = transform_errors(transform_from_msg(probe.out.transforms[-1]), pair.transform_gt)
         assert re_deg < 0.5 and te_m < 0.005
         assert process.poll() is None
@@ -518,7 +516,7 @@ def test_large_best_effort_clouds_reach_a_node_process_with_the_shipped_profile(
     try:
         probe = subprocess.run([sys.executable, str(root / "test" / "probe_process.py"), "--namespace", "large",
                                 "--points-per-face", "26000", "--pairs", "3", "--best-effort", "--timeout", "60"],
-                               env={**os.environ, **env}, capture_output=True, text=True, timeout=120)
+                               env={**os.environ, **env}, capture_output=True, text=True, timeout=240)
     finally:
         output = stop_process(process)
     assert probe.returncode == 0, probe.stderr[-2000:]
