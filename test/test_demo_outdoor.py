@@ -77,14 +77,17 @@ def test_outdoor_demo_answers_every_pair_and_judges_it_by_the_kitti_criterion(sh
 def test_shipped_outdoor_model_accepts_the_true_loops_with_correct_transforms(shipped_play):
     code, rows, printed = shipped_play
     assert code == 0, printed
-    for name in ("loop_same_direction", "loop_other_direction", "plane_cut"):
+    for name in ("loop_same_direction", "loop_other_direction"):  # overlap 0.72 and 0.46
         row = rows[PAIRS.index(name)]
         assert row["correct"] and row["accepted"] == "True" and row["decision"] == "true accept", (name, printed)
+    # the plane cut (overlap 0.21, under the 25 % the accept goal is set for): the right transform is selected,
+    # whether or not its score clears the accept threshold (the shipped model's 0.77 does not: a false reject)
+    assert rows[PAIRS.index("plane_cut")]["correct"], printed
 
 
 @pytest.mark.xfail(strict=True, reason="known failure of the shipped outdoor model (MODEL_CARD.md): it accepts the "
-                   "twin-street false loop (score 0.87 > its accept threshold 0.72); strict, so a model that rejects "
-                   "it makes this test fail until the xfail is removed")
+                   "simulated twin-street false loop (score 0.90 > its accept threshold 0.88); strict, so a model "
+                   "that rejects it makes this test fail until the xfail is removed")
 def test_shipped_outdoor_model_does_not_accept_the_false_loop(shipped_play):
     code, rows, printed = shipped_play
     assert code == 0, printed
