@@ -264,6 +264,11 @@ def test_loop_closure_client_gets_the_verdict_of_its_stamp_accepted_rejected_or_
                        pose_array_from_hypotheses(hypotheses, "map"), stamp_ns)
     try:
         assert client.wait_for_verifier(executor, 180.0), "node process not discovered"
+        # a first candidate until answered: the inputs are best-effort, and samples sent right after discovery can
+        # be lost before the node's side has matched the client's publishers (as a SLAM stream loses a scan)
+        assert any(request(pair.hypotheses, (50 + k) * SECOND) or client.wait_for_verdict(executor, (50 + k) * SECOND,
+                                                                                           20.0) is not None
+                   for k in range(3)), "no verdict for any of 3 first candidates"
         request(pair.hypotheses, 60 * SECOND)
         accepted = client.wait_for_verdict(executor, 60 * SECOND, 30.0)
         request(far_off, 61 * SECOND)
