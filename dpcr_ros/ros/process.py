@@ -8,6 +8,8 @@ import contextlib
 import os
 import signal
 import sys
+import threading
+import time
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
@@ -16,6 +18,8 @@ from rclpy.signals import SignalHandlerOptions, install_signal_handlers
 # Seconds a shutdown waits for the running verification to end at its next batch (VerificationCancelled); a
 # verification still inside one long native call after that is left behind and the process exits 0 without it.
 SHUTDOWN_GRACE_S = 0.6
+# Seconds after the context's shutdown at which the process ends even if the orderly shutdown hangs
+EXIT_WATCHDOG_S = 3.0
 
 
 @contextlib.contextmanager
@@ -54,6 +58,7 @@ def run_node(make_node, args: list[str] | None = None) -> None:
         _exit_now()
     # From here rclpy's handlers: they wake the executor, which a Python handler could not do.
     install_signal_handlers(SignalHandlerOptions.ALL)
+    stopping = _start_exit_watchdog(node.context)
     executor = MultiThreadedExecutor(num_threads=2)
     executor.add_node(node)
     try:
@@ -61,6 +66,7 @@ def run_node(make_node, args: list[str] | None = None) -> None:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        stopping.set()
         stopped = node.stop()
         stopped = executor.shutdown(timeout_sec=SHUTDOWN_GRACE_S) and stopped
         if stopped:
@@ -70,6 +76,23 @@ def run_node(make_node, args: list[str] | None = None) -> None:
                                       "exiting without waiting for it")
         rclpy.try_shutdown()
         _exit_now()
+
+
+def _start_exit_watchdog(context, timeout_s: float = EXIT_WATCHDOG_S) -> threading.Event:
+    """A daemon thread that ends the process ``timeout_s`` after the shutdown began (the returned event set, or the
+    context shut down by a signal or from outside) if the orderly shutdown has not ended it by then: whatever that
+    waits on (a DDS entity, a thread inside a native call), the process still ends promptly with exit code 0."""
+    stopping = threading.Event()
+
+    def watch() -> None:
+        while context.ok() and not stopping.wait(0.1):
+            pass
+        time.sleep(timeout_s)
+        sys.stderr.write(f"[dpcr_ros] shutdown not finished {timeout_s:.0f} s after it began; exiting without it\n")
+        _exit_now()
+
+    threading.Thread(target=watch, name="exit_watchdog", daemon=True).start()
+    return stopping
 
 
 def _exit_now() -> None:
