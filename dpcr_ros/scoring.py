@@ -188,12 +188,14 @@ class MergedPairScorer(_BatchedPairScorer):
         moved = self._as_stored(self.source @ rotation.T + transform[:3, 3])
         fit = self.fit
 
+        def source_values(kept: np.ndarray) -> np.ndarray:
+            return fit.values(fit.distances(moved[kept], self.target_tree, -1))
+
         def target_values(kept: np.ndarray) -> np.ndarray:  # searched in the source frame: R^T (q - t s)
             return fit.values(fit.distances((self.stored_target[kept] - shift) @ rotation, self.source_tree, -1))
 
-        return budgeted_parts(moved, self.stored_target, self.model.config.network, self.budget,
-                              lambda kept: fit.values(fit.distances(moved[kept], self.target_tree, -1)), target_values,
-                              target_grid=self.target_grid)
+        return budgeted_parts(moved, self.stored_target, self.model.config.network, self.budget, source_values,
+                              target_values, target_grid=self.target_grid)
 
     def prepare_batch(self, transforms: np.ndarray) -> KPCNNBatch:
         if self.fit is not None:

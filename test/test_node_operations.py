@@ -266,9 +266,12 @@ def test_loop_closure_client_gets_the_verdict_of_its_stamp_accepted_rejected_or_
         assert client.wait_for_verifier(executor, 180.0), "node process not discovered"
         # a first candidate until answered: the inputs are best-effort, and samples sent right after discovery can
         # be lost before the node's side has matched the client's publishers (as a SLAM stream loses a scan)
-        assert any(request(pair.hypotheses, (50 + k) * SECOND) or client.wait_for_verdict(executor, (50 + k) * SECOND,
-                                                                                           20.0) is not None
-                   for k in range(3)), "no verdict for any of 3 first candidates"
+        for first in (50 * SECOND, 51 * SECOND, 52 * SECOND):
+            request(pair.hypotheses, first)
+            if client.wait_for_verdict(executor, first, 20.0) is not None:
+                break
+        else:
+            raise AssertionError("no verdict for any of 3 first candidates")
         request(pair.hypotheses, 60 * SECOND)
         accepted = client.wait_for_verdict(executor, 60 * SECOND, 30.0)
         request(far_off, 61 * SECOND)

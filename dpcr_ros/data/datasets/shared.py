@@ -6,10 +6,13 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
 
+import dpcr_ros
+from dpcr_ros import files
 from dpcr_ros.clouds import load_cloud
 from dpcr_ros.data.datasets.base import PairEntry, RegistrationPair, _PairLoader, read_text, viewpoint_from_dict
 from dpcr_ros.errors import DatasetError
@@ -94,11 +97,6 @@ def write_pair_folder(out: str | os.PathLike, recipe: dict, pairs) -> Path:
     pair (entry, source points, target points, source cloud info, target cloud info); the entry holds the pair's
     manifest fields (``name``, ``T_src_to_tgt``, ``overlap_gt``, ``false_loop``, viewpoints, ...) and gets ``src`` /
     ``tgt``; each cloud is written as float32 ``clouds/<name>_<role>.npy`` with its info beside it."""
-    import shutil
-
-    import dpcr_ros
-    from dpcr_ros import files
-
     out = Path(out)
     temporary = out.with_name(f".{out.name}.partial")
     if temporary.exists():
@@ -112,6 +110,6 @@ def write_pair_folder(out: str | os.PathLike, recipe: dict, pairs) -> Path:
             np.save(temporary / file, np.ascontiguousarray(points, dtype=np.float32))
             manifest["clouds"][f"{name}/{role}"] = {**info, "n_points": int(len(points)), "file": file}
         manifest["pairs"].append({**entry, "src": f"{name}/source", "tgt": f"{name}/target"})
-    (temporary / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    files.write_json(temporary / "manifest.json", manifest)
     files.replace_folder(temporary, out)
     return out / "manifest.json"
