@@ -1,11 +1,14 @@
 """The decision gate's accept threshold for KISS-SLAM's local maps, from held-out simulated drives.
 
-The shipped outdoor model's stored threshold (0.722) was set on single LiDAR scans; KISS-SLAM's gate judges
-local maps (many scans fused on 0.5 m voxels), where the scores of right closures sit lower. This scores, with the
-gate, every closure KISS-SLAM's detector proposed on drives that the SLAM benchmark does not use (their seeds
-differ), and the planted closures of their look-alikes (slam_evaluation.planted_closures: the twin laid onto its
-original, and the real revisits), and prints the scores of right and false closures and, for each of the gate's
-accept rules (kiss_slam.ACCEPT_RULES), the lowest threshold that accepts none of the false ones.
+The shipped outdoor model's stored threshold was set on single LiDAR scans; KISS-SLAM's gate judges local maps
+(many scans fused on 0.5 m voxels), where the scores of right closures sit lower. This scores, with the gate, every
+closure KISS-SLAM's detector proposed on drives that the SLAM benchmark does not use (their seeds differ), checked
+from ``--min-inliers`` BEV inliers (default 3, under KISS-SLAM's 5, so that MapClosures' look-alike proposals reach
+the gate), and the planted closures of their look-alikes (slam_evaluation.planted_closures: the twin laid onto
+every pass through its original, and the real revisits). A closure is right or false by the transform the gate
+would put into the pose graph (2 m / 5 degrees). It prints the scores of right and false closures and, for each of
+the gate's accept rules (kiss_slam.ACCEPT_RULES), the lowest threshold that accepts none of the false ones, over
+all drives and per drive kind.
 
     python benchmarks/slam_gate_calibration.py --out slam_calibration [--model CHECKPOINT] \
         [--write CHECKPOINT_OUT]
@@ -30,16 +33,18 @@ from dpcr_ros.integrations.kiss_slam import ACCEPT_RULES
 from common import cache_key
 from slam_loop_closure import LOCAL_MAP_M, _write_atomic, make_drive
 
-HELD_OUT_DRIVES = ("town:10", "town:11", "town:12", "corridors:10")
+# seeds apart from the SLAM benchmark's (slam_loop_closure.DEFAULT_DRIVES: 0-4) and from the tests'
+HELD_OUT_DRIVES = tuple(f"town:{seed}" for seed in range(10, 17)) + tuple(f"corridors:{seed}" for seed in range(10, 15))
+MIN_INLIERS = 3
 MARGIN = 0.02  # above the highest false closure's score
 
 
-def score_drive(spec: str, model_path: str | None = None) -> list[dict]:
+def score_drive(spec: str, model_path: str | None = None, min_inliers: int = MIN_INLIERS) -> list[dict]:
     from dpcr_ros.integrations.kiss_slam import DecisionGate, StockGate, kiss_slam_config
     from dpcr_ros.integrations.slam_evaluation import planted_closures, run_drive
 
     drive, kind = make_drive(spec)
-    config = kiss_slam_config(kind, LOCAL_MAP_M[kind])
+    config = kiss_slam_config(kind, LOCAL_MAP_M[kind], inliers_threshold=min_inliers)
     voxel_m = config.loop_closer.detector.density_map_resolution
     if model_path:
         from dpcr_ros.scoring import load_decision_model
@@ -50,15 +55,32 @@ def score_drive(spec: str, model_path: str | None = None) -> list[dict]:
     stock = StockGate(config)
     scans = [drive.scan(k) for k in range(len(drive))]
     run = run_drive(drive, gate, config, scans, progress=True)
-    rows = [{"drive": drive.name, "source": "proposed", "name": f"map {p['reference_id']} -> {p['query_id']}",
-             "right": p["correct"], **p["details"], "stock_accepted": None}
+    rows = [{"drive": drive.name, "kind": kind, "source": "proposed",
+             "name": f"map {p['reference_id']} -> {p['query_id']}", "inliers": p["inliers"], "right": p["correct"],
+             "te_m": p["te_m"], **p["details"], "stock_accepted": None, "stock_right": None}
             for p in run.proposals if p["checked"]]
-    for closure in planted_closures(drive, scans, voxel_m):
+    for closure in planted_closures(drive, scans, voxel_m, twin_onto_every_pass=True):
         check = gate.check(closure.reference, closure.query, closure.transform, closure.query_trajectory)
         stock_check = stock.check(closure.reference, closure.query, closure.transform, closure.query_trajectory)
-        rows.append({"drive": drive.name, "source": "planted", "name": closure.name, "right": closure.right,
-                     **check.details, "stock_accepted": stock_check.accepted})
+        judged = closure.judge(check.transform)
+        rows.append({"drive": drive.name, "kind": kind, "source": "planted", "name": closure.name, "inliers": None,
+                     "right": judged["correct"], "te_m": judged["te_m"], **check.details,
+                     "stock_accepted": stock_check.accepted,
+                     "stock_right": closure.judge(stock_check.transform)["correct"]})
     return rows
+
+
+def fit(rows: list[dict]) -> dict:
+    """Per accept rule: the highest false closure's score, the threshold (it plus MARGIN) and the right closures
+    it accepts."""
+    summary = {"right": sum(r["right"] for r in rows), "false": sum(not r["right"] for r in rows)}
+    for rule in ACCEPT_RULES:
+        right = np.array([r[rule] for r in rows if r["right"]])
+        false = np.array([r[rule] for r in rows if not r["right"]])
+        threshold = float(false.max() + MARGIN) if len(false) else float("nan")
+        summary[rule] = {"highest_false": float(false.max()) if len(false) else None, "threshold": threshold,
+                         "right_accepted": int((right >= threshold).sum())}
+    return summary
 
 
 def main(argv=None) -> int:
@@ -66,6 +88,8 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="slam_calibration")
     parser.add_argument("--drives", nargs="+", default=list(HELD_OUT_DRIVES))
     parser.add_argument("--model", default=None, help="decision model checkpoint (default: the shipped outdoor)")
+    parser.add_argument("--min-inliers", type=int, default=MIN_INLIERS,
+                        help="BEV inliers from which a proposal is checked (KISS-SLAM's default: 5)")
     parser.add_argument("--write", default=None, help="write a copy of the checkpoint with the fitted threshold")
     args = parser.parse_args(argv)
     from dpcr_ros.checkpoint import default_model_path
@@ -75,28 +99,27 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     for spec in args.drives:
-        path = out / f"{spec.replace(':', '_')}_{cache_key([spec, LOCAL_MAP_M], model_path)}.json"
+        key = cache_key([spec, LOCAL_MAP_M, args.min_inliers], model_path)
+        path = out / f"{spec.replace(':', '_')}_{key}.json"
         if not path.exists():
-            scored = score_drive(spec, model_path)
+            scored = score_drive(spec, model_path, args.min_inliers)
             _write_atomic(path, lambda name: Path(name).write_text(json.dumps(scored, indent=1)))
         rows.extend(json.loads(path.read_text()))
     for r in rows:  # the score each accept rule compares (kiss_slam.ACCEPT_RULES)
         r["selection_and_published"] = min(r["selection"], r["published"])
-    print("| drive | source | closure | right | selection | published | stock gate |\n|---|---|---|---|---|---|---|")
+    print("| drive | source | closure | inliers | right | selection | published | stock gate |\n"
+          "|---|---|---|---|---|---|---|---|")
     for r in sorted(rows, key=lambda r: -r["published"]):
         stock = {True: "accepts", False: "refuses"}.get(r.get("stock_accepted"), "")
-        print(f"| {r['drive']} | {r['source']} | {r['name']} | {'yes' if r['right'] else 'no'} | "
-              f"{r['selection']:.3f} | {r['published']:.3f} | {stock} |")
-    summary = {"right": sum(r["right"] for r in rows), "false": sum(not r["right"] for r in rows),
-               "planted_false_stock_accepted": sum(bool(r.get("stock_accepted")) for r in rows
-                                                   if r["source"] == "planted" and not r["right"])}
-    for rule in ACCEPT_RULES:
-        right = np.array([r[rule] for r in rows if r["right"]])
-        false = np.array([r[rule] for r in rows if not r["right"]])
-        threshold = float(false.max() + MARGIN) if len(false) else float("nan")
-        summary[rule] = {"highest_false": float(false.max()) if len(false) else None, "threshold": threshold,
-                         "right_accepted": int((right >= threshold).sum()),
-                         "right_accepted_at_0.722": int((right >= 0.722).sum())}
+        if r.get("stock_accepted"):
+            stock += " (right)" if r.get("stock_right") else " (false)"
+        print(f"| {r['drive']} | {r['source']} | {r['name']} | {r['inliers'] or ''} | {'yes' if r['right'] else 'no'}"
+              f" | {r['selection']:.3f} | {r['published']:.3f} | {stock} |")
+    summary = {"drives": list(args.drives), "min_inliers": args.min_inliers, **fit(rows),
+               "per_kind": {kind: fit([r for r in rows if r["kind"] == kind])
+                            for kind in sorted({r["kind"] for r in rows})},
+               "planted_false_stock_accepted": sum(bool(r.get("stock_accepted")) and not r.get("stock_right")
+                                                   for r in rows if r["source"] == "planted")}
     print(json.dumps(summary, indent=1))
     _write_atomic(out / "summary.json", lambda name: Path(name).write_text(json.dumps(summary, indent=1)))
     if args.write:
@@ -106,7 +129,8 @@ def main(argv=None) -> int:
         payload = read_checkpoint(model_path)
         payload["local_map_accept_threshold"] = summary[kept]["threshold"]
         payload["local_map_accept_threshold_fitted_on"] = {
-            "drives": list(args.drives), "right": summary["right"], "false": summary["false"], "accept_rule": kept,
+            "drives": list(args.drives), "min_inliers": args.min_inliers, "right": summary["right"],
+            "false": summary["false"], "accept_rule": kept,
             "highest_false": summary[kept]["highest_false"], "right_accepted": summary[kept]["right_accepted"],
             "rule": f"the highest false closure's score plus {MARGIN}: every closure KISS-SLAM checked on the "
                     "drives and their planted closures (benchmarks/slam_gate_calibration.py)"}

@@ -43,12 +43,15 @@ MEETING_DISTANCE_M = 1.0  # source-map points this close to the target map count
 ACCEPT_RULES = ("selection_and_published", "published")
 
 
-def kiss_slam_config(kind: str = "outdoor", local_map_m: float | None = None) -> KissSLAMConfig:
+def kiss_slam_config(kind: str = "outdoor", local_map_m: float | None = None,
+                     inliers_threshold: int | None = None) -> KissSLAMConfig:
     """KISS-SLAM's defaults for a simulated drive: the scans are instantaneous, so no deskewing; odometry on one
     thread, so that it repeats; ``indoor``
     (a LiDAR carried through corridors) with the ranges, voxels and local-map length a building needs (40 m range,
     25 cm odometry voxels, local maps of 25 m of path) and MapClosures' BEV density at 0.25 m. ``local_map_m``:
-    the path length after which a local map is closed (KISS-SLAM's splitting_distance; default 100 m)."""
+    the path length after which a local map is closed (KISS-SLAM's splitting_distance; default 100 m);
+    ``inliers_threshold``: the BEV feature inliers from which MapClosures' proposal is checked (default 5; lowered,
+    the look-alike proposals reach the gate)."""
     from kiss_slam.config import load_config
 
     config = load_config(None)
@@ -67,6 +70,8 @@ def kiss_slam_config(kind: str = "outdoor", local_map_m: float | None = None) ->
         raise DpcrError(f"unknown drive kind {kind!r} (use indoor or outdoor)")
     if local_map_m is not None:
         config.local_mapper.splitting_distance = float(local_map_m)
+    if inliers_threshold is not None:
+        config.loop_closer.detector.inliers_threshold = int(inliers_threshold)
     return config
 
 

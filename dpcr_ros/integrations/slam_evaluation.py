@@ -133,14 +133,22 @@ def trajectory_errors(poses: np.ndarray, ground_truth: np.ndarray) -> tuple[floa
 class PlantedClosure:
     """A closure check set up from a drive's ground truth: ``reference`` and ``query`` local maps (KISS-SLAM's own
     VoxelMap of ground-truth-posed scans, in the frame of their first scan), the ``transform`` proposed
-    (reference -> query), the query map's scan poses in its frame, and whether the closure is right."""
+    (reference -> query), the query map's scan poses in its frame, the ground-truth ``truth`` (reference -> query)
+    and whether the proposed transform is right (``right``; a gate's own transform is judged by ``judge``)."""
 
     name: str
     reference: object
     query: object
     transform: np.ndarray
     query_trajectory: list
+    truth: np.ndarray
     right: bool
+
+    def judge(self, transform: np.ndarray) -> dict:
+        """The errors of a transform a gate would put into the pose graph for this closure, against ``truth``,
+        and whether it is right (is_right): a gate's ICP can move a proposal onto the right pose or off it."""
+        re, te = (float(error) for error in transform_errors(np.asarray(transform, float), self.truth))
+        return {"te_m": te, "re_deg": re, "correct": is_right(te, re)}
 
 
 def ground_truth_local_map(drive, scans, indices, voxel_m: float = 0.5):
@@ -166,25 +174,28 @@ def passes(indices) -> list:
     return runs + ([current] if current else [])
 
 
-def planted_closures(drive, scans, voxel_m: float = 0.5) -> list:
-    """For each look-alike of ``drive``: the twin laid onto every pass through its original, where it would lie
-    if it were the same place (false closures), and every later pass onto the first with its ground truth (right
-    closures); the query map is always the first pass through the original. ``scans``: the drive's scans, or a
-    dict holding at least those of the look-alikes."""
+def planted_closures(drive, scans, voxel_m: float = 0.5, twin_onto_every_pass: bool = False) -> list:
+    """For each look-alike of ``drive``: the twin laid onto the first pass through its original (or onto every
+    pass, ``twin_onto_every_pass``), where it would lie if it were the same place (false closures), and every
+    later pass onto the first with its ground truth (right closures). ``scans``: the drive's scans, or a dict
+    holding at least those of the look-alikes."""
     planted = []
     for look_alike in drive.look_alikes:
         original = passes(look_alike["original"])
         twin = passes(look_alike["twin"])[0]
-        query, query_frame = ground_truth_local_map(drive, scans, original[0], voxel_m)
-        trajectory = [invert_transform(query_frame) @ drive.poses[k] for k in original[0]]
+        maps = [ground_truth_local_map(drive, scans, stretch, voxel_m) for stretch in original]
         shift = np.eye(4)
         shift[:2, 3] = drive.scene.params["twin_offset_m"][:2]
         twin_map, twin_frame = ground_truth_local_map(drive, scans, twin, voxel_m)
-        planted.append(PlantedClosure(f"{look_alike['name']} onto pass 1", twin_map, query,
-                                      invert_transform(query_frame) @ invert_transform(shift) @ twin_frame,
-                                      trajectory, right=False))
-        for number, stretch in enumerate(original[1:], start=2):
-            revisit, revisit_frame = ground_truth_local_map(drive, scans, stretch, voxel_m)
-            planted.append(PlantedClosure(f"pass {number} onto pass 1", revisit, query,
-                                          invert_transform(query_frame) @ revisit_frame, trajectory, right=True))
+        for number, (query, query_frame) in enumerate(maps if twin_onto_every_pass else maps[:1], start=1):
+            trajectory = [invert_transform(query_frame) @ drive.poses[k] for k in original[number - 1]]
+            planted.append(PlantedClosure(f"{look_alike['name']} onto pass {number}", twin_map, query,
+                                          invert_transform(query_frame) @ invert_transform(shift) @ twin_frame,
+                                          trajectory, invert_transform(query_frame) @ twin_frame, right=False))
+        query, query_frame = maps[0]
+        trajectory = [invert_transform(query_frame) @ drive.poses[k] for k in original[0]]
+        for number, (revisit, revisit_frame) in enumerate(maps[1:], start=2):
+            truth = invert_transform(query_frame) @ revisit_frame
+            planted.append(PlantedClosure(f"pass {number} onto pass 1", revisit, query, truth, trajectory, truth,
+                                          right=True))
     return planted
