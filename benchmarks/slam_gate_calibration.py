@@ -13,9 +13,10 @@ all drives and per drive kind.
     python benchmarks/slam_gate_calibration.py --out slam_calibration [--model CHECKPOINT] \
         [--write CHECKPOINT_OUT]
 
-``--write`` stores the threshold of the kept rule (selection_and_published) in a copy of the model checkpoint as
-``local_map_accept_threshold`` with what it was fitted on (``local_map_accept_threshold_fitted_on``): the
-threshold DecisionGate.shipped uses. Each drive is saved under --out as it finishes, keyed by the model's bytes
+``--write`` stores the thresholds of the kept rule (selection_and_published), one per drive kind, in a copy of the
+model checkpoint as ``local_map_accept_threshold`` with what they were fitted on
+(``local_map_accept_threshold_fitted_on``): the thresholds DecisionGate.shipped / from_scorer use
+(kiss_slam.local_map_threshold). Each drive is saved under --out as it finishes, keyed by the model's bytes
 and the code version (common.cache_key), and skipped when run again.
 """
 
@@ -46,12 +47,10 @@ def score_drive(spec: str, model_path: str | None = None, min_inliers: int = MIN
     drive, kind = make_drive(spec)
     config = kiss_slam_config(kind, LOCAL_MAP_M[kind], inliers_threshold=min_inliers)
     voxel_m = config.loop_closer.detector.density_map_resolution
-    if model_path:
-        from dpcr_ros.scoring import load_decision_model
+    from dpcr_ros.scoring import load_decision_model
 
-        gate = DecisionGate(load_decision_model(model_path), icp_voxel_m=voxel_m, accept_threshold=float("inf"))
-    else:
-        gate = DecisionGate.shipped("outdoor", icp_voxel_m=voxel_m, accept_threshold=float("inf"))  # accept none
+    # accepting none: every proposal is scored, and the odometry and proposals are those of KISS-SLAM alone
+    gate = DecisionGate.from_scorer(load_decision_model(model_path), kind, voxel_m, accept_threshold=float("inf"))
     stock = StockGate(config)
     scans = [drive.scan(k) for k in range(len(drive))]
     run = run_drive(drive, gate, config, scans, progress=True)
@@ -83,6 +82,48 @@ def fit(rows: list[dict]) -> dict:
     return summary
 
 
+def summarise(rows: list[dict], drives: list, min_inliers: int) -> dict:
+    """Prints the closures' scores as a table and returns the fit (fit) over all drives and per drive kind."""
+    for r in rows:  # the score each accept rule compares (kiss_slam.ACCEPT_RULES)
+        r["selection_and_published"] = min(r["selection"], r["published"])
+    print("| drive | source | closure | inliers | right | selection | published | stock gate |\n"
+          "|---|---|---|---|---|---|---|---|")
+    for r in sorted(rows, key=lambda r: -r["published"]):
+        stock = {True: "accepts", False: "refuses"}.get(r.get("stock_accepted"), "")
+        if r.get("stock_accepted"):
+            stock += " (right)" if r.get("stock_right") else " (false)"
+        print(f"| {r['drive']} | {r['source']} | {r['name']} | {r['inliers'] or ''} | {'yes' if r['right'] else 'no'}"
+              f" | {r['selection']:.3f} | {r['published']:.3f} | {stock} |")
+    summary = {"drives": list(drives), "min_inliers": min_inliers, **fit(rows),
+               "per_kind": {kind: fit([r for r in rows if r["kind"] == kind])
+                            for kind in sorted({r["kind"] for r in rows})},
+               "planted_false_stock_accepted": sum(bool(r.get("stock_accepted")) and not r.get("stock_right")
+                                                   for r in rows if r["source"] == "planted")}
+    print(json.dumps(summary, indent=1))
+    return summary
+
+
+def write_thresholds(model_path: str, out_path: str, summary: dict) -> None:
+    """A copy of the checkpoint at ``model_path`` with the kept rule's threshold per drive kind."""
+    from dpcr_ros.checkpoint import read_checkpoint, write_payload
+
+    kept = "selection_and_published"  # DecisionGate's default accept rule
+    payload = read_checkpoint(model_path)
+    payload["local_map_accept_threshold"] = {kind: fitted[kept]["threshold"]
+                                             for kind, fitted in summary["per_kind"].items()}
+    payload["local_map_accept_threshold_fitted_on"] = {
+        "drives": summary["drives"], "min_inliers": summary["min_inliers"], "accept_rule": kept,
+        "per_kind": {kind: {"right": fitted["right"], "false": fitted["false"],
+                            "highest_false": fitted[kept]["highest_false"],
+                            "right_accepted": fitted[kept]["right_accepted"]}
+                     for kind, fitted in summary["per_kind"].items()},
+        "rule": f"per drive kind, the highest false closure's score plus {MARGIN}: every closure KISS-SLAM "
+                "checked on the drives and their planted closures, right or false by the gate's transform "
+                "(benchmarks/slam_gate_calibration.py)"}
+    write_payload(out_path, payload)
+    print(f"wrote {out_path} with local_map_accept_threshold {payload['local_map_accept_threshold']}")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="slam_calibration")
@@ -105,37 +146,10 @@ def main(argv=None) -> int:
             scored = score_drive(spec, model_path, args.min_inliers)
             _write_atomic(path, lambda name: Path(name).write_text(json.dumps(scored, indent=1)))
         rows.extend(json.loads(path.read_text()))
-    for r in rows:  # the score each accept rule compares (kiss_slam.ACCEPT_RULES)
-        r["selection_and_published"] = min(r["selection"], r["published"])
-    print("| drive | source | closure | inliers | right | selection | published | stock gate |\n"
-          "|---|---|---|---|---|---|---|---|")
-    for r in sorted(rows, key=lambda r: -r["published"]):
-        stock = {True: "accepts", False: "refuses"}.get(r.get("stock_accepted"), "")
-        if r.get("stock_accepted"):
-            stock += " (right)" if r.get("stock_right") else " (false)"
-        print(f"| {r['drive']} | {r['source']} | {r['name']} | {r['inliers'] or ''} | {'yes' if r['right'] else 'no'}"
-              f" | {r['selection']:.3f} | {r['published']:.3f} | {stock} |")
-    summary = {"drives": list(args.drives), "min_inliers": args.min_inliers, **fit(rows),
-               "per_kind": {kind: fit([r for r in rows if r["kind"] == kind])
-                            for kind in sorted({r["kind"] for r in rows})},
-               "planted_false_stock_accepted": sum(bool(r.get("stock_accepted")) and not r.get("stock_right")
-                                                   for r in rows if r["source"] == "planted")}
-    print(json.dumps(summary, indent=1))
+    summary = summarise(rows, args.drives, args.min_inliers)
     _write_atomic(out / "summary.json", lambda name: Path(name).write_text(json.dumps(summary, indent=1)))
     if args.write:
-        from dpcr_ros.checkpoint import read_checkpoint, write_payload
-
-        kept = "selection_and_published"  # DecisionGate's default accept rule
-        payload = read_checkpoint(model_path)
-        payload["local_map_accept_threshold"] = summary[kept]["threshold"]
-        payload["local_map_accept_threshold_fitted_on"] = {
-            "drives": list(args.drives), "min_inliers": args.min_inliers, "right": summary["right"],
-            "false": summary["false"], "accept_rule": kept,
-            "highest_false": summary[kept]["highest_false"], "right_accepted": summary[kept]["right_accepted"],
-            "rule": f"the highest false closure's score plus {MARGIN}: every closure KISS-SLAM checked on the "
-                    "drives and their planted closures (benchmarks/slam_gate_calibration.py)"}
-        write_payload(args.write, payload)
-        print(f"wrote {args.write} with local_map_accept_threshold {payload['local_map_accept_threshold']:.3f}")
+        write_thresholds(model_path, args.write, summary)
     return 0
 
 

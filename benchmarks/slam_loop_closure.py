@@ -1,11 +1,15 @@
 """KISS-SLAM on simulated drives with three loop-closure gates: its own (stock), dpcr_ros's decision model (dpcr)
 and none (odometry only). Prints, per drive and gate, ATE / RPE against ground truth (evo), closures proposed /
-checked / accepted right and false, and seconds per closure check; then both gates on each drive's planted
-closures (its look-alike laid onto the original, and the real revisits); writes the tables, the figures as JSON and
-a plot of the trajectories.
+checked / accepted right and false, and seconds per closure check; per drive kind and gate, the mean and worst ATE
+and the closures accepted over all drives; then both gates on each drive's planted closures (its look-alike laid
+onto every pass through the original, and the real revisits; right or false by the transform each gate would put
+into the pose graph); writes the tables, the figures as JSON and a plot of the trajectories.
 
-    python benchmarks/slam_loop_closure.py --out slam_results                 # the three drives of the model card
+    python benchmarks/slam_loop_closure.py --out slam_results                 # the ten drives of the model card
     python benchmarks/slam_loop_closure.py --out slam_quick --drives town:0 --gates stock dpcr
+
+MapClosures' proposals are checked from ``--min-inliers`` BEV inliers (default 3; KISS-SLAM's own default is 5,
+from which it proposed no false closure on these drives), so that its look-alike proposals reach the gates.
 
 Drives (dpcr_ros.data.simulator.drives / building): ``town:SEED`` (a town block lapped both ways and a twin of its
 first street, HDL-32E), ``corridors:SEED`` (a building's corridor ring and a twin wing, VLP-16). Needs the pip
@@ -27,7 +31,9 @@ import numpy as np
 from common import cache_key
 
 GATES = ("stock", "dpcr", "none")
-DEFAULT_DRIVES = ("town:0", "town:1", "corridors:0")
+# five drives of each kind, apart from the gate calibration's held-out seeds (slam_gate_calibration: 10-16)
+DEFAULT_DRIVES = tuple(f"town:{seed}" for seed in range(5)) + tuple(f"corridors:{seed}" for seed in range(5))
+MIN_INLIERS = 3
 # KISS-SLAM closes a local map after 100 m of path; the simulated town drives are about 1.2 km, which gives only
 # 2-3 closure proposals per drive at 100 m, so local maps are 50 m here (the same for every gate)
 LOCAL_MAP_M = {"outdoor": 50.0, "indoor": 25.0}
@@ -57,9 +63,9 @@ def make_gate(name: str, config, model_path: str | None, kind: str):
     if model_path:
         from dpcr_ros.scoring import load_decision_model
 
-        return DecisionGate(load_decision_model(model_path), icp_voxel_m=icp_voxel_m)  # its stored threshold
-    # LiDAR: the outdoor model, also for the corridors (see the model card)
-    return DecisionGate.shipped("outdoor", icp_voxel_m=icp_voxel_m)
+        return DecisionGate.from_scorer(load_decision_model(model_path), kind, icp_voxel_m)  # its stored threshold
+    # LiDAR: the outdoor model, also for the corridors (see the model card), at its threshold for the drive's kind
+    return DecisionGate.shipped("outdoor", icp_voxel_m=icp_voxel_m, drive_kind=kind)
 
 
 def _write_atomic(path: Path, write) -> None:
@@ -74,29 +80,30 @@ def _write_atomic(path: Path, write) -> None:
             os.remove(temporary)
 
 
-def run_stem(out: Path, drive_name: str, gate_name: str, model_path, kind: str) -> Path:
+def run_stem(out: Path, drive_name: str, gate_name: str, model_path, kind: str, min_inliers: int) -> Path:
     """Where a (drive, gate) run is saved: named by a key of everything it depends on (the gate, the model's bytes,
     the local-map length, the code version), so that a changed gate or model is run again, not reprinted."""
     from dpcr_ros.checkpoint import default_model_path
 
     model = (model_path or default_model_path("outdoor")) if gate_name == "dpcr" else None
-    return out / f"{drive_name}_{gate_name}_{cache_key([drive_name, gate_name, LOCAL_MAP_M[kind]], model)}"
+    key = cache_key([drive_name, gate_name, LOCAL_MAP_M[kind], min_inliers], model)
+    return out / f"{drive_name}_{gate_name}_{key}"
 
 
-def run_or_load(out: Path, drive, kind: str, gate_name: str, model_path, scans) -> dict:
+def run_or_load(out: Path, drive, kind: str, gate_name: str, model_path, scans, min_inliers: int) -> dict:
     """The saved run of (drive, gate) under ``out``, or a new run saved there."""
     from dpcr_ros.integrations.kiss_slam import kiss_slam_config
     from dpcr_ros.integrations.slam_evaluation import run_drive
 
     from dpcr_ros.integrations.slam_evaluation import DriveRun
 
-    stem = run_stem(out, drive.name, gate_name, model_path, kind)
+    stem = run_stem(out, drive.name, gate_name, model_path, kind, min_inliers)
     if stem.with_suffix(".json").exists() and stem.with_suffix(".npy").exists():
         stored = json.loads(stem.with_suffix(".json").read_text())
         run = DriveRun(drive.name, gate_name, np.load(stem.with_suffix(".npy")), stored["proposals"],
                        stored["figures"]["odometry_s"])
         return {"poses": run.poses, "figures": run.figures(drive.poses), "proposals": run.proposals}
-    config = kiss_slam_config(kind, LOCAL_MAP_M[kind])
+    config = kiss_slam_config(kind, LOCAL_MAP_M[kind], inliers_threshold=min_inliers)
     run = run_drive(drive, make_gate(gate_name, config, model_path, kind), config, scans, progress=True)
     figures = run.figures(drive.poses)
     record = {"figures": figures, "proposals": run.proposals}
@@ -107,7 +114,7 @@ def run_or_load(out: Path, drive, kind: str, gate_name: str, model_path, scans) 
 
 def planted_rows(drive, kind: str, model_path, scans) -> list[dict]:
     """Both gates on the drive's planted closures (slam_evaluation.planted_closures: its look-alike laid onto
-    each pass through the original, and the real revisits)."""
+    every pass through the original, and the real revisits), each judged by the transform the gate returns."""
     from dpcr_ros.integrations.kiss_slam import kiss_slam_config
     from dpcr_ros.integrations.slam_evaluation import planted_closures
 
@@ -117,26 +124,67 @@ def planted_rows(drive, kind: str, model_path, scans) -> list[dict]:
         scans = {k: drive.scan(k) for k in needed}
     gates = {name: make_gate(name, config, model_path, kind) for name in ("stock", "dpcr")}
     rows = []
-    for closure in planted_closures(drive, scans, config.loop_closer.detector.density_map_resolution):
+    voxel_m = config.loop_closer.detector.density_map_resolution
+    for closure in planted_closures(drive, scans, voxel_m, twin_onto_every_pass=True):
         row = {"drive": drive.name, "closure": closure.name, "right": closure.right}
         for name, gate in gates.items():
             check = gate.check(closure.reference, closure.query, closure.transform, closure.query_trajectory)
             row[f"{name}_accepted"], row[f"{name}_score"] = bool(check.accepted), float(check.score)
+            row[f"{name}_right"] = closure.judge(check.transform)["correct"]
         rows.append(row)
     return rows
+
+
+def verdict_of(row: dict, gate: str) -> str:
+    """A gate's verdict on a planted closure, with a note when its ICP moved the transform across right / false."""
+    verdict = "accepts" if row[f"{gate}_accepted"] else "refuses"
+    judged = row.get(f"{gate}_right", row["right"])
+    if row[f"{gate}_accepted"] and judged != row["right"]:
+        verdict += f" (its transform is {'right' if judged else 'false'})"
+    return verdict
 
 
 def planted_table(rows: list[dict]) -> str:
     lines = ["| drive | planted closure | right | stock gate | dpcr gate (confidence) |", "|---|---|---|---|---|"]
     for r in rows:
-        verdict = {True: "accepts", False: "refuses"}
         lines.append(f"| {r['drive']} | {r['closure']} | {'yes' if r['right'] else 'no'} | "
-                     f"{verdict[r['stock_accepted']]} | {verdict[r['dpcr_accepted']]} ({r['dpcr_score']:.2f}) |")
+                     f"{verdict_of(r, 'stock')} | {verdict_of(r, 'dpcr')} ({r['dpcr_score']:.2f}) |")
     return "\n".join(lines)
 
 
-def table(rows: list[dict]) -> str:
-    lines = ["| drive | gate | ATE (m) | RPE / 20 m (m) | proposed | checked (right) | accepted right | "
+def kind_of(drive_name: str) -> str:
+    return drive_name.split("_")[0]
+
+
+def summary_table(rows: list[dict], planted: list[dict]) -> str:
+    """Per drive kind and gate, over its drives: mean and worst ATE, the drives where the gate's ATE is above the
+    stock gate's, proposed right closures accepted, false closures accepted (proposed; planted, judged by the
+    gate's own transform)."""
+    lines = ["| drives | gate | mean ATE (m) | worst ATE (m) | drives with ATE above stock's | right proposals "
+             "accepted | false proposals accepted | planted false accepted | planted right accepted |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    stock = {r["drive"]: r["ate_m"] for r in rows if r["gate"] == "stock"}
+    for kind in sorted({kind_of(r["drive"]) for r in rows}):
+        for gate in GATES:
+            mine = [r for r in rows if r["gate"] == gate and kind_of(r["drive"]) == kind]
+            if not mine:
+                continue
+            ate = np.array([r["ate_m"] for r in mine])
+            above = sum(r["ate_m"] > stock[r["drive"]] for r in mine if r["drive"] in stock)
+            right = sum(r["right_proposals"] for r in mine)
+            mine_planted = [p for p in planted if kind_of(p["drive"]) == kind and f"{gate}_accepted" in p]
+            planted_false = sum(p[f"{gate}_accepted"] and not p[f"{gate}_right"] for p in mine_planted)
+            planted_right = sum(p[f"{gate}_accepted"] and p[f"{gate}_right"] for p in mine_planted)
+            planted_cells = (f"{planted_false} of {sum(not p['right'] for p in mine_planted)} | "
+                             f"{planted_right} of {sum(p['right'] for p in mine_planted)}") if mine_planted else " | "
+            lines.append(f"| {kind} ({len(mine)}) | {gate} | {ate.mean():.3f} | {ate.max():.3f} | "
+                         f"{above if gate != 'stock' else ''} | {sum(r['accepted_right'] for r in mine)} of {right} | "
+                         f"{sum(r['accepted_false'] for r in mine)} | {planted_cells} |")
+    return "\n".join(lines)
+
+
+def table(rows: list[dict], rpe_delta_m: float = 20.0) -> str:
+    lines = [f"| drive | gate | ATE (m) | RPE / {rpe_delta_m:g} m (m) | proposed | checked (right) | accepted right | "
              "accepted false | s / check |", "|---|---|---|---|---|---|---|---|---|"]
     for f in rows:
         lines.append(f"| {f['drive']} | {f['gate']} | {f['ate_m']:.3f} | {f['rpe_m']:.3f} | {f['proposed']} | "
@@ -184,6 +232,8 @@ def main(argv=None) -> int:
     parser.add_argument("--drives", nargs="+", default=list(DEFAULT_DRIVES), help="town:SEED / corridors:SEED")
     parser.add_argument("--gates", nargs="+", default=list(GATES), choices=GATES)
     parser.add_argument("--model", default=None, help="decision model checkpoint (default: the shipped outdoor)")
+    parser.add_argument("--min-inliers", type=int, default=MIN_INLIERS,
+                        help="BEV inliers from which a proposal is checked (KISS-SLAM's default: 5)")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -196,21 +246,22 @@ def main(argv=None) -> int:
         scans = None
         runs[drive.name] = {}
         for gate in args.gates:
-            stem = run_stem(out, drive.name, gate, args.model, kind)
+            stem = run_stem(out, drive.name, gate, args.model, kind, args.min_inliers)
             if scans is None and not stem.with_suffix(".json").exists():
                 from tqdm import tqdm
 
                 scans = [drive.scan(k).astype(np.float32) for k in tqdm(range(len(drive)), desc="scanning")]
-            record = run_or_load(out, drive, kind, gate, args.model, scans)
+            record = run_or_load(out, drive, kind, gate, args.model, scans, args.min_inliers)
             runs[drive.name][gate] = record
             rows.append(record["figures"])
-        key = run_stem(out, drive.name, "dpcr", args.model, kind).name.rsplit("_", 1)[-1]
+        key = run_stem(out, drive.name, "dpcr", args.model, kind, args.min_inliers).name.rsplit("_", 1)[-1]
         planted_path = out / f"{drive.name}_planted_{key}.json"
         if not planted_path.exists():
             scored = planted_rows(drive, kind, args.model, scans)
             _write_atomic(planted_path, lambda name: Path(name).write_text(json.dumps(scored, indent=1)))
         planted.extend(json.loads(planted_path.read_text()))
-    text = table(rows) + "\n\n" + planted_table(planted)
+    text = (f"proposals checked from {args.min_inliers} BEV inliers\n\n" + summary_table(rows, planted) + "\n\n" +
+            table(rows) + "\n\n" + planted_table(planted))
     print(text)
     _write_atomic(out / "table.md", lambda name: Path(name).write_text(text + "\n"))
     _write_atomic(out / "results.json",

@@ -159,19 +159,25 @@ class DecisionGate:
         self.verifier = Verifier(config, scorer)
 
     @classmethod
+    def from_scorer(cls, scorer, drive_kind: str = "outdoor", icp_voxel_m: float = 0.5,
+                    accept_threshold: float | None = None,
+                    accept_on: str = "selection_and_published") -> "DecisionGate":
+        """The gate with a decision scorer (scoring.load_decision_model), accepting at ``accept_threshold``
+        (default: local_map_threshold(scorer, drive_kind), the checkpoint's threshold on KISS-SLAM's local maps)."""
+        if accept_threshold is None:
+            accept_threshold = local_map_threshold(scorer, drive_kind)
+        return cls(scorer, icp_voxel_m=icp_voxel_m, accept_threshold=accept_threshold, accept_on=accept_on)
+
+    @classmethod
     def shipped(cls, preset: str = "outdoor", icp_voxel_m: float = 0.5, accept_threshold: float | None = None,
-                accept_on: str = "selection_and_published") -> "DecisionGate":
-        """The gate with the shipped decision model of ``preset``, accepting at ``accept_threshold`` (default: the
-        checkpoint's threshold on KISS-SLAM's local maps, ``local_map_accept_threshold``, written by
-        benchmarks/slam_gate_calibration.py --write on held-out drives; else its stored accept threshold, which
-        was set on single scans, where right closures score higher than on local maps)."""
+                accept_on: str = "selection_and_published", drive_kind: str = "outdoor") -> "DecisionGate":
+        """The gate with the shipped decision model of ``preset`` (from_scorer): on ``drive_kind``'s local maps
+        (kiss_slam_config's kind: outdoor, indoor) at the checkpoint's threshold for them."""
         from dpcr_ros.checkpoint import default_model_path
         from dpcr_ros.scoring import load_decision_model
 
-        scorer = load_decision_model(default_model_path(preset))
-        if accept_threshold is None:
-            accept_threshold = scorer.metadata.get("local_map_accept_threshold")
-        return cls(scorer, icp_voxel_m=icp_voxel_m, accept_threshold=accept_threshold, accept_on=accept_on)
+        return cls.from_scorer(load_decision_model(default_model_path(preset)), drive_kind, icp_voxel_m,
+                               accept_threshold, accept_on)
 
     def check(self, reference, query, initial_guess: np.ndarray, query_trajectory) -> ClosureCheck:
         started = time.perf_counter()
@@ -192,6 +198,20 @@ class DecisionGate:
         return ClosureCheck(bool(verdict.accepted), np.asarray(transform, float), confidence * np.eye(6),
                             confidence, time.perf_counter() - started,
                             {"selection": float(verdict.selection.score), "published": float(verdict.score)})
+
+
+def local_map_threshold(scorer, drive_kind: str = "outdoor") -> float | None:
+    """The checkpoint's accept threshold for KISS-SLAM's local maps of ``drive_kind``: its
+    ``local_map_accept_threshold`` (a threshold per drive kind, written by benchmarks/slam_gate_calibration.py
+    --write from held-out drives; an older checkpoint's single number serves every kind), else None (the gate then
+    takes the checkpoint's accept threshold, which was set on single scans, where right closures score higher)."""
+    stored = getattr(scorer, "metadata", {}).get("local_map_accept_threshold")
+    if isinstance(stored, dict):
+        if drive_kind not in stored:
+            raise DpcrError(f"the checkpoint has no local-map threshold for {drive_kind!r} drives "
+                            f"(it has {sorted(stored)})")
+        return float(stored[drive_kind])
+    return None if stored is None else float(stored)
 
 
 def meeting_frame(reference_points: np.ndarray, query_points: np.ndarray, initial_guess: np.ndarray,

@@ -34,9 +34,10 @@ class DriveRun:
     proposals: list = field(default_factory=list)  # dicts: ids, inliers, accepted, true_place, correct, score, s
     odometry_s: float = 0.0
 
-    def figures(self, ground_truth: np.ndarray) -> dict:
-        """ATE / RPE (m, RMSE; evo, SE(3) Umeyama alignment) and the closure counts."""
-        ate, rpe = trajectory_errors(self.poses, ground_truth)
+    def figures(self, ground_truth: np.ndarray, rpe_delta_m: float = RPE_DELTA_M) -> dict:
+        """ATE / RPE over ``rpe_delta_m`` of path (m, RMSE; evo, SE(3) Umeyama alignment) and the closure
+        counts."""
+        ate, rpe = trajectory_errors(self.poses, ground_truth, rpe_delta_m)
         checked = [p for p in self.proposals if p["checked"]]
         accepted = [p for p in checked if p["accepted"]]
         for proposal in self.proposals:  # saved runs are judged again by today's rule
@@ -112,9 +113,10 @@ def _map_scans(slam: GatedKissSLAM, map_id: int, scan_count: int) -> list:
     return list(range(first, last + 1))
 
 
-def trajectory_errors(poses: np.ndarray, ground_truth: np.ndarray) -> tuple[float, float]:
+def trajectory_errors(poses: np.ndarray, ground_truth: np.ndarray,
+                      rpe_delta_m: float = RPE_DELTA_M) -> tuple[float, float]:
     """(ATE, RPE) RMSE in metres with evo: poses aligned to the ground truth by SE(3) Umeyama; RPE over
-    RPE_DELTA_M of path."""
+    ``rpe_delta_m`` of path."""
     from evo.core import metrics
     from evo.core.trajectory import PosePath3D
 
@@ -123,7 +125,7 @@ def trajectory_errors(poses: np.ndarray, ground_truth: np.ndarray) -> tuple[floa
     estimate.align(reference, correct_scale=False)
     ape = metrics.APE(metrics.PoseRelation.translation_part)
     ape.process_data((reference, estimate))
-    rpe = metrics.RPE(metrics.PoseRelation.translation_part, delta=RPE_DELTA_M, delta_unit=metrics.Unit.meters,
+    rpe = metrics.RPE(metrics.PoseRelation.translation_part, delta=rpe_delta_m, delta_unit=metrics.Unit.meters,
                       all_pairs=False)
     rpe.process_data((reference, estimate))
     return float(ape.get_statistic(metrics.StatisticsType.rmse)), float(rpe.get_statistic(metrics.StatisticsType.rmse))
@@ -198,4 +200,46 @@ def planted_closures(drive, scans, voxel_m: float = 0.5, twin_onto_every_pass: b
             truth = invert_transform(query_frame) @ revisit_frame
             planted.append(PlantedClosure(f"pass {number} onto pass 1", revisit, query, truth, trajectory, truth,
                                           right=True))
+    return planted
+
+
+REVISIT_M = 3.0  # two stretches of a sequence revisit a place when some of their scans were taken this close
+WRONG_POSES = (("yaw 90 deg", 90.0, 0.0), ("yaw 180 deg", 180.0, 0.0), ("5 m ahead", 0.0, 5.0))
+
+
+def planted_revisits(drive, scans, stretch_scans: int, voxel_m: float = 0.5, max_pairs: int = 8) -> list:
+    """Closures planted from a sequence's own scans, for a sequence without a look-alike (a real one): the drive
+    cut into stretches of ``stretch_scans`` scans, and up to ``max_pairs`` pairs of stretches that are not
+    neighbours and pass within REVISIT_M of each other (evenly spread over all such pairs), each laid at its
+    ground-truth pose (right) and at WRONG_POSES of the same place (false: about the query map's scan nearest to
+    the reference's path, turned by a yaw or moved ahead along its heading; a gate's ICP may bring one back, which
+    ``PlantedClosure.judge`` credits)."""
+    starts = list(range(0, len(drive) - stretch_scans + 1, stretch_scans))
+    stretches = [list(range(start, start + stretch_scans)) for start in starts]
+    positions = drive.poses[:, :3, 3]
+    candidates = []
+    for a in range(len(stretches)):
+        for b in range(a + 2, len(stretches)):
+            gaps = np.linalg.norm(positions[stretches[a]][:, None] - positions[stretches[b]][None], axis=2)
+            if gaps.min() <= REVISIT_M:
+                candidates.append((a, b, int(np.unravel_index(int(np.argmin(gaps)), gaps.shape)[1])))
+    chosen = [candidates[int(k)] for k in np.unique(np.linspace(0, len(candidates) - 1, max_pairs).round())] \
+        if candidates else []
+    planted = []
+    for a, b, nearest in chosen:
+        reference, reference_frame = ground_truth_local_map(drive, scans, stretches[a], voxel_m)
+        query, query_frame = ground_truth_local_map(drive, scans, stretches[b], voxel_m)
+        trajectory = [invert_transform(query_frame) @ drive.poses[k] for k in stretches[b]]
+        truth = invert_transform(query_frame) @ reference_frame
+        name = f"scans {stretches[a][0]}-{stretches[a][-1]} onto {stretches[b][0]}-{stretches[b][-1]}"
+        planted.append(PlantedClosure(name, reference, query, truth, trajectory, truth, right=True))
+        meeting = trajectory[nearest]
+        for label, yaw_deg, ahead_m in WRONG_POSES:
+            turn = np.eye(4)
+            c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
+            turn[:2, :2] = [[c, -s], [s, c]]
+            turn[0, 3] = ahead_m  # along the scan's heading (its x axis)
+            wrong = meeting @ turn @ invert_transform(meeting) @ truth
+            planted.append(PlantedClosure(f"{name}, {label}", reference, query, wrong, trajectory, truth,
+                                          right=False))
     return planted
