@@ -8,16 +8,23 @@ import numpy as np
 import pytest
 
 from dpcr_ros.data.simulator.drives import town_drive
-from dpcr_ros.integrations.kiss_slam import DecisionGate, StockGate, kiss_slam_config
+from dpcr_ros.errors import DpcrError
+from dpcr_ros.integrations.kiss_slam import DecisionGate, StockGate, kiss_slam_config, local_map_threshold
 from dpcr_ros.integrations.slam_evaluation import planted_closures, run_drive
+
+# the drives: a small block (50 m x 30 m streets, VLP-16; about 480 scans, a minute of KISS-SLAM per gate) of the
+# first seeds, none of them chosen by its result (the gate's thresholds were fitted on other drives: seeds 10-16
+# of the full-size town, benchmarks/slam_gate_calibration.py)
+SEEDS = (0, 1, 2)
+
+
+def small_block(seed: int):
+    return town_drive(seed=seed, width_m=50.0, depth_m=30.0, lidar="vlp16")
 
 
 @pytest.fixture(scope="module")
 def drive():
-    # a small block (50 m x 30 m streets, VLP-16): about 480 scans, a minute of KISS-SLAM per gate. Over seeds 0-5
-    # of this block the gate scored the planted twin 0.04-0.44 and the same-way revisit 0.69-0.90; seed 4 is a
-    # middle one (twin 0.33, same-way revisit 0.82, other-way revisit 0.71; the gate accepts from 0.64)
-    return town_drive(seed=4, width_m=50.0, depth_m=30.0, lidar="vlp16")
+    return small_block(SEEDS[0])
 
 
 @pytest.fixture(scope="module")
@@ -51,16 +58,44 @@ def test_kiss_slam_runs_with_the_stock_and_the_decision_gate_and_gives_finite_er
         assert all(np.isfinite(p["seconds"]) for p in run.proposals)
 
 
-def test_the_decision_gate_rejects_the_planted_twin_street_closure_and_accepts_the_real_revisits(drive, scans,
-                                                                                                 decision_gate):
-    planted = planted_closures(drive, scans)
-    false = [p for p in planted if not p.right]
-    right = [p for p in planted if p.right]
-    assert len(false) == 1 and len(right) == 2  # the twin; the same-way and the other-way revisit
-    false_check = decision_gate.check(false[0].reference, false[0].query, false[0].transform,
-                                      false[0].query_trajectory)
-    assert not false_check.accepted, f"twin street accepted with confidence {false_check.score:.3f}"
-    for closure in right:
-        check = decision_gate.check(closure.reference, closure.query, closure.transform, closure.query_trajectory)
-        assert check.accepted, f"{closure.name} refused (confidence {check.score:.3f})"
-        assert check.score > false_check.score
+def test_the_decision_gate_refuses_every_planted_twin_street_and_accepts_most_real_revisits(decision_gate):
+    # on each drive: its twin street laid onto every pass through the original (false: 60 m off) and the two later
+    # passes laid onto the first (right); each judged by the transform the gate returns
+    false_scores, right_scores, right_accepted = [], [], 0
+    for seed in SEEDS:
+        drive = small_block(seed)
+        needed = sorted({k for a in drive.look_alikes for k in a["original"] + a["twin"]})
+        scans = {k: drive.scan(k) for k in needed}
+        planted = planted_closures(drive, scans, twin_onto_every_pass=True)
+        assert [p.right for p in planted] == [False, False, False, True, True]
+        for closure in planted:
+            check = decision_gate.check(closure.reference, closure.query, closure.transform,
+                                        closure.query_trajectory)
+            judged = closure.judge(check.transform)
+            if closure.right:
+                right_scores.append(check.score)
+                right_accepted += bool(check.accepted and judged["correct"])
+            else:
+                assert not judged["correct"]  # no ICP makes a twin 60 m away right
+                assert not check.accepted, f"seed {seed}: {closure.name} accepted ({check.score:.3f})"
+                false_scores.append(check.score)
+    # at its threshold the gate accepted 42 of the 81 right town closures of the held-out drives (the model card)
+    assert right_accepted >= 3, f"{right_accepted} of 6 revisits accepted (scores {np.round(right_scores, 3)})"
+    assert np.median(right_scores) > max(false_scores)
+
+
+def test_the_gate_takes_the_checkpoints_local_map_threshold_for_the_drive_kind(decision_gate):
+    from types import SimpleNamespace
+
+    from dpcr_ros.checkpoint import default_model_path, read_checkpoint
+
+    stored = read_checkpoint(default_model_path("outdoor"))["local_map_accept_threshold"]
+    assert set(stored) == {"outdoor", "indoor"}
+    assert decision_gate.verifier.config.accept_threshold == pytest.approx(stored["outdoor"])
+    indoor = DecisionGate.from_scorer(decision_gate.verifier.scorer, "indoor")
+    assert indoor.verifier.config.accept_threshold == pytest.approx(stored["indoor"])
+    with pytest.raises(DpcrError, match="no local-map threshold for 'parking'"):
+        local_map_threshold(decision_gate.verifier.scorer, "parking")
+    # an older checkpoint's single threshold serves every kind; none at all leaves the single-scan one
+    assert local_map_threshold(SimpleNamespace(metadata={"local_map_accept_threshold": 0.64}), "indoor") == 0.64
+    assert local_map_threshold(SimpleNamespace(metadata={}), "outdoor") is None
