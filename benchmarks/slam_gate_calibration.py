@@ -13,7 +13,8 @@ all drives and per drive kind.
     python benchmarks/slam_gate_calibration.py --out slam_calibration [--model CHECKPOINT] \
         [--write CHECKPOINT_OUT]
 
-``--write`` stores the thresholds of the kept rule (selection_and_published), one per drive kind, in a copy of the
+``--write`` stores the thresholds of the kept rule (selection_and_published), one per drive kind (infinite, so that
+the gate refuses every closure, for a kind where the threshold accepts none of the right closures), in a copy of the
 model checkpoint as ``local_map_accept_threshold`` with what they were fitted on
 (``local_map_accept_threshold_fitted_on``): the thresholds DecisionGate.shipped / from_scorer use
 (kiss_slam.local_map_threshold). Each drive is saved under --out as it finishes, keyed by the model's bytes
@@ -109,17 +110,21 @@ def write_thresholds(model_path: str, out_path: str, summary: dict) -> None:
 
     kept = "selection_and_published"  # DecisionGate's default accept rule
     payload = read_checkpoint(model_path)
-    payload["local_map_accept_threshold"] = {kind: fitted[kept]["threshold"]
-                                             for kind, fitted in summary["per_kind"].items()}
+    # a kind whose threshold keeps none of the held-out drives' right closures gets none: the gate refuses every
+    # closure there (a threshold just above the false closures seen would still let an unseen one through)
+    payload["local_map_accept_threshold"] = {
+        kind: fitted[kept]["threshold"] if fitted[kept]["right_accepted"] else float("inf")
+        for kind, fitted in summary["per_kind"].items()}
     payload["local_map_accept_threshold_fitted_on"] = {
         "drives": summary["drives"], "min_inliers": summary["min_inliers"], "accept_rule": kept,
         "per_kind": {kind: {"right": fitted["right"], "false": fitted["false"],
-                            "highest_false": fitted[kept]["highest_false"],
+                            "highest_false": fitted[kept]["highest_false"], "threshold": fitted[kept]["threshold"],
                             "right_accepted": fitted[kept]["right_accepted"]}
                      for kind, fitted in summary["per_kind"].items()},
         "rule": f"per drive kind, the highest false closure's score plus {MARGIN}: every closure KISS-SLAM "
                 "checked on the drives and their planted closures, right or false by the gate's transform "
-                "(benchmarks/slam_gate_calibration.py)"}
+                "(benchmarks/slam_gate_calibration.py); infinite (every closure refused) for a kind where that "
+                "threshold accepts none of the right closures"}
     write_payload(out_path, payload)
     print(f"wrote {out_path} with local_map_accept_threshold {payload['local_map_accept_threshold']}")
 
