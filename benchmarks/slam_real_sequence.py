@@ -15,7 +15,9 @@ scans (scans 0-65 here; it tracks through turns of 29 degrees before them); the 
 The decision model was trained on single scans of the first 85 % of this sequence (docs/REAL_DATA.md: the last
 15 % is the calibration split), so this is a check of the gate on real local maps, not a held-out figure. The
 sequence is small (scan ranges: median 6 m, 95 % within 15 m), so KISS-SLAM runs with its indoor configuration
-(kiss_slam_config("indoor"): 0.25 m voxels) and local maps of ``--local-map-m`` (default 5 m).
+(kiss_slam_config("indoor"): 0.25 m voxels) and local maps of ``--local-map-m`` (default 5 m); the decision gate
+accepts at the checkpoint's local-map threshold of ``--threshold-kind`` (default outdoor: the indoor kind's is
+off, fitted on VLP-16 corridors, and this is a spinning LiDAR).
 """
 
 from __future__ import annotations
@@ -89,6 +91,7 @@ def main(argv=None) -> int:
                         help="BEV inliers from which a proposal is checked (KISS-SLAM's default: 5)")
     parser.add_argument("--gates", nargs="+", default=["stock", "dpcr", "none"])
     parser.add_argument("--max-turn-deg", type=float, default=MAX_TURN_DEG)
+    parser.add_argument("--threshold-kind", default="outdoor", choices=("outdoor", "indoor"))
     args = parser.parse_args(argv)
     from dpcr_ros.checkpoint import default_model_path
     from dpcr_ros.integrations.kiss_slam import kiss_slam_config
@@ -105,7 +108,7 @@ def main(argv=None) -> int:
     model_path = args.model or str(default_model_path("outdoor"))
     rows, runs = [], {}
     for gate_name in args.gates:
-        key = cache_key([prefix.name, gate_name, args.local_map_m, args.min_inliers],
+        key = cache_key([prefix.name, gate_name, args.local_map_m, args.min_inliers, args.threshold_kind],
                         model_path if gate_name == "dpcr" else None)
         stem = out / f"{prefix.name}_{gate_name}_{key}"
         if stem.with_suffix(".json").exists():
@@ -113,7 +116,7 @@ def main(argv=None) -> int:
             run = DriveRun(prefix.name, gate_name, np.load(stem.with_suffix(".npy")), stored["proposals"],
                            stored["odometry_s"])
         else:
-            run = run_drive(prefix, make_gate(gate_name, config, args.model, "indoor"), config, progress=True)
+            run = run_drive(prefix, make_gate(gate_name, config, args.model, args.threshold_kind), config, progress=True)
             _write_atomic(stem.with_suffix(".npy"), lambda name: np.save(open(name, "wb"), run.poses))
             _write_atomic(stem.with_suffix(".json"), lambda name: Path(name).write_text(json.dumps(
                 {"proposals": run.proposals, "odometry_s": run.odometry_s}, indent=1)))
@@ -137,11 +140,11 @@ def main(argv=None) -> int:
         proposals.append(f"| {proposal['reference_id']} -> {proposal['query_id']} | {proposal['inliers']} | "
                          f"{'yes' if proposal['correct'] else 'no'} ({proposal['te_m']:.2f}) | "
                          + " | ".join(verdicts) + " |")
-    planted_key = cache_key([sequence.name, "planted", STRETCH_SCANS], model_path)
+    planted_key = cache_key([sequence.name, "planted", STRETCH_SCANS, args.threshold_kind], model_path)
     planted_path = out / f"{sequence.name}_planted_{planted_key}.json"
     if not planted_path.exists():
         voxel_m = config.loop_closer.detector.density_map_resolution
-        gates = {name: make_gate(name, config, args.model, "indoor") for name in ("stock", "dpcr")}
+        gates = {name: make_gate(name, config, args.model, args.threshold_kind) for name in ("stock", "dpcr")}
         planted = []
         for closure in planted_revisits(sequence, sequence.scans, STRETCH_SCANS, voxel_m):
             row = {"drive": sequence.name, "closure": closure.name}

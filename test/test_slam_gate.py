@@ -91,7 +91,8 @@ def test_the_gate_takes_the_checkpoints_local_map_threshold_for_the_drive_kind(d
 
     stored = read_checkpoint(default_model_path("outdoor"))["local_map_accept_threshold"]
     assert set(stored) == {"outdoor", "indoor"}
-    assert decision_gate.verifier.config.accept_threshold == pytest.approx(stored["outdoor"]) < 1.0
+    assert decision_gate.verifier.config.accept_threshold == pytest.approx(stored["outdoor"])
+    assert stored["outdoor"] < 1.0
     # indoors (corridor local maps) the fitted threshold kept no right closure, so the gate refuses every one
     indoor = DecisionGate.from_scorer(decision_gate.verifier.scorer, "indoor")
     assert indoor.verifier.config.accept_threshold == stored["indoor"] == float("inf")
