@@ -116,7 +116,8 @@ def main(argv=None) -> int:
             run = DriveRun(prefix.name, gate_name, np.load(stem.with_suffix(".npy")), stored["proposals"],
                            stored["odometry_s"])
         else:
-            run = run_drive(prefix, make_gate(gate_name, config, args.model, args.threshold_kind), config, progress=True)
+            gate = make_gate(gate_name, config, args.model, args.threshold_kind)
+            run = run_drive(prefix, gate, config, progress=True)
             _write_atomic(stem.with_suffix(".npy"), lambda name: np.save(open(name, "wb"), run.poses))
             _write_atomic(stem.with_suffix(".json"), lambda name: Path(name).write_text(json.dumps(
                 {"proposals": run.proposals, "odometry_s": run.odometry_s}, indent=1)))
