@@ -83,7 +83,8 @@ def main(argv=None) -> int:
 
     drive = town_drive(args.seed)
     print(f"{drive.name}: KISS-ICP over its first {args.scans} scans\n")
-    print("| variant | path (m) | height error (m) | horizontal error (m) | relative pitch (deg) |\n|---|---|---|---|---|")
+    print("| variant | path (m) | height error (m) | horizontal error (m) | relative pitch (deg) |\n"
+          "|---|---|---|---|---|")
     for label, variant, drop_ground in (("as simulated (HDL-32E)", drive, False),
                                         ("without the ground's points", drive, True),
                                         ("VLP-16 (symmetric fan)", town_drive(args.seed, lidar="vlp16"), False)):

@@ -165,7 +165,9 @@ def main(argv=None) -> int:
     lines = [f"real sequence {sequence.name}: {len(sequence)} scans, {sequence.length_m:.0f} m; KISS-SLAM on scans "
              f"0-{tracked - 1} ({prefix.length_m:.0f} m, before the first turn above {args.max_turn_deg:g} degrees "
              f"between scans), local maps of {args.local_map_m:g} m, proposals checked from {args.min_inliers} BEV "
-             f"inliers; trajectory error against pseudo ground truth", "", table(rows, RPE_DELTA_M), "", "\n".join(proposals), "", planted_table(planted), "",
+             f"inliers; decision gate at the {args.threshold_kind} local-map threshold; trajectory error against "
+             "pseudo ground truth", "", table(rows, RPE_DELTA_M), "", "\n".join(proposals), "",
+             planted_table(planted), "",
              f"planted: {sum(r['right'] for r in planted)} right, {sum(not r['right'] for r in planted)} false; "
              + "; ".join(f"{gate} gate accepts {right_accepted[gate]} right and {false_accepted[gate]} false "
                          "(judged by its own transform)" for gate in ("stock", "dpcr"))]
