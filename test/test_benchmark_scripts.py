@@ -114,3 +114,18 @@ def test_train_step_benchmark_times_each_network_size(tiny_dataset, capsys):
                         "1"]) == 0
     printed = capsys.readouterr().out
     assert "| 8/16 |" in printed and "| 16/32 |" in printed
+
+
+def test_odometry_drift_prints_the_drift_table_and_the_pull_of_consecutive_scans(capsys):
+    pytest.importorskip("kiss_icp", reason="needs the pip extra slam (requirements-dev.txt installs it)")
+    assert _script("odometry_drift").main(["--seed", "20", "--scans", "12", "--pairs", "3"]) == 0
+    printed = capsys.readouterr().out
+    rows = {line.split("|")[1].strip(): line for line in printed.splitlines() if line.startswith("| ")}
+    for label in ("as simulated (HDL-32E)", "without the ground's points", "VLP-16 (symmetric fan)", "forward",
+                  "backward", "same pose"):
+        assert label in rows, printed
+    pitch = {mode: float(rows[mode].split("|")[2]) for mode in ("forward", "backward", "same pose")}
+    # the simulated scans pull the pitch with the motion (docs/MODEL_HISTORY.md, "Why odometry drifts in height"):
+    # forward and backward pairs opposite, two scans from one pose not at all
+    assert pitch["forward"] < -0.02 < 0.02 < pitch["backward"]
+    assert abs(pitch["same pose"]) < 0.02
