@@ -6,7 +6,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import subprocess
 from pathlib import Path
 
 import dpcr_ros
@@ -25,21 +24,22 @@ def file_digest(path: str | os.PathLike) -> str:
 
 
 def code_version() -> str:
-    """dpcr_ros's version and, in a git checkout, the commit of the package (with "+" when it has edits)."""
+    """dpcr_ros's version and a digest of the code a result depends on: the package's Python sources and the
+    benchmark scripts beside this file. A commit that touches only docs, tests or other files keeps cached results;
+    a change to that code (committed or not) recomputes them."""
+    digest = hashlib.sha1()
     package = Path(dpcr_ros.__file__).resolve().parent
-    try:
-        commit = subprocess.run(["git", "-C", str(package), "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(package), "status", "--porcelain", "--", str(package)],
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        commit, dirty = "", ""
-    return f"{dpcr_ros.__version__}" + (f"-{commit}{'+' if dirty else ''}" if commit else "")
+    benchmarks = Path(__file__).resolve().parent
+    for root in (package, benchmarks):
+        for path in sorted(root.rglob("*.py")):
+            digest.update(f"{root.name}/{path.relative_to(root).as_posix()}\n".encode())
+            digest.update(path.read_bytes())
+    return f"{dpcr_ros.__version__}-{digest.hexdigest()[:12]}"
 
 
 def cache_key(configuration, model_path: str | os.PathLike | None = None) -> str:
     """A short key of a result's configuration (anything JSON can write), the model checkpoint's bytes and the code
-    version: cached results are stored under it."""
+    version (code_version): cached results are stored under it."""
     parts = {"configuration": configuration, "code": code_version(),
              "model": file_digest(model_path) if model_path else None}
     return hashlib.sha1(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:10]
