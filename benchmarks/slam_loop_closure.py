@@ -40,16 +40,13 @@ LOCAL_MAP_M = {"outdoor": 50.0, "indoor": 25.0}
 
 
 def make_drive(spec: str):
-    kind, _, seed = spec.partition(":")
-    if kind == "town":
-        from dpcr_ros.data.simulator.drives import town_drive
+    from dpcr_ros.data.local_maps import drive_from_spec
+    from dpcr_ros.errors import DpcrError
 
-        return town_drive(int(seed or 0)), "outdoor"
-    if kind == "corridors":
-        from dpcr_ros.data.simulator.building import corridor_drive
-
-        return corridor_drive(int(seed or 0)), "indoor"
-    raise SystemExit(f"unknown drive {spec!r} (use town:SEED or corridors:SEED)")
+    try:
+        return drive_from_spec(spec)
+    except DpcrError as error:
+        raise SystemExit(str(error)) from error
 
 
 def make_gate(name: str, config, model_path: str | None, kind: str):

@@ -101,3 +101,25 @@ def test_the_gate_takes_the_checkpoints_local_map_threshold_for_the_drive_kind(d
     # an older checkpoint's single threshold serves every kind; none at all leaves the single-scan one
     assert local_map_threshold(SimpleNamespace(metadata={"local_map_accept_threshold": 0.64}), "indoor") == 0.64
     assert local_map_threshold(SimpleNamespace(metadata={}), "outdoor") is None
+
+
+def test_local_map_pairs_are_the_gates_clouds_with_their_ground_truth(tmp_path):
+    from dpcr_ros.data.datasets import load_pairs
+    from dpcr_ros.data.local_maps import local_map_pairs
+    from dpcr_ros.data.datasets.shared import write_pair_folder
+    from dpcr_ros.geometry import transform_errors
+
+    drive = small_block(SEEDS[0])
+    needed = sorted({k for a in drive.look_alikes for k in a["original"] + a["twin"]})
+    rows = local_map_pairs(drive, {k: drive.scan(k) for k in needed}, voxel_m=0.5)
+    assert [entry["false_loop"] for entry, *_ in rows] == [True, True, True, False, False]
+    for entry, source, target, _, _ in rows:
+        overlap = next(iter(entry["overlap_gt"].values()))
+        truth, proposed = np.asarray(entry["T_src_to_tgt"]), np.asarray(entry["proposed_transform"])
+        _, te = transform_errors(proposed, truth)
+        if entry["false_loop"]:  # the twin lies a street away: little overlap at the truth, 60 m off as proposed
+            assert overlap < 0.15 and te > 50.0
+        else:  # a revisit: proposed at its ground truth, and the maps overlap there
+            assert overlap > 0.3 and te < 1e-6
+    pairs = load_pairs(write_pair_folder(tmp_path / "pairs", {"test": True}, rows).parent)
+    assert len(pairs) == 5

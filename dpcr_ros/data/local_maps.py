@@ -1,0 +1,125 @@
+"""KISS-SLAM local maps of simulated drives as registration pairs: the clouds the SLAM gate judges
+(integrations/kiss_slam.py), for training and judging a decision model on them rather than on single scans
+(docs/MODEL_HISTORY.md, "The KISS-SLAM gate with outdoor v2").
+
+Per drive, its planted closures (integrations.slam_evaluation.planted_closures): the twin laid onto every pass
+through the original (false loops: the twin lies 60-100 m away) and the later passes laid onto the first (right
+closures). Each pair is put in the frame the gate puts it in (kiss_slam.meeting_frame: the query map's scan nearest
+to where the maps meet under the proposed transform): source = the reference map, target = the query map in that
+frame, ``T_src_to_tgt`` its ground truth. Written in the shared-samples layout, which ``build_dataset --format
+shared`` and ``evaluate --pairs`` read. Needs the pip extra ``slam`` (kiss-slam's VoxelMap).
+
+    python -m dpcr_ros.data.local_maps --out local_maps --drives town:20 town:21 corridors:20
+
+Each drive is written under ``--out``/drives/ as it finishes and skipped when run again; the pairs of all the
+drives asked for are then gathered into ``--out``/pairs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from dpcr_ros.data.datasets.base import viewpoint_to_dict
+from dpcr_ros.data.datasets.shared import write_pair_folder
+from dpcr_ros.data.overlap import overlap_ratio
+from dpcr_ros.errors import DpcrError
+from dpcr_ros.geometry import invert_transform
+from dpcr_ros.svc import Viewpoint
+
+OVERLAP_M = 0.45  # the LiDAR overlap distance of the derived sets (datasets.shared.manifest_overlap)
+VOXEL_M = {"outdoor": 0.5, "indoor": 0.25}  # KISS-SLAM's local-map voxels (kiss_slam_config)
+
+
+def drive_from_spec(spec: str):
+    """(drive, kind) of ``town:SEED`` (a town block, outdoor) or ``corridors:SEED`` (a building, indoor)."""
+    kind, _, seed = spec.partition(":")
+    if kind == "town":
+        from dpcr_ros.data.simulator.drives import town_drive
+
+        return town_drive(int(seed or 0)), "outdoor"
+    if kind == "corridors":
+        from dpcr_ros.data.simulator.building import corridor_drive
+
+        return corridor_drive(int(seed or 0)), "indoor"
+    raise DpcrError(f"unknown drive {spec!r} (use town:SEED or corridors:SEED)")
+
+
+def local_map_pairs(drive, scans, voxel_m: float) -> list:
+    """The drive's planted closures as (entry, source, target, source info, target info) rows of
+    datasets.shared.write_pair_folder. ``scans``: the drive's scans, or a dict holding those of its look-alikes."""
+    from dpcr_ros.integrations.kiss_slam import _positions, meeting_frame
+    from dpcr_ros.integrations.slam_evaluation import planted_closures
+
+    rows = []
+    for closure in planted_closures(drive, scans, voxel_m, twin_onto_every_pass=True):
+        reference, query = _positions(closure.reference), _positions(closure.query)
+        frame = meeting_frame(reference, query, closure.transform, closure.query_trajectory)
+        to_frame = invert_transform(frame)
+        target = query @ to_frame[:3, :3].T + to_frame[:3, 3]
+        truth = to_frame @ closure.truth
+        name = f"{drive.name}/{closure.name.replace(' ', '_')}"
+        entry = {"name": name, "group": f"local_maps/{drive.name}", "kind": "revisit" if closure.right else "twin",
+                 "false_loop": not closure.right, "T_src_to_tgt": truth.tolist(),
+                 "proposed_transform": (to_frame @ closure.transform).tolist(),
+                 "overlap_gt": {f"{round(OVERLAP_M * 100)}cm": round(overlap_ratio(reference, target, truth,
+                                                                                   OVERLAP_M), 4)},
+                 # a local map is seen from a stretch of path: its viewpoint is only where the gate frames it
+                 "source_viewpoint": viewpoint_to_dict(Viewpoint.spherical()),
+                 "target_viewpoint": viewpoint_to_dict(Viewpoint.spherical())}
+        info = {"dataset": "dpcr_ros.data.local_maps", "drive": drive.name, "voxel_m": voxel_m}
+        rows.append((entry, reference, target, {**info, "map": "reference"}, {**info, "map": "query"}))
+    return rows
+
+
+def _read_folder(folder: Path) -> list:
+    """The rows of a pairs folder written by write_pair_folder, to write them again elsewhere."""
+    manifest = json.loads((folder / "manifest.json").read_text())
+    rows = []
+    for pair in manifest["pairs"]:
+        clouds = [manifest["clouds"][pair[role]] for role in ("src", "tgt")]
+        points = [np.load(folder / cloud["file"], allow_pickle=False) for cloud in clouds]
+        infos = [{k: v for k, v in cloud.items() if k not in ("file", "n_points")} for cloud in clouds]
+        entry = {k: v for k, v in pair.items() if k not in ("src", "tgt")}
+        rows.append((entry, points[0], points[1], infos[0], infos[1]))
+    return rows
+
+
+def build(specs: list, out: str | Path, progress: bool = True) -> Path:
+    """Every drive of ``specs`` written under ``out``/drives (skipped when there), then all their pairs gathered
+    into ``out``/pairs; returns that manifest's path."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    (out / "drives").mkdir(parents=True, exist_ok=True)
+    folders = []
+    for spec in tqdm(specs, desc="local maps", unit="drive", disable=not progress):
+        folder = out / "drives" / spec.replace(":", "_")
+        if not (folder / "manifest.json").is_file():
+            drive, kind = drive_from_spec(spec)
+            needed = {k for look_alike in drive.look_alikes for k in look_alike["original"] + look_alike["twin"]}
+            scans = {k: drive.scan(k) for k in sorted(needed)}
+            write_pair_folder(folder, {"module": "dpcr_ros.data.local_maps", "drive": spec},
+                              local_map_pairs(drive, scans, VOXEL_M[kind]))
+        folders.append(folder)
+    rows = [row for folder in folders for row in _read_folder(folder)]
+    return write_pair_folder(out / "pairs", {"module": "dpcr_ros.data.local_maps", "drives": list(specs)}, rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m dpcr_ros.data.local_maps", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", required=True, help="folder for drives/ (one per drive) and pairs/ (all of them)")
+    parser.add_argument("--drives", nargs="+", required=True, help="town:SEED / corridors:SEED")
+    args = parser.parse_args(argv)
+    path = build(args.drives, args.out)
+    pairs = json.loads(Path(path).read_text())["pairs"]
+    print(f"wrote {path}: {len(pairs)} pairs, {sum(p['false_loop'] for p in pairs)} of them twins (false loops)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
