@@ -113,12 +113,11 @@ def planted_rows(drive, kind: str, model_path, scans) -> list[dict]:
     """Both gates on the drive's planted closures (slam_evaluation.planted_closures: its look-alike laid onto
     every pass through the original, and the real revisits), each judged by the transform the gate returns."""
     from dpcr_ros.integrations.kiss_slam import kiss_slam_config
-    from dpcr_ros.integrations.slam_evaluation import planted_closures
+    from dpcr_ros.integrations.slam_evaluation import look_alike_scans, planted_closures
 
     config = kiss_slam_config(kind, LOCAL_MAP_M[kind])
     if scans is None:  # only the look-alikes' scans are needed
-        needed = sorted({k for a in drive.look_alikes for k in a["original"] + a["twin"]})
-        scans = {k: drive.scan(k) for k in needed}
+        scans = look_alike_scans(drive)
     gates = {name: make_gate(name, config, model_path, kind) for name in ("stock", "dpcr")}
     rows = []
     voxel_m = config.loop_closer.detector.density_map_resolution

@@ -27,7 +27,7 @@ def main(argv=None) -> int:
 
     from dpcr_ros.data.local_maps import VOXEL_M, drive_from_spec
     from dpcr_ros.integrations.kiss_slam import DecisionGate
-    from dpcr_ros.integrations.slam_evaluation import planted_closures
+    from dpcr_ros.integrations.slam_evaluation import look_alike_scans, planted_closures
     from dpcr_ros.scoring import load_decision_model
 
     scorers = {path: load_decision_model(path) for path in args.models}
@@ -36,9 +36,7 @@ def main(argv=None) -> int:
     rows = []
     for spec in args.drives:
         drive, kind = drive_from_spec(spec)
-        needed = sorted({k for a in drive.look_alikes for k in a["original"] + a["twin"]})
-        scans = {k: drive.scan(k) for k in needed}
-        for closure in planted_closures(drive, scans, VOXEL_M[kind], twin_onto_every_pass=True):
+        for closure in planted_closures(drive, look_alike_scans(drive), VOXEL_M[kind], twin_onto_every_pass=True):
             row = {"drive": drive.name, "kind": kind, "closure": closure.name, "right": closure.right}
             for name in scorers:
                 check = gates[(name, kind)].check(closure.reference, closure.query, closure.transform,

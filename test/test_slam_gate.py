@@ -10,7 +10,7 @@ import pytest
 from dpcr_ros.data.simulator.drives import town_drive
 from dpcr_ros.errors import DpcrError
 from dpcr_ros.integrations.kiss_slam import DecisionGate, StockGate, kiss_slam_config, local_map_threshold
-from dpcr_ros.integrations.slam_evaluation import planted_closures, run_drive
+from dpcr_ros.integrations.slam_evaluation import look_alike_scans, planted_closures, run_drive
 
 # the drives: a small block (50 m x 30 m streets, VLP-16; about 480 scans, a minute of KISS-SLAM per gate) of the
 # first seeds, none of them chosen by its result (the gate's thresholds were fitted on other drives: seeds 10-16
@@ -64,9 +64,7 @@ def test_the_decision_gate_refuses_every_planted_twin_street_and_accepts_most_re
     false_scores, right_scores, right_accepted = [], [], 0
     for seed in SEEDS:
         drive = small_block(seed)
-        needed = sorted({k for a in drive.look_alikes for k in a["original"] + a["twin"]})
-        scans = {k: drive.scan(k) for k in needed}
-        planted = planted_closures(drive, scans, twin_onto_every_pass=True)
+        planted = planted_closures(drive, look_alike_scans(drive), twin_onto_every_pass=True)
         assert [p.right for p in planted] == [False, False, False, True, True]
         for closure in planted:
             check = decision_gate.check(closure.reference, closure.query, closure.transform,
@@ -110,8 +108,7 @@ def test_local_map_pairs_are_the_gates_clouds_with_their_ground_truth(tmp_path):
     from dpcr_ros.geometry import transform_errors
 
     drive = small_block(SEEDS[0])
-    needed = sorted({k for a in drive.look_alikes for k in a["original"] + a["twin"]})
-    rows = local_map_pairs(drive, {k: drive.scan(k) for k in needed}, voxel_m=0.5)
+    rows = local_map_pairs(drive, look_alike_scans(drive), voxel_m=0.5)
     assert [entry["false_loop"] for entry, *_ in rows] == [True, True, True, False, False]
     for entry, source, target, _, _ in rows:
         overlap = next(iter(entry["overlap_gt"].values()))

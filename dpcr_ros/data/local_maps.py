@@ -101,10 +101,10 @@ def build(specs: list, out: str | Path, progress: bool = True) -> Path:
         folder = out / "drives" / spec.replace(":", "_")
         if not (folder / "manifest.json").is_file():
             drive, kind = drive_from_spec(spec)
-            needed = {k for look_alike in drive.look_alikes for k in look_alike["original"] + look_alike["twin"]}
-            scans = {k: drive.scan(k) for k in sorted(needed)}
+            from dpcr_ros.integrations.slam_evaluation import look_alike_scans
+
             write_pair_folder(folder, {"module": "dpcr_ros.data.local_maps", "drive": spec},
-                              local_map_pairs(drive, scans, VOXEL_M[kind]))
+                              local_map_pairs(drive, look_alike_scans(drive), VOXEL_M[kind]))
         folders.append(folder)
     rows = [row for folder in folders for row in _read_folder(folder)]
     return write_pair_folder(out / "pairs", {"module": "dpcr_ros.data.local_maps", "drives": list(specs)}, rows)

@@ -176,6 +176,12 @@ def passes(indices) -> list:
     return runs + ([current] if current else [])
 
 
+def look_alike_scans(drive) -> dict:
+    """{scan index: scan} of the scans planted_closures needs: those of the drive's look-alikes and originals."""
+    needed = {k for look_alike in drive.look_alikes for k in look_alike["original"] + look_alike["twin"]}
+    return {k: drive.scan(k) for k in sorted(needed)}
+
+
 def planted_closures(drive, scans, voxel_m: float = 0.5, twin_onto_every_pass: bool = False) -> list:
     """For each look-alike of ``drive``: the twin laid onto the first pass through its original (or onto every
     pass, ``twin_onto_every_pass``), where it would lie if it were the same place (false closures), and every
