@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -39,26 +38,6 @@ STRETCH_SCANS = 16    # scans per planted local map (8 s, about 7 m of path)
 MAX_TURN_DEG = 35.0   # KISS-SLAM runs on the scans before the first turn above this between two scans
 
 
-@dataclass
-class PoolSequence:
-    """A real scan sequence in the shape of a simulated drive (name, poses, scan): what run_drive needs."""
-
-    name: str
-    poses: np.ndarray
-    scans: list
-    look_alikes: list = field(default_factory=list)
-
-    def __len__(self) -> int:
-        return len(self.poses)
-
-    def scan(self, index: int) -> np.ndarray:
-        return self.scans[index]
-
-    @property
-    def length_m(self) -> float:
-        return float(np.linalg.norm(np.diff(self.poses[:, :3, 3], axis=0), axis=1).sum())
-
-
 def trackable_prefix(poses: np.ndarray, max_turn_deg: float) -> int:
     """The number of scans before the first whose rotation from the one before exceeds ``max_turn_deg``."""
     from dpcr_ros.geometry import invert_transform, transform_errors
@@ -68,17 +47,6 @@ def trackable_prefix(poses: np.ndarray, max_turn_deg: float) -> int:
         if turn > max_turn_deg:
             return index
     return len(poses)
-
-
-def load_sequence(pool_root: Path) -> PoolSequence:
-    from dpcr_ros.data.real_pool import load_pool
-
-    scans, _ = load_pool(pool_root, "outdoor")
-    keys = sorted(key for key, scan in scans.items() if scan.source == SOURCE)
-    if not keys:
-        raise SystemExit(f"no {SOURCE} scans under {pool_root}")
-    poses = np.stack([scans[key].world_from_scan for key in keys])
-    return PoolSequence("real_" + SOURCE, poses, [scans[key].points for key in keys])
 
 
 def main(argv=None) -> int:
@@ -99,9 +67,11 @@ def main(argv=None) -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    sequence = load_sequence(Path(args.pool))
+    from dpcr_ros.data.real_pool import load_sequence
+
+    sequence = load_sequence(Path(args.pool), SOURCE)
     tracked = trackable_prefix(sequence.poses, args.max_turn_deg)
-    prefix = PoolSequence(f"{sequence.name}_0-{tracked - 1}", sequence.poses[:tracked], sequence.scans[:tracked])
+    prefix = sequence.head(tracked)
     print(f"{sequence.name}: {len(sequence)} scans, {sequence.length_m:.0f} m; KISS-SLAM on scans 0-{tracked - 1} "
           f"({prefix.length_m:.0f} m)", file=sys.stderr)
     config = kiss_slam_config("indoor", args.local_map_m, inliers_threshold=args.min_inliers)

@@ -9,7 +9,14 @@ to where the maps meet under the proposed transform): source = the reference map
 frame, ``T_src_to_tgt`` its ground truth. Written in the shared-samples layout, which ``build_dataset --format
 shared`` and ``evaluate --pairs`` read. Needs the pip extra ``slam`` (kiss-slam's VoxelMap).
 
-    python -m dpcr_ros.data.local_maps --out local_maps --drives town:20 town:21 corridors:20
+    python -m dpcr_ros.data.local_maps --out local_maps --drives town:20 town:21 corridors:20 \
+        pool:balm_realworld --pool ../shared/data/real_pool
+
+A ``pool:SOURCE`` spec takes a real sequence of the pool (data.real_pool) instead: its revisits
+(slam_evaluation.planted_revisits: stretches of its scans that pass the same place, laid at their pseudo
+ground-truth pose), right closures only, from the scans of its training split (the first 1 - calibration_share of
+the sequence, as data.real_pool splits it). It has no look-alike: its wrong hypotheses are the ones build_dataset
+draws for every pair.
 
 Each drive is written under ``--out``/drives/ as it finishes and skipped when run again; the pairs of all the
 drives asked for are then gathered into ``--out``/pairs.
@@ -33,6 +40,11 @@ from dpcr_ros.svc import Viewpoint
 
 OVERLAP_M = 0.45  # the LiDAR overlap distance of the derived sets (datasets.shared.manifest_overlap)
 VOXEL_M = {"outdoor": 0.5, "indoor": 0.25}  # KISS-SLAM's local-map voxels (kiss_slam_config)
+# a real sequence (pool:SOURCE): the indoor configuration's voxels, as benchmarks/slam_real_sequence.py runs the
+# small real place; five stretch lengths (3-8 s of scans at 2 Hz)
+POOL_VOXEL_M = 0.25
+POOL_STRETCH_SCANS = (6, 8, 10, 12, 16)
+POOL_MAX_PAIRS = 16
 
 
 def drive_from_spec(spec: str):
@@ -52,18 +64,38 @@ def drive_from_spec(spec: str):
 def local_map_pairs(drive, scans, voxel_m: float) -> list:
     """The drive's planted closures as (entry, source, target, source info, target info) rows of
     datasets.shared.write_pair_folder. ``scans``: the drive's scans, or a dict holding those of its look-alikes."""
-    from dpcr_ros.integrations.kiss_slam import _positions, meeting_frame
     from dpcr_ros.integrations.slam_evaluation import planted_closures
 
+    return closure_rows(drive.name, planted_closures(drive, scans, voxel_m, twin_onto_every_pass=True), voxel_m)
+
+
+def pool_pairs(pool_root: str | Path, source: str, voxel_m: float = POOL_VOXEL_M) -> list:
+    """A real sequence's revisits (right closures) as rows of write_pair_folder: stretches of POOL_STRETCH_SCANS
+    scans of its training split that pass the same place, at most POOL_MAX_PAIRS pairs per stretch length."""
+    from dpcr_ros.data.real_pool import PoolRecipe, load_sequence
+    from dpcr_ros.integrations.slam_evaluation import planted_revisits
+
+    sequence = load_sequence(pool_root, source)
+    training = sequence.head(int(round(len(sequence) * (1.0 - PoolRecipe().calibration_share))))
+    closures = [closure for stretch in POOL_STRETCH_SCANS
+                for closure in planted_revisits(training, training.scans, stretch, voxel_m, POOL_MAX_PAIRS)
+                if closure.right]
+    return closure_rows(sequence.name, closures, voxel_m)
+
+
+def closure_rows(drive_name: str, closures, voxel_m: float) -> list:
+    """PlantedClosures (slam_evaluation) as rows of write_pair_folder, each put in the gate's frame."""
+    from dpcr_ros.integrations.kiss_slam import _positions, meeting_frame
+
     rows = []
-    for closure in planted_closures(drive, scans, voxel_m, twin_onto_every_pass=True):
+    for closure in closures:
         reference, query = _positions(closure.reference), _positions(closure.query)
         frame = meeting_frame(reference, query, closure.transform, closure.query_trajectory)
         to_frame = invert_transform(frame)
         target = query @ to_frame[:3, :3].T + to_frame[:3, 3]
         truth = to_frame @ closure.truth
-        name = f"{drive.name}/{closure.name.replace(' ', '_')}"
-        entry = {"name": name, "group": f"local_maps/{drive.name}", "kind": "revisit" if closure.right else "twin",
+        name = f"{drive_name}/{closure.name.replace(' ', '_')}"
+        entry = {"name": name, "group": f"local_maps/{drive_name}", "kind": "revisit" if closure.right else "twin",
                  "false_loop": not closure.right, "T_src_to_tgt": truth.tolist(),
                  "proposed_transform": (to_frame @ closure.transform).tolist(),
                  "overlap_gt": {f"{round(OVERLAP_M * 100)}cm": round(overlap_ratio(reference, target, truth,
@@ -71,7 +103,7 @@ def local_map_pairs(drive, scans, voxel_m: float) -> list:
                  # a local map is seen from a stretch of path: its viewpoint is only where the gate frames it
                  "source_viewpoint": viewpoint_to_dict(Viewpoint.spherical()),
                  "target_viewpoint": viewpoint_to_dict(Viewpoint.spherical())}
-        info = {"dataset": "dpcr_ros.data.local_maps", "drive": drive.name, "voxel_m": voxel_m}
+        info = {"dataset": "dpcr_ros.data.local_maps", "drive": drive_name, "voxel_m": voxel_m}
         rows.append((entry, reference, target, {**info, "map": "reference"}, {**info, "map": "query"}))
     return rows
 
@@ -89,9 +121,9 @@ def _read_folder(folder: Path) -> list:
     return rows
 
 
-def build(specs: list, out: str | Path, progress: bool = True) -> Path:
+def build(specs: list, out: str | Path, progress: bool = True, pool_root: str | Path | None = None) -> Path:
     """Every drive of ``specs`` written under ``out``/drives (skipped when there), then all their pairs gathered
-    into ``out``/pairs; returns that manifest's path."""
+    into ``out``/pairs; returns that manifest's path. ``pool_root``: the real pool that ``pool:SOURCE`` specs read."""
     from tqdm import tqdm
 
     out = Path(out)
@@ -100,22 +132,31 @@ def build(specs: list, out: str | Path, progress: bool = True) -> Path:
     for spec in tqdm(specs, desc="local maps", unit="drive", disable=not progress):
         folder = out / "drives" / spec.replace(":", "_")
         if not (folder / "manifest.json").is_file():
-            drive, kind = drive_from_spec(spec)
-            from dpcr_ros.integrations.slam_evaluation import look_alike_scans
-
             write_pair_folder(folder, {"module": "dpcr_ros.data.local_maps", "drive": spec},
-                              local_map_pairs(drive, look_alike_scans(drive), VOXEL_M[kind]))
+                              _rows_of(spec, pool_root))
         folders.append(folder)
     rows = [row for folder in folders for row in _read_folder(folder)]
     return write_pair_folder(out / "pairs", {"module": "dpcr_ros.data.local_maps", "drives": list(specs)}, rows)
 
 
+def _rows_of(spec: str, pool_root) -> list:
+    if spec.startswith("pool:"):
+        if pool_root is None:
+            raise DpcrError(f"{spec} needs --pool (a real_pool folder, docs/REAL_DATA.md)")
+        return pool_pairs(pool_root, spec.partition(":")[2])
+    from dpcr_ros.integrations.slam_evaluation import look_alike_scans
+
+    drive, kind = drive_from_spec(spec)
+    return local_map_pairs(drive, look_alike_scans(drive), VOXEL_M[kind])
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m dpcr_ros.data.local_maps", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", required=True, help="folder for drives/ (one per drive) and pairs/ (all of them)")
-    parser.add_argument("--drives", nargs="+", required=True, help="town:SEED / corridors:SEED")
+    parser.add_argument("--drives", nargs="+", required=True, help="town:SEED / corridors:SEED / pool:SOURCE")
+    parser.add_argument("--pool", default=None, help="the real_pool folder that pool:SOURCE drives read")
     args = parser.parse_args(argv)
-    path = build(args.drives, args.out)
+    path = build(args.drives, args.out, pool_root=args.pool)
     pairs = json.loads(Path(path).read_text())["pairs"]
     print(f"wrote {path}: {len(pairs)} pairs, {sum(p['false_loop'] for p in pairs)} of them twins (false loops)")
     return 0

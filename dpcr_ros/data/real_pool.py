@@ -204,6 +204,41 @@ class PoolPair:
         return self.kind.startswith("false_loop")
 
 
+@dataclass
+class PoolSequence:
+    """One sequence of the pool in the shape of a simulated drive (name, poses, scan): what KISS-SLAM runs on
+    (integrations.slam_evaluation.run_drive) and what closures are planted from (planted_revisits)."""
+
+    name: str
+    poses: np.ndarray
+    scans: list
+    look_alikes: list = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+    def scan(self, index: int) -> np.ndarray:
+        return self.scans[index]
+
+    def head(self, count: int, name: str | None = None) -> "PoolSequence":
+        """Its first ``count`` scans."""
+        return PoolSequence(name or f"{self.name}_0-{count - 1}", self.poses[:count], self.scans[:count])
+
+    @property
+    def length_m(self) -> float:
+        return float(np.linalg.norm(np.diff(self.poses[:, :3, 3], axis=0), axis=1).sum())
+
+
+def load_sequence(pool_root: str | Path, source: str, kind: str = "outdoor") -> PoolSequence:
+    """The scans of ``source`` (one sequence, e.g. balm_realworld) in key order, posed in its world frame."""
+    scans, _ = load_pool(pool_root, kind)
+    keys = sorted(key for key, scan in scans.items() if scan.source == source)
+    if not keys:
+        raise DatasetError(f"no {source} scans under {pool_root}")
+    poses = np.stack([scans[key].world_from_scan for key in keys])
+    return PoolSequence("real_" + source, poses, [scans[key].points for key in keys])
+
+
 # ---------------------------------------------------------------------------------------------------------------
 def load_pool(pool_root: str | Path, kind: str) -> tuple[dict[str, PoolScan], list[dict]]:
     """The pool's scans of one kind and its declared pairs between them."""
