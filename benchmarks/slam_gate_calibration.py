@@ -1,7 +1,8 @@
 """The decision gate's accept threshold for KISS-SLAM's local maps, from held-out simulated drives.
 
-The shipped outdoor model's stored threshold was set on single LiDAR scans; KISS-SLAM's gate judges local maps
-(many scans fused on 0.5 m voxels), where the scores of right closures sit lower. This scores, with the gate, every
+A checkpoint's accept threshold is set on the merged clouds it was calibrated on (single LiDAR scans for the
+outdoor model; for the gate's own model, local maps built from the ground truth); KISS-SLAM's gate judges the local
+maps KISS-SLAM builds (many scans fused on its voxels, with odometry's drift). This scores, with the gate, every
 closure KISS-SLAM's detector proposed on drives that the SLAM benchmark does not use (their seeds differ), checked
 from ``--min-inliers`` BEV inliers (default 3, under KISS-SLAM's 5, so that MapClosures' look-alike proposals reach
 the gate), and the planted closures of their look-alikes (slam_evaluation.planted_closures: the twin laid onto
@@ -133,14 +134,14 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="slam_calibration")
     parser.add_argument("--drives", nargs="+", default=list(HELD_OUT_DRIVES))
-    parser.add_argument("--model", default=None, help="decision model checkpoint (default: the shipped outdoor)")
+    parser.add_argument("--model", default=None, help="decision model checkpoint (default: the shipped gate model, local_map)")
     parser.add_argument("--min-inliers", type=int, default=MIN_INLIERS,
                         help="BEV inliers from which a proposal is checked (KISS-SLAM's default: 5)")
     parser.add_argument("--write", default=None, help="write a copy of the checkpoint with the fitted threshold")
     args = parser.parse_args(argv)
     from dpcr_ros.checkpoint import default_model_path
 
-    model_path = args.model or str(default_model_path("outdoor"))
+    model_path = args.model or str(default_model_path("local_map"))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []

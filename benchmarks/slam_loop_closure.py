@@ -61,8 +61,8 @@ def make_gate(name: str, config, model_path: str | None, kind: str):
         from dpcr_ros.scoring import load_decision_model
 
         return DecisionGate.from_scorer(load_decision_model(model_path), kind, icp_voxel_m)  # its stored threshold
-    # LiDAR: the outdoor model, also for the corridors (see the model card), at its threshold for the drive's kind
-    return DecisionGate.shipped("outdoor", icp_voxel_m=icp_voxel_m, drive_kind=kind)
+    # the gate's own model (trained on local maps of both kinds), at its threshold for the drive's kind
+    return DecisionGate.shipped(icp_voxel_m=icp_voxel_m, drive_kind=kind)
 
 
 def _write_atomic(path: Path, write) -> None:
@@ -82,7 +82,7 @@ def run_stem(out: Path, drive_name: str, gate_name: str, model_path, kind: str, 
     the local-map length, the code version), so that a changed gate or model is run again, not reprinted."""
     from dpcr_ros.checkpoint import default_model_path
 
-    model = (model_path or default_model_path("outdoor")) if gate_name == "dpcr" else None
+    model = (model_path or default_model_path("local_map")) if gate_name == "dpcr" else None
     key = cache_key([drive_name, gate_name, LOCAL_MAP_M[kind], min_inliers], model)
     return out / f"{drive_name}_{gate_name}_{key}"
 
@@ -227,7 +227,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="slam_results", help="folder for runs, table.md, results.json, plot")
     parser.add_argument("--drives", nargs="+", default=list(DEFAULT_DRIVES), help="town:SEED / corridors:SEED")
     parser.add_argument("--gates", nargs="+", default=list(GATES), choices=GATES)
-    parser.add_argument("--model", default=None, help="decision model checkpoint (default: the shipped outdoor)")
+    parser.add_argument("--model", default=None, help="decision model checkpoint (default: the shipped gate model, local_map)")
     parser.add_argument("--min-inliers", type=int, default=MIN_INLIERS,
                         help="BEV inliers from which a proposal is checked (KISS-SLAM's default: 5)")
     args = parser.parse_args(argv)

@@ -53,7 +53,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="slam_real")
     parser.add_argument("--pool", default=str(SHARED / "real_pool"))
-    parser.add_argument("--model", default=None, help="decision model checkpoint (default: the shipped outdoor)")
+    parser.add_argument("--model", default=None, help="decision model checkpoint (default: the shipped gate model, local_map)")
     parser.add_argument("--local-map-m", type=float, default=5.0)
     parser.add_argument("--min-inliers", type=int, default=3,
                         help="BEV inliers from which a proposal is checked (KISS-SLAM's default: 5)")
@@ -75,7 +75,7 @@ def main(argv=None) -> int:
     print(f"{sequence.name}: {len(sequence)} scans, {sequence.length_m:.0f} m; KISS-SLAM on scans 0-{tracked - 1} "
           f"({prefix.length_m:.0f} m)", file=sys.stderr)
     config = kiss_slam_config("indoor", args.local_map_m, inliers_threshold=args.min_inliers)
-    model_path = args.model or str(default_model_path("outdoor"))
+    model_path = args.model or str(default_model_path("local_map"))
     rows, runs = [], {}
     for gate_name in args.gates:
         key = cache_key([prefix.name, gate_name, args.local_map_m, args.min_inliers, args.threshold_kind],

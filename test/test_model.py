@@ -195,5 +195,8 @@ def test_each_preset_has_its_shipped_model_file():
     assert default_model_path().name == SHIPPED_MODELS["indoor"] == default_model_path("indoor").name
     assert default_model_path("outdoor").name == "decision_kpcnn_outdoor.pt"
     assert default_model_path("outdoor").parent == default_model_path().parent
+    assert default_model_path("local_map").name == "decision_kpcnn_local_map.pt"  # the SLAM gate's
+    for preset in SHIPPED_MODELS:
+        assert default_model_path(preset).is_file(), preset
     with pytest.raises(DpcrError):
         default_model_path("underwater")

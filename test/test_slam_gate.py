@@ -43,7 +43,7 @@ def config():
 
 @pytest.fixture(scope="module")
 def decision_gate():
-    return DecisionGate.shipped("outdoor")
+    return DecisionGate.shipped()  # the gate's own model, trained on local maps
 
 
 def test_kiss_slam_runs_with_the_stock_and_the_decision_gate_and_gives_finite_errors(drive, scans, config,
@@ -87,13 +87,16 @@ def test_the_gate_takes_the_checkpoints_local_map_threshold_for_the_drive_kind(d
 
     from dpcr_ros.checkpoint import default_model_path, read_checkpoint
 
-    stored = read_checkpoint(default_model_path("outdoor"))["local_map_accept_threshold"]
+    stored = read_checkpoint(default_model_path("local_map"))["local_map_accept_threshold"]
     assert set(stored) == {"outdoor", "indoor"}
     assert decision_gate.verifier.config.accept_threshold == pytest.approx(stored["outdoor"])
     assert stored["outdoor"] < 1.0
-    # indoors (corridor local maps) the fitted threshold kept no right closure, so the gate refuses every one
     indoor = DecisionGate.from_scorer(decision_gate.verifier.scorer, "indoor")
-    assert indoor.verifier.config.accept_threshold == stored["indoor"] == float("inf")
+    assert indoor.verifier.config.accept_threshold == pytest.approx(stored["indoor"])
+    # the outdoor model's checkpoint keeps its own: none indoors (infinite: that kind's fitted threshold kept no
+    # right closure there, so a gate with it refuses every corridor closure)
+    outdoor_model = read_checkpoint(default_model_path("outdoor"))["local_map_accept_threshold"]
+    assert outdoor_model["indoor"] == float("inf")
     with pytest.raises(DpcrError, match="no local-map threshold for 'parking'"):
         local_map_threshold(decision_gate.verifier.scorer, "parking")
     # an older checkpoint's single threshold serves every kind; none at all leaves the single-scan one
@@ -120,3 +123,24 @@ def test_local_map_pairs_are_the_gates_clouds_with_their_ground_truth(tmp_path):
             assert overlap > 0.3 and te < 1e-6
     pairs = load_pairs(write_pair_folder(tmp_path / "pairs", {"test": True}, rows).parent)
     assert len(pairs) == 5
+
+
+def test_a_real_sequences_revisits_are_right_local_map_pairs_of_its_training_scans(shared_data):
+    from dpcr_ros.data.local_maps import pool_pairs
+    from dpcr_ros.data.real_pool import load_sequence
+
+    root = shared_data / "real_pool"
+    if not (root / "manifest.json").is_file():
+        pytest.skip("no real_pool beside the checkout")
+    training = len(load_sequence(root, "balm_realworld", split="train"))
+    assert training < len(load_sequence(root, "balm_realworld"))  # its calibration scans are left out
+    rows = pool_pairs(root, "balm_realworld", stretches=(16,))
+    assert len(rows) >= 3
+    for entry, source, target, _, _ in rows:
+        assert not entry["false_loop"]
+        # the pseudo ground truth puts the two stretches onto each other: most of the reference map meets the query
+        assert next(iter(entry["overlap_gt"].values())) > 0.5
+        np.testing.assert_allclose(entry["proposed_transform"], entry["T_src_to_tgt"], atol=1e-9)
+        last_scan = int(entry["name"].rsplit("-", 1)[1])
+        assert last_scan < training
+        assert len(source) > 1000 and len(target) > 1000

@@ -14,8 +14,8 @@ shared`` and ``evaluate --pairs`` read. Needs the pip extra ``slam`` (kiss-slam'
 
 A ``pool:SOURCE`` spec takes a real sequence of the pool (data.real_pool) instead: its revisits
 (slam_evaluation.planted_revisits: stretches of its scans that pass the same place, laid at their pseudo
-ground-truth pose), right closures only, from the scans of its training split (the first 1 - calibration_share of
-the sequence, as data.real_pool splits it). It has no look-alike: its wrong hypotheses are the ones build_dataset
+ground-truth pose), right closures only, from the scans of its training split (data.real_pool.split_of_scans:
+the sequence's first 85 %). It has no look-alike: its wrong hypotheses are the ones build_dataset
 draws for every pair.
 
 Each drive is written under ``--out``/drives/ as it finishes and skipped when run again; the pairs of all the
@@ -69,18 +69,18 @@ def local_map_pairs(drive, scans, voxel_m: float) -> list:
     return closure_rows(drive.name, planted_closures(drive, scans, voxel_m, twin_onto_every_pass=True), voxel_m)
 
 
-def pool_pairs(pool_root: str | Path, source: str, voxel_m: float = POOL_VOXEL_M) -> list:
-    """A real sequence's revisits (right closures) as rows of write_pair_folder: stretches of POOL_STRETCH_SCANS
-    scans of its training split that pass the same place, at most POOL_MAX_PAIRS pairs per stretch length."""
-    from dpcr_ros.data.real_pool import PoolRecipe, load_sequence
+def pool_pairs(pool_root: str | Path, source: str, voxel_m: float = POOL_VOXEL_M,
+               stretches: tuple = POOL_STRETCH_SCANS) -> list:
+    """A real sequence's revisits (right closures) as rows of write_pair_folder: stretches of ``stretches`` scans
+    of its training split that pass the same place, at most POOL_MAX_PAIRS pairs per stretch length."""
+    from dpcr_ros.data.real_pool import load_sequence
     from dpcr_ros.integrations.slam_evaluation import planted_revisits
 
-    sequence = load_sequence(pool_root, source)
-    training = sequence.head(int(round(len(sequence) * (1.0 - PoolRecipe().calibration_share))))
-    closures = [closure for stretch in POOL_STRETCH_SCANS
+    training = load_sequence(pool_root, source, split="train")
+    closures = [closure for stretch in stretches
                 for closure in planted_revisits(training, training.scans, stretch, voxel_m, POOL_MAX_PAIRS)
                 if closure.right]
-    return closure_rows(sequence.name, closures, voxel_m)
+    return closure_rows(training.name, closures, voxel_m)
 
 
 def closure_rows(drive_name: str, closures, voxel_m: float) -> list:

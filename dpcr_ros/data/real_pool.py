@@ -229,12 +229,16 @@ class PoolSequence:
         return float(np.linalg.norm(np.diff(self.poses[:, :3, 3], axis=0), axis=1).sum())
 
 
-def load_sequence(pool_root: str | Path, source: str, kind: str = "outdoor") -> PoolSequence:
-    """The scans of ``source`` (one sequence, e.g. balm_realworld) in key order, posed in its world frame."""
+def load_sequence(pool_root: str | Path, source: str, kind: str = "outdoor", split: str | None = None) -> PoolSequence:
+    """The scans of ``source`` (one sequence, e.g. balm_realworld) in key order, posed in its world frame; with
+    ``split`` (train, calibration, held_out), only its scans of that split (split_of_scans, the default recipe)."""
     scans, _ = load_pool(pool_root, kind)
     keys = sorted(key for key, scan in scans.items() if scan.source == source)
+    if split is not None:
+        split_of = split_of_scans(scans, PoolRecipe(kind=kind))
+        keys = [key for key in keys if split_of[key] == split]
     if not keys:
-        raise DatasetError(f"no {source} scans under {pool_root}")
+        raise DatasetError(f"no {source} scans{f' of the {split} split' if split else ''} under {pool_root}")
     poses = np.stack([scans[key].world_from_scan for key in keys])
     return PoolSequence("real_" + source, poses, [scans[key].points for key in keys])
 

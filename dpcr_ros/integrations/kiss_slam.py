@@ -169,10 +169,11 @@ class DecisionGate:
         return cls(scorer, icp_voxel_m=icp_voxel_m, accept_threshold=accept_threshold, accept_on=accept_on)
 
     @classmethod
-    def shipped(cls, preset: str = "outdoor", icp_voxel_m: float = 0.5, accept_threshold: float | None = None,
+    def shipped(cls, preset: str = "local_map", icp_voxel_m: float = 0.5, accept_threshold: float | None = None,
                 accept_on: str = "selection_and_published", drive_kind: str = "outdoor") -> "DecisionGate":
-        """The gate with the shipped decision model of ``preset`` (from_scorer): on ``drive_kind``'s local maps
-        (kiss_slam_config's kind: outdoor, indoor) at the checkpoint's threshold for them."""
+        """The gate with a shipped decision model (from_scorer): by default the gate's own, trained on local maps
+        (checkpoint.SHIPPED_MODELS["local_map"]); on ``drive_kind``'s local maps (kiss_slam_config's kind: outdoor,
+        indoor) at the checkpoint's threshold for them."""
         from dpcr_ros.checkpoint import default_model_path
         from dpcr_ros.scoring import load_decision_model
 
