@@ -49,7 +49,7 @@ def make_drive(spec: str):
         raise SystemExit(str(error)) from error
 
 
-def make_gate(name: str, config, model_path: str | None, kind: str):
+def make_gate(name: str, config, model_path: str | None, kind: str, weight: str = "confidence"):
     from dpcr_ros.integrations.kiss_slam import DecisionGate, NoClosureGate, StockGate
 
     if name == "stock":
@@ -60,9 +60,10 @@ def make_gate(name: str, config, model_path: str | None, kind: str):
     if model_path:
         from dpcr_ros.scoring import load_decision_model
 
-        return DecisionGate.from_scorer(load_decision_model(model_path), kind, icp_voxel_m)  # its stored threshold
+        return DecisionGate.from_scorer(load_decision_model(model_path), kind, icp_voxel_m,  # its stored threshold
+                                        weight=weight)
     # the gate's own model (trained on local maps of both kinds), at its threshold for the drive's kind
-    return DecisionGate.shipped(icp_voxel_m=icp_voxel_m, drive_kind=kind)
+    return DecisionGate.shipped(icp_voxel_m=icp_voxel_m, drive_kind=kind, weight=weight)
 
 
 def _write_atomic(path: Path, write) -> None:
@@ -77,31 +78,37 @@ def _write_atomic(path: Path, write) -> None:
             os.remove(temporary)
 
 
-def run_stem(out: Path, drive_name: str, gate_name: str, model_path, kind: str, min_inliers: int) -> Path:
+def run_stem(out: Path, drive_name: str, gate_name: str, model_path, kind: str, min_inliers: int,
+             weight: str = "confidence") -> Path:
     """Where a (drive, gate) run is saved: named by a key of everything it depends on (the gate, the model's bytes,
-    the local-map length, the code version), so that a changed gate or model is run again, not reprinted."""
+    the local-map length, the decision gate's closure weight, the code version), so that a changed gate or model is
+    run again, not reprinted."""
     from dpcr_ros.checkpoint import default_model_path
 
     model = (model_path or default_model_path("local_map")) if gate_name == "dpcr" else None
-    key = cache_key([drive_name, gate_name, LOCAL_MAP_M[kind], min_inliers], model)
+    configuration = [drive_name, gate_name, LOCAL_MAP_M[kind], min_inliers]
+    if gate_name == "dpcr" and weight != "confidence":
+        configuration.append(weight)
+    key = cache_key(configuration, model)
     return out / f"{drive_name}_{gate_name}_{key}"
 
 
-def run_or_load(out: Path, drive, kind: str, gate_name: str, model_path, scans, min_inliers: int) -> dict:
+def run_or_load(out: Path, drive, kind: str, gate_name: str, model_path, scans, min_inliers: int,
+                weight: str = "confidence") -> dict:
     """The saved run of (drive, gate) under ``out``, or a new run saved there."""
     from dpcr_ros.integrations.kiss_slam import kiss_slam_config
     from dpcr_ros.integrations.slam_evaluation import run_drive
 
     from dpcr_ros.integrations.slam_evaluation import DriveRun
 
-    stem = run_stem(out, drive.name, gate_name, model_path, kind, min_inliers)
+    stem = run_stem(out, drive.name, gate_name, model_path, kind, min_inliers, weight)
     if stem.with_suffix(".json").exists() and stem.with_suffix(".npy").exists():
         stored = json.loads(stem.with_suffix(".json").read_text())
         run = DriveRun(drive.name, gate_name, np.load(stem.with_suffix(".npy")), stored["proposals"],
                        stored["figures"]["odometry_s"])
         return {"poses": run.poses, "figures": run.figures(drive.poses), "proposals": run.proposals}
     config = kiss_slam_config(kind, LOCAL_MAP_M[kind], inliers_threshold=min_inliers)
-    run = run_drive(drive, make_gate(gate_name, config, model_path, kind), config, scans, progress=True)
+    run = run_drive(drive, make_gate(gate_name, config, model_path, kind, weight), config, scans, progress=True)
     figures = run.figures(drive.poses)
     record = {"figures": figures, "proposals": run.proposals}
     _write_atomic(stem.with_suffix(".npy"), lambda name: np.save(open(name, "wb"), run.poses))
@@ -230,6 +237,8 @@ def main(argv=None) -> int:
     parser.add_argument("--model", default=None, help="decision model checkpoint (default: the shipped gate model, local_map)")
     parser.add_argument("--min-inliers", type=int, default=MIN_INLIERS,
                         help="BEV inliers from which a proposal is checked (KISS-SLAM's default: 5)")
+    parser.add_argument("--weight", default="confidence", choices=("confidence", "kiss_slam"),
+                        help="an accepted decision closure's weight in the pose graph (DecisionGate's weight)")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -242,12 +251,12 @@ def main(argv=None) -> int:
         scans = None
         runs[drive.name] = {}
         for gate in args.gates:
-            stem = run_stem(out, drive.name, gate, args.model, kind, args.min_inliers)
+            stem = run_stem(out, drive.name, gate, args.model, kind, args.min_inliers, args.weight)
             if scans is None and not stem.with_suffix(".json").exists():
                 from tqdm import tqdm
 
                 scans = [drive.scan(k).astype(np.float32) for k in tqdm(range(len(drive)), desc="scanning")]
-            record = run_or_load(out, drive, kind, gate, args.model, scans, args.min_inliers)
+            record = run_or_load(out, drive, kind, gate, args.model, scans, args.min_inliers, args.weight)
             runs[drive.name][gate] = record
             rows.append(record["figures"])
         key = run_stem(out, drive.name, "dpcr", args.model, kind, args.min_inliers).name.rsplit("_", 1)[-1]

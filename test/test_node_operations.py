@@ -226,7 +226,8 @@ def test_a_flood_of_refused_pairs_is_a_few_log_lines_with_counts_and_every_one_i
     finally:
         output = remote.close()
     assert all(values(s)["refusal_kind"] == "stale_stamp" for s in remote.probe.verification_statuses())
-    logged = re.findall(r"refused: stale stamp.*?(?:\[(\d+) more like this)?$", output, flags=re.M)
+    # a line that names what it held back ends "[N more like this in the last 5 s, not logged]"
+    logged = re.findall(r"refused: stale stamp.*?(?:\[(\d+) more like this[^\]]*\])?$", output, flags=re.M)
     summarised = [int(n) for n in re.findall(r"(\d+) more stale stamp warnings in the last", output)]
     assert 1 <= len(logged) <= 2 + flood_s / 5.0, output[-3000:]  # one line per throttle period at most
     # every refusal is either a log line or counted in one

@@ -134,7 +134,7 @@ def test_a_real_sequences_revisits_are_right_local_map_pairs_of_its_training_sca
         pytest.skip("no real_pool beside the checkout")
     training = len(load_sequence(root, "balm_realworld", split="train"))
     assert training < len(load_sequence(root, "balm_realworld"))  # its calibration scans are left out
-    rows = pool_pairs(root, "balm_realworld", stretches=(16,))
+    rows = pool_pairs(root, "balm_realworld", stretches=(10,))
     assert len(rows) >= 3
     for entry, source, target, _, _ in rows:
         assert not entry["false_loop"]
@@ -144,3 +144,16 @@ def test_a_real_sequences_revisits_are_right_local_map_pairs_of_its_training_sca
         last_scan = int(entry["name"].rsplit("-", 1)[1])
         assert last_scan < training
         assert len(source) > 1000 and len(target) > 1000
+
+
+def test_an_accepted_closure_enters_the_graph_weighted_by_confidence_or_as_kiss_slam_weighs_its_own(decision_gate):
+    drive = small_block(SEEDS[0])
+    revisit = [p for p in planted_closures(drive, look_alike_scans(drive)) if p.right][0]
+    for weight in ("confidence", "kiss_slam"):
+        gate = DecisionGate.from_scorer(decision_gate.verifier.scorer, "outdoor", weight=weight)
+        check = gate.check(revisit.reference, revisit.query, revisit.transform, revisit.query_trajectory)
+        assert 0.0 < check.score <= 1.0  # a right revisit: the model is not sure it is wrong
+        expected = check.score if weight == "confidence" else 1.0
+        np.testing.assert_allclose(check.information, expected * np.eye(6))
+    with pytest.raises(DpcrError, match="unknown closure weight"):
+        DecisionGate.from_scorer(decision_gate.verifier.scorer, "outdoor", weight="huge")

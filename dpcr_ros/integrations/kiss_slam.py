@@ -13,7 +13,8 @@ with an identity information matrix.
   MapClosures' candidate transform; its published transform and an information matrix p I (p = the calibrated
   confidence, so covariance I / p) go into the pose graph. KISS-SLAM weighs every factor, odometry too, with an
   identity information matrix, so the verdict's metric covariance (covariance.py) would not be on the graph's
-  scale; the gate keeps KISS-SLAM's identity and divides it by the confidence, as covariance.py does;
+  scale; the gate keeps KISS-SLAM's identity and divides it by the confidence, as covariance.py does
+  (``weight="kiss_slam"``: KISS-SLAM's identity as it is);
 * ``NoClosureGate``: every proposal refused (odometry only, for comparison).
 
 Everything else (odometry, local maps, the detector, the pose-graph optimiser, the final per-scan optimisation)
@@ -41,6 +42,9 @@ except ImportError as error:  # an optional extra: say how to get it
 
 MEETING_DISTANCE_M = 1.0  # source-map points this close to the target map count as where the two maps meet
 ACCEPT_RULES = ("selection_and_published", "published")
+# an accepted closure's weight in the pose graph: "confidence", information p I (p the calibrated confidence);
+# "kiss_slam", KISS-SLAM's own I (the weight its odometry factors and its stock check's closures have)
+CLOSURE_WEIGHTS = ("confidence", "kiss_slam")
 
 
 def kiss_slam_config(kind: str = "outdoor", local_map_m: float | None = None,
@@ -140,7 +144,7 @@ class DecisionGate:
     name = "dpcr"
 
     def __init__(self, scorer, verifier_config=None, icp_voxel_m: float = 0.5, accept_threshold: float | None = None,
-                 accept_on: str = "selection_and_published"):
+                 accept_on: str = "selection_and_published", weight: str = "confidence"):
         from dpcr_ros.pipeline import Verifier, VerifierConfig
         from dpcr_ros.scorers.stack_gates import KissSlamOverlapScorer
 
@@ -153,7 +157,10 @@ class DecisionGate:
             config = dataclasses.replace(config, accept_threshold=float(stored))
         if accept_on not in ACCEPT_RULES:
             raise DpcrError(f"unknown accept rule {accept_on!r} (use one of {ACCEPT_RULES})")
+        if weight not in CLOSURE_WEIGHTS:
+            raise DpcrError(f"unknown closure weight {weight!r} (use one of {CLOSURE_WEIGHTS})")
         self.accept_on = accept_on
+        self.weight = weight
         config = dataclasses.replace(config, refinement=dataclasses.replace(
             config.refinement, require_svc=False, lifts_accept=accept_on == "published"))
         self.verifier = Verifier(config, scorer)
@@ -161,16 +168,18 @@ class DecisionGate:
     @classmethod
     def from_scorer(cls, scorer, drive_kind: str = "outdoor", icp_voxel_m: float = 0.5,
                     accept_threshold: float | None = None,
-                    accept_on: str = "selection_and_published") -> "DecisionGate":
+                    accept_on: str = "selection_and_published", weight: str = "confidence") -> "DecisionGate":
         """The gate with a decision scorer (scoring.load_decision_model), accepting at ``accept_threshold``
         (default: local_map_threshold(scorer, drive_kind), the checkpoint's threshold on KISS-SLAM's local maps)."""
         if accept_threshold is None:
             accept_threshold = local_map_threshold(scorer, drive_kind)
-        return cls(scorer, icp_voxel_m=icp_voxel_m, accept_threshold=accept_threshold, accept_on=accept_on)
+        return cls(scorer, icp_voxel_m=icp_voxel_m, accept_threshold=accept_threshold, accept_on=accept_on,
+                   weight=weight)
 
     @classmethod
     def shipped(cls, preset: str = "local_map", icp_voxel_m: float = 0.5, accept_threshold: float | None = None,
-                accept_on: str = "selection_and_published", drive_kind: str = "outdoor") -> "DecisionGate":
+                accept_on: str = "selection_and_published", drive_kind: str = "outdoor",
+                weight: str = "confidence") -> "DecisionGate":
         """The gate with a shipped decision model (from_scorer): by default the gate's own, trained on local maps
         (checkpoint.SHIPPED_MODELS["local_map"]); on ``drive_kind``'s local maps (kiss_slam_config's kind: outdoor,
         indoor) at the checkpoint's threshold for them."""
@@ -178,7 +187,7 @@ class DecisionGate:
         from dpcr_ros.scoring import load_decision_model
 
         return cls.from_scorer(load_decision_model(default_model_path(preset)), drive_kind, icp_voxel_m,
-                               accept_threshold, accept_on)
+                               accept_threshold, accept_on, weight)
 
     def check(self, reference, query, initial_guess: np.ndarray, query_trajectory) -> ClosureCheck:
         started = time.perf_counter()
@@ -196,7 +205,8 @@ class DecisionGate:
         # the published one's alone (RefinementConfig.lifts_accept)
         score = verdict.score if self.accept_on == "published" else min(verdict.score, verdict.selection.score)
         confidence = float(np.clip(np.nan_to_num(score, nan=0.0), 0.0, 1.0))
-        return ClosureCheck(bool(verdict.accepted), np.asarray(transform, float), confidence * np.eye(6),
+        information = confidence * np.eye(6) if self.weight == "confidence" else np.eye(6)
+        return ClosureCheck(bool(verdict.accepted), np.asarray(transform, float), information,
                             confidence, time.perf_counter() - started,
                             {"selection": float(verdict.selection.score), "published": float(verdict.score)})
 
