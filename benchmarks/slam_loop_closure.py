@@ -49,7 +49,7 @@ def make_drive(spec: str):
         raise SystemExit(str(error)) from error
 
 
-def make_gate(name: str, config, model_path: str | None, kind: str, weight: str = "confidence"):
+def make_gate(name: str, config, model_path: str | None, kind: str, weight: str = "kiss_slam"):
     from dpcr_ros.integrations.kiss_slam import DecisionGate, NoClosureGate, StockGate
 
     if name == "stock":
@@ -79,7 +79,7 @@ def _write_atomic(path: Path, write) -> None:
 
 
 def run_stem(out: Path, drive_name: str, gate_name: str, model_path, kind: str, min_inliers: int,
-             weight: str = "confidence") -> Path:
+             weight: str = "kiss_slam") -> Path:
     """Where a (drive, gate) run is saved: named by a key of everything it depends on (the gate, the model's bytes,
     the local-map length, the decision gate's closure weight, the code version), so that a changed gate or model is
     run again, not reprinted."""
@@ -87,14 +87,14 @@ def run_stem(out: Path, drive_name: str, gate_name: str, model_path, kind: str, 
 
     model = (model_path or default_model_path("local_map")) if gate_name == "dpcr" else None
     configuration = [drive_name, gate_name, LOCAL_MAP_M[kind], min_inliers]
-    if gate_name == "dpcr" and weight != "confidence":
+    if gate_name == "dpcr" and weight != "kiss_slam":
         configuration.append(weight)
     key = cache_key(configuration, model)
     return out / f"{drive_name}_{gate_name}_{key}"
 
 
 def run_or_load(out: Path, drive, kind: str, gate_name: str, model_path, scans, min_inliers: int,
-                weight: str = "confidence") -> dict:
+                weight: str = "kiss_slam") -> dict:
     """The saved run of (drive, gate) under ``out``, or a new run saved there."""
     from dpcr_ros.integrations.kiss_slam import kiss_slam_config
     from dpcr_ros.integrations.slam_evaluation import run_drive
@@ -237,7 +237,7 @@ def main(argv=None) -> int:
     parser.add_argument("--model", default=None, help="decision model checkpoint (default: the shipped gate model, local_map)")
     parser.add_argument("--min-inliers", type=int, default=MIN_INLIERS,
                         help="BEV inliers from which a proposal is checked (KISS-SLAM's default: 5)")
-    parser.add_argument("--weight", default="confidence", choices=("confidence", "kiss_slam"),
+    parser.add_argument("--weight", default="kiss_slam", choices=("kiss_slam", "confidence"),
                         help="an accepted decision closure's weight in the pose graph (DecisionGate's weight)")
     args = parser.parse_args(argv)
     out = Path(args.out)

@@ -10,11 +10,10 @@ with an identity information matrix.
 
 * ``StockGate``: KISS-SLAM's own ``validate_closure``, called as it is (the stock system);
 * ``DecisionGate``: dpcr_ros's verdict (the library's Verifier with the decision model) on the two local maps and
-  MapClosures' candidate transform; its published transform and an information matrix p I (p = the calibrated
-  confidence, so covariance I / p) go into the pose graph. KISS-SLAM weighs every factor, odometry too, with an
-  identity information matrix, so the verdict's metric covariance (covariance.py) would not be on the graph's
-  scale; the gate keeps KISS-SLAM's identity and divides it by the confidence, as covariance.py does
-  (``weight="kiss_slam"``: KISS-SLAM's identity as it is);
+  MapClosures' candidate transform; its published transform goes into the pose graph with KISS-SLAM's own
+  identity information matrix (``weight="kiss_slam"``: KISS-SLAM weighs every factor, odometry too, with I, so
+  the verdict's metric covariance, covariance.py, would not be on the graph's scale), or with p I
+  (``weight="confidence"``, p = the calibrated confidence, covariance I / p as covariance.py divides it);
 * ``NoClosureGate``: every proposal refused (odometry only, for comparison).
 
 Everything else (odometry, local maps, the detector, the pose-graph optimiser, the final per-scan optimisation)
@@ -42,9 +41,10 @@ except ImportError as error:  # an optional extra: say how to get it
 
 MEETING_DISTANCE_M = 1.0  # source-map points this close to the target map count as where the two maps meet
 ACCEPT_RULES = ("selection_and_published", "published")
-# an accepted closure's weight in the pose graph: "confidence", information p I (p the calibrated confidence);
-# "kiss_slam", KISS-SLAM's own I (the weight its odometry factors and its stock check's closures have)
-CLOSURE_WEIGHTS = ("confidence", "kiss_slam")
+# an accepted closure's weight in the pose graph: "kiss_slam" (the default), KISS-SLAM's own I (the weight its
+# odometry factors and its stock check's closures have); "confidence", information p I (p the calibrated
+# confidence: a closure accepted at p = 0.03 barely pulls the graph; docs/MODEL_HISTORY.md, local-map v1)
+CLOSURE_WEIGHTS = ("kiss_slam", "confidence")
 
 
 def kiss_slam_config(kind: str = "outdoor", local_map_m: float | None = None,
@@ -144,7 +144,7 @@ class DecisionGate:
     name = "dpcr"
 
     def __init__(self, scorer, verifier_config=None, icp_voxel_m: float = 0.5, accept_threshold: float | None = None,
-                 accept_on: str = "selection_and_published", weight: str = "confidence"):
+                 accept_on: str = "selection_and_published", weight: str = "kiss_slam"):
         from dpcr_ros.pipeline import Verifier, VerifierConfig
         from dpcr_ros.scorers.stack_gates import KissSlamOverlapScorer
 
@@ -168,7 +168,7 @@ class DecisionGate:
     @classmethod
     def from_scorer(cls, scorer, drive_kind: str = "outdoor", icp_voxel_m: float = 0.5,
                     accept_threshold: float | None = None,
-                    accept_on: str = "selection_and_published", weight: str = "confidence") -> "DecisionGate":
+                    accept_on: str = "selection_and_published", weight: str = "kiss_slam") -> "DecisionGate":
         """The gate with a decision scorer (scoring.load_decision_model), accepting at ``accept_threshold``
         (default: local_map_threshold(scorer, drive_kind), the checkpoint's threshold on KISS-SLAM's local maps)."""
         if accept_threshold is None:
@@ -179,7 +179,7 @@ class DecisionGate:
     @classmethod
     def shipped(cls, preset: str = "local_map", icp_voxel_m: float = 0.5, accept_threshold: float | None = None,
                 accept_on: str = "selection_and_published", drive_kind: str = "outdoor",
-                weight: str = "confidence") -> "DecisionGate":
+                weight: str = "kiss_slam") -> "DecisionGate":
         """The gate with a shipped decision model (from_scorer): by default the gate's own, trained on local maps
         (checkpoint.SHIPPED_MODELS["local_map"]); on ``drive_kind``'s local maps (kiss_slam_config's kind: outdoor,
         indoor) at the checkpoint's threshold for them."""
