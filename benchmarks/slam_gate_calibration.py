@@ -134,7 +134,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="slam_calibration")
     parser.add_argument("--drives", nargs="+", default=list(HELD_OUT_DRIVES))
-    parser.add_argument("--model", default=None, help="decision model checkpoint (default: the shipped gate model, local_map)")
+    parser.add_argument("--model", default=None,
+                        help="decision model checkpoint (default: the shipped gate model, local_map)")
     parser.add_argument("--min-inliers", type=int, default=MIN_INLIERS,
                         help="BEV inliers from which a proposal is checked (KISS-SLAM's default: 5)")
     parser.add_argument("--write", default=None, help="write a copy of the checkpoint with the fitted threshold")

@@ -86,9 +86,7 @@ def run_stem(out: Path, drive_name: str, gate_name: str, model_path, kind: str, 
     from dpcr_ros.checkpoint import default_model_path
 
     model = (model_path or default_model_path("local_map")) if gate_name == "dpcr" else None
-    configuration = [drive_name, gate_name, LOCAL_MAP_M[kind], min_inliers]
-    if gate_name == "dpcr" and weight != "kiss_slam":
-        configuration.append(weight)
+    configuration = [drive_name, gate_name, LOCAL_MAP_M[kind], min_inliers] + ([weight] if gate_name == "dpcr" else [])
     key = cache_key(configuration, model)
     return out / f"{drive_name}_{gate_name}_{key}"
 
@@ -234,10 +232,13 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="slam_results", help="folder for runs, table.md, results.json, plot")
     parser.add_argument("--drives", nargs="+", default=list(DEFAULT_DRIVES), help="town:SEED / corridors:SEED")
     parser.add_argument("--gates", nargs="+", default=list(GATES), choices=GATES)
-    parser.add_argument("--model", default=None, help="decision model checkpoint (default: the shipped gate model, local_map)")
+    parser.add_argument("--model", default=None,
+                        help="decision model checkpoint (default: the shipped gate model, local_map)")
     parser.add_argument("--min-inliers", type=int, default=MIN_INLIERS,
                         help="BEV inliers from which a proposal is checked (KISS-SLAM's default: 5)")
-    parser.add_argument("--weight", default="kiss_slam", choices=("kiss_slam", "confidence"),
+    from dpcr_ros.integrations.kiss_slam import CLOSURE_WEIGHTS
+
+    parser.add_argument("--weight", default=CLOSURE_WEIGHTS[0], choices=CLOSURE_WEIGHTS,
                         help="an accepted decision closure's weight in the pose graph (DecisionGate's weight)")
     args = parser.parse_args(argv)
     out = Path(args.out)

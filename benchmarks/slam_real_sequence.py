@@ -53,7 +53,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="slam_real")
     parser.add_argument("--pool", default=str(SHARED / "real_pool"))
-    parser.add_argument("--model", default=None, help="decision model checkpoint (default: the shipped gate model, local_map)")
+    parser.add_argument("--model", default=None,
+                        help="decision model checkpoint (default: the shipped gate model, local_map)")
     parser.add_argument("--local-map-m", type=float, default=5.0)
     parser.add_argument("--min-inliers", type=int, default=3,
                         help="BEV inliers from which a proposal is checked (KISS-SLAM's default: 5)")

@@ -42,7 +42,7 @@ OVERLAP_M = 0.45  # the LiDAR overlap distance of the derived sets (datasets.sha
 VOXEL_M = {"outdoor": 0.5, "indoor": 0.25}  # KISS-SLAM's local-map voxels (kiss_slam_config)
 # a real sequence (pool:SOURCE): the indoor configuration's voxels, as benchmarks/slam_real_sequence.py runs the
 # small real place; five stretch lengths (3-8 s of scans at 2 Hz)
-POOL_VOXEL_M = 0.25
+POOL_VOXEL_M = VOXEL_M["indoor"]
 POOL_STRETCH_SCANS = (6, 8, 10, 12, 16)
 POOL_MAX_PAIRS = 16
 
