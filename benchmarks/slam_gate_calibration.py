@@ -31,14 +31,13 @@ from pathlib import Path
 
 import numpy as np
 
-from dpcr_ros.integrations.kiss_slam import ACCEPT_RULES
+from dpcr_ros.integrations.kiss_slam import ACCEPT_RULES, LOCAL_MAP_M, MIN_INLIERS
 
 from common import cache_key
-from slam_loop_closure import LOCAL_MAP_M, _write_atomic, make_drive
+from slam_loop_closure import _write_atomic, make_drive
 
 # seeds apart from the SLAM benchmark's (slam_loop_closure.DEFAULT_DRIVES: 0-4) and from the tests'
 HELD_OUT_DRIVES = tuple(f"town:{seed}" for seed in range(10, 17)) + tuple(f"corridors:{seed}" for seed in range(10, 15))
-MIN_INLIERS = 3
 MARGIN = 0.02  # above the highest false closure's score
 
 

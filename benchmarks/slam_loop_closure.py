@@ -30,13 +30,11 @@ from pathlib import Path
 import numpy as np
 from common import cache_key
 
+from dpcr_ros.integrations.kiss_slam import LOCAL_MAP_M, MIN_INLIERS  # the same for every gate
+
 GATES = ("stock", "dpcr", "none")
 # five drives of each kind, apart from the gate calibration's held-out seeds (slam_gate_calibration: 10-16)
 DEFAULT_DRIVES = tuple(f"town:{seed}" for seed in range(5)) + tuple(f"corridors:{seed}" for seed in range(5))
-MIN_INLIERS = 3
-# KISS-SLAM closes a local map after 100 m of path; the simulated town drives are about 1.2 km, which gives only
-# 2-3 closure proposals per drive at 100 m, so local maps are 50 m here (the same for every gate)
-LOCAL_MAP_M = {"outdoor": 50.0, "indoor": 25.0}
 
 
 def make_drive(spec: str):

@@ -10,13 +10,18 @@ frame, ``T_src_to_tgt`` its ground truth. Written in the shared-samples layout, 
 shared`` and ``evaluate --pairs`` read. Needs the pip extra ``slam`` (kiss-slam's VoxelMap).
 
     python -m dpcr_ros.data.local_maps --out local_maps --drives town:20 town:21 corridors:20 \
-        pool:balm_realworld --pool ../shared/data/real_pool
+        slam:corridors:20 pool:balm_realworld --pool ../shared/data/real_pool
 
 A ``pool:SOURCE`` spec takes a real sequence of the pool (data.real_pool) instead: its revisits
 (slam_evaluation.planted_revisits: stretches of its scans that pass the same place, laid at their pseudo
 ground-truth pose), right closures only, from the scans of its training split (data.real_pool.split_of_scans:
 the sequence's first 85 %). It has no look-alike: its wrong hypotheses are the ones build_dataset
 draws for every pair.
+
+A ``slam:DRIVE`` spec (``slam:town:SEED``, ``slam:corridors:SEED``) takes KISS-SLAM's own local maps of the drive
+instead (slam_pairs): the maps its odometry builds, with the drift inside them that maps built from the ground
+truth lack, and on them every closure MapClosures proposes, the revisits it does not propose and the look-alike's
+passes laid onto the original's.
 
 Each drive is written under ``--out``/drives/ as it finishes and skipped when run again; the pairs of all the
 drives asked for are then gathered into ``--out``/pairs.
@@ -35,7 +40,7 @@ from dpcr_ros.data.datasets.base import viewpoint_to_dict
 from dpcr_ros.data.datasets.shared import write_pair_folder
 from dpcr_ros.data.overlap import overlap_ratio
 from dpcr_ros.errors import DpcrError
-from dpcr_ros.geometry import invert_transform
+from dpcr_ros.geometry import invert_transform, transform_errors
 from dpcr_ros.svc import Viewpoint
 
 OVERLAP_M = 0.45  # the LiDAR overlap distance of the derived sets (datasets.shared.manifest_overlap)
@@ -81,6 +86,93 @@ def pool_pairs(pool_root: str | Path, source: str, voxel_m: float = POOL_VOXEL_M
                 for closure in planted_revisits(training, training.scans, stretch, voxel_m, POOL_MAX_PAIRS)
                 if closure.right]
     return closure_rows(training.name, closures, voxel_m)
+
+
+SLAM_REVISIT_M = 3.0  # two of KISS-SLAM's local maps revisit a place when some of their scans were this close
+SLAM_MAX_REVISITS = 12  # per drive, besides the proposals (evenly spread over all revisiting pairs)
+TWIN_MAX_OVERLAP = 0.05  # a look-alike's maps overlap less than this under their truth (else they meet for real)
+TRUTH_ICP_TE_M = 1.0  # the gate's ICP from a revisit's truth is kept when it stays this close (and 3 degrees)
+
+
+def slam_pairs(drive, kind: str, scans=None) -> list:
+    """KISS-SLAM's own local maps of ``drive`` (``kind``: kiss_slam_config's) as rows of write_pair_folder.
+
+    KISS-SLAM runs as the benchmarks run it (kiss_slam.LOCAL_MAP_M, proposals from MIN_INLIERS BEV inliers) with
+    every closure refused, so that its maps are those of its odometry alone (a refused closure changes no local
+    map). Pairs of its maps (reference = the earlier one), each with the transform that is right where they meet
+    (slam_evaluation.local_map_truth), refined by the gate's ICP when that stays within TRUTH_ICP_TE_M / 3 degrees
+    (a drifted map fits best a little off the one pair of scans the truth is taken at):
+
+    * every closure MapClosures proposed, at its guess: right when the maps' scans pass within CLOSURE_PLACE_M
+      or overlap by TWIN_MAX_OVERLAP under the truth (a right pair: build_dataset draws its hypotheses around
+      the truth), else false (a false loop);
+    * up to SLAM_MAX_REVISITS other pairs whose scans pass within SLAM_REVISIT_M, at their truth (right);
+    * for each look-alike, the maps holding most of each pass through the twin and through its original laid onto
+      each other where the twin would lie if it were the same place (false), when they overlap by less than
+      TWIN_MAX_OVERLAP under the truth."""
+    from dpcr_ros.integrations.kiss_slam import (LOCAL_MAP_M, MIN_INLIERS, GatedKissSLAM, NoClosureGate, _positions,
+                                                 kiss_slam_config)
+    from dpcr_ros.integrations.slam_evaluation import (CLOSURE_PLACE_M, PlantedClosure, _map_scans, local_map_truth,
+                                                       passes)
+    from dpcr_ros.scorers.stack_gates import KissSlamOverlapScorer
+
+    config = kiss_slam_config(kind, LOCAL_MAP_M[kind], inliers_threshold=MIN_INLIERS)
+    voxel_m = config.loop_closer.detector.density_map_resolution
+    slam = GatedKissSLAM(config, NoClosureGate())
+    for index in range(len(drive)):
+        slam.process_scan(np.asarray(scans[index] if scans is not None else drive.scan(index), np.float64),
+                          np.empty((0,)))
+    slam.finish()
+    graph = slam.local_map_graph
+    ids = [local_map.id for local_map in graph.local_maps() if local_map.pcd is not None]
+    held = {map_id: set(_map_scans(slam, map_id, len(drive))) for map_id in ids}
+    icp = KissSlamOverlapScorer(voxel_m=voxel_m)
+
+    def closure(name, reference_id, query_id, place=None, proposed=None):
+        reference_id, query_id = min(reference_id, query_id), max(reference_id, query_id)
+        truth, gap = local_map_truth(slam, reference_id, query_id, drive.poses)
+        reference, query = graph[reference_id].pcd, graph[query_id].pcd
+        # right: the maps meet (their scans pass close, or they overlap under the truth: a 25 m corridor map sees
+        # down the corridor it is not in)
+        right = place is None and (gap <= CLOSURE_PLACE_M or overlap_ratio(
+            _positions(reference), _positions(query), truth, OVERLAP_M) >= TWIN_MAX_OVERLAP)
+        if right:
+            refined = icp.for_pair(_positions(reference), _positions(query)).refined(truth)
+            re_deg, te_m = transform_errors(refined, truth)
+            truth = refined if te_m <= TRUTH_ICP_TE_M and re_deg <= 3.0 else truth
+        if proposed is None:
+            proposed = truth if place is None else local_map_truth(slam, reference_id, query_id, drive.poses,
+                                                                   place)[0]
+        return PlantedClosure(f"maps {reference_id}-{query_id} {name}", reference, query, proposed,
+                              graph[query_id].local_trajectory, truth, right)
+
+    closures, paired = [], set()
+    for proposal in slam.proposals:
+        if proposal.check is not None and proposal.reference_id in held and proposal.query_id in held:
+            closures.append(closure("proposed", proposal.reference_id, proposal.query_id,
+                                    proposed=proposal.initial_guess))
+            paired.add((proposal.reference_id, proposal.query_id))
+    revisits = [(a, b) for a in ids for b in ids if b >= a + 2 and (a, b) not in paired
+                and local_map_truth(slam, a, b, drive.poses)[1] <= SLAM_REVISIT_M]
+    for k in np.unique(np.linspace(0, len(revisits) - 1, SLAM_MAX_REVISITS).round()) if revisits else []:
+        closures.append(closure("revisit", *revisits[int(k)]))
+    shift = np.eye(4)
+    shift[:2, 3] = drive.scene.params["twin_offset_m"][:2] if drive.look_alikes else 0.0
+    for look_alike in drive.look_alikes:
+        def holder(stretch):
+            return max(ids, key=lambda map_id: len(held[map_id].intersection(stretch)))
+        twins = {holder(stretch) for stretch in passes(look_alike["twin"])}
+        originals = {holder(stretch) for stretch in passes(look_alike["original"])} - twins
+        for twin in sorted(twins):
+            for original in sorted(originals):
+                # the twin's scans are where the original's would be moved by the shift: laid onto the original
+                place = invert_transform(shift) if twin < original else shift
+                laid = closure("twin", twin, original, place=place)
+                # a map holding a twin pass and some of the original place too is a revisit, not a look-alike
+                if overlap_ratio(_positions(laid.reference), _positions(laid.query), laid.truth,
+                                 OVERLAP_M) < TWIN_MAX_OVERLAP:
+                    closures.append(laid)
+    return closure_rows(f"{drive.name}_slam", closures, voxel_m)
 
 
 def closure_rows(drive_name: str, closures, voxel_m: float) -> list:
@@ -146,6 +238,9 @@ def _rows_of(spec: str, pool_root) -> list:
         return pool_pairs(pool_root, spec.partition(":")[2])
     from dpcr_ros.integrations.slam_evaluation import look_alike_scans
 
+    if spec.startswith("slam:"):
+        drive, kind = drive_from_spec(spec.partition(":")[2])
+        return slam_pairs(drive, kind)
     drive, kind = drive_from_spec(spec)
     return local_map_pairs(drive, look_alike_scans(drive), VOXEL_M[kind])
 
@@ -153,7 +248,7 @@ def _rows_of(spec: str, pool_root) -> list:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m dpcr_ros.data.local_maps", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", required=True, help="folder for drives/ (one per drive) and pairs/ (all of them)")
-    parser.add_argument("--drives", nargs="+", required=True, help="town:SEED / corridors:SEED / pool:SOURCE")
+    parser.add_argument("--drives", nargs="+", required=True, help="town:SEED / corridors:SEED / slam:town:SEED / slam:corridors:SEED / pool:SOURCE")
     parser.add_argument("--pool", default=None, help="the real_pool folder that pool:SOURCE drives read")
     args = parser.parse_args(argv)
     path = build(args.drives, args.out, pool_root=args.pool)

@@ -45,6 +45,13 @@ ACCEPT_RULES = ("selection_and_published", "published")
 # odometry factors and its stock check's closures have); "confidence", information p I (p the calibrated
 # confidence: a closure accepted at p = 0.03 barely pulls the graph; docs/MODEL_HISTORY.md, local-map v1)
 CLOSURE_WEIGHTS = ("kiss_slam", "confidence")
+# the simulated drives' runs (benchmarks/slam_*.py, data.local_maps' slam: drives): KISS-SLAM closes a local map
+# after 100 m of path; the simulated town drives are about 1.2 km, which gives only 2-3 closure proposals per
+# drive at 100 m, so local maps are 50 m there (25 m in a building); proposals are checked from 3 BEV inliers
+# (KISS-SLAM's own default is 5, from which it proposed no false closure on these drives), so that MapClosures'
+# look-alike proposals reach the gate
+LOCAL_MAP_M = {"outdoor": 50.0, "indoor": 25.0}
+MIN_INLIERS = 3
 
 
 def kiss_slam_config(kind: str = "outdoor", local_map_m: float | None = None,

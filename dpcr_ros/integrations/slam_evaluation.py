@@ -80,11 +80,8 @@ def judge_proposal(proposal, slam: GatedKissSLAM, ground_truth: np.ndarray) -> d
     odometry drift inside 100 m local maps would fail right closures.)"""
     reference_scans = _map_scans(slam, proposal.reference_id, len(ground_truth))
     query_scans = _map_scans(slam, proposal.query_id, len(ground_truth))
-    reference_positions = ground_truth[reference_scans][:, :3, 3]
-    query_positions = ground_truth[query_scans][:, :3, 3]
-    gaps = np.linalg.norm(reference_positions[:, None] - query_positions[None], axis=2)
-    i, j = np.unravel_index(int(np.argmin(gaps)), gaps.shape)
-    true_place = bool(gaps[i, j] <= CLOSURE_PLACE_M)
+    i, j, gap = _nearest_scans(ground_truth[reference_scans], ground_truth[query_scans])
+    true_place = bool(gap <= CLOSURE_PLACE_M)
     check = proposal.check
     transform = proposal.initial_guess if check is None else check.transform
     reference_pose = slam.local_map_graph[proposal.reference_id].local_trajectory[i]
@@ -98,6 +95,30 @@ def judge_proposal(proposal, slam: GatedKissSLAM, ground_truth: np.ndarray) -> d
             "seconds": 0.0 if check is None else float(check.seconds), "true_place": true_place, "te_m": te,
             "re_deg": re, "correct": is_right(te, re),
             "details": {} if check is None else dict(check.details)}
+
+
+def local_map_truth(slam: GatedKissSLAM, reference_id: int, query_id: int, ground_truth: np.ndarray,
+                    place: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """(transform, gap): the reference -> query transform of two of ``slam``'s local maps that is right where they
+    meet (their closest pair of scans, reference i and query j: it maps i's pose in its map onto the pose the ground
+    truth gives it relative to j; the maps' own drift elsewhere is theirs), and the distance (m) between those two
+    scans. ``place`` (4 x 4, scene frame): where the reference's scans would be if they were the query's place (a
+    look-alike's shift onto its original); default: where they are."""
+    place = np.eye(4) if place is None else np.asarray(place, float)
+    reference_scans = _map_scans(slam, reference_id, len(ground_truth))
+    query_scans = _map_scans(slam, query_id, len(ground_truth))
+    i, j, gap = _nearest_scans(place @ ground_truth[reference_scans], ground_truth[query_scans])
+    reference_pose = slam.local_map_graph[reference_id].local_trajectory[i]
+    query_pose = slam.local_map_graph[query_id].local_trajectory[j]
+    truth = invert_transform(ground_truth[query_scans[j]]) @ place @ ground_truth[reference_scans[i]]
+    return query_pose @ truth @ invert_transform(reference_pose), gap
+
+
+def _nearest_scans(reference_poses: np.ndarray, query_poses: np.ndarray) -> tuple[int, int, float]:
+    """(i, j, distance) of the closest pair of positions, reference i and query j."""
+    gaps = np.linalg.norm(reference_poses[:, None, :3, 3] - query_poses[None, :, :3, 3], axis=2)
+    i, j = np.unravel_index(int(np.argmin(gaps)), gaps.shape)
+    return int(i), int(j), float(gaps[i, j])
 
 
 def is_right(te_m: float, re_deg: float) -> bool:
