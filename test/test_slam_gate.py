@@ -125,6 +125,27 @@ def test_local_map_pairs_are_the_gates_clouds_with_their_ground_truth(tmp_path):
     assert len(pairs) == 5
 
 
+def test_kiss_slams_own_local_maps_give_right_pairs_at_their_truth_and_look_alikes_far_off(drive, scans):
+    from dpcr_ros.data.local_maps import slam_pairs
+    from dpcr_ros.data.overlap import overlap_ratio
+    from dpcr_ros.geometry import transform_errors
+
+    rows = slam_pairs(drive, "outdoor", scans, local_map_m=40.0)
+    kinds = [entry["name"].rsplit("_", 1)[1] for entry, *_ in rows]
+    assert "proposed" in kinds and "revisit" in kinds and "twin" in kinds
+    for entry, source, target, _, _ in rows:
+        truth, proposed = np.asarray(entry["T_src_to_tgt"]), np.asarray(entry["proposed_transform"])
+        overlap = overlap_ratio(source, target, truth, 0.45)
+        if entry["false_loop"]:  # the twin street laid onto its original: little overlap where it really is
+            assert overlap < 0.05
+            assert transform_errors(proposed, truth)[1] > 50.0
+            continue
+        # the truth where the maps meet aligns KISS-SLAM's drifted maps: a metre off along x, they meet less
+        moved = truth.copy()
+        moved[0, 3] += 1.0
+        assert overlap > 0.2 and overlap > overlap_ratio(source, target, moved, 0.45)
+
+
 def test_a_real_sequences_revisits_are_right_local_map_pairs_of_its_training_scans(shared_data):
     from dpcr_ros.data.local_maps import pool_pairs
     from dpcr_ros.data.real_pool import load_sequence

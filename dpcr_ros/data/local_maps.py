@@ -94,10 +94,11 @@ TWIN_MAX_OVERLAP = 0.05  # a look-alike's maps overlap less than this under thei
 TRUTH_ICP_TE_M = 1.0  # the gate's ICP from a revisit's truth is kept when it stays this close (and 3 degrees)
 
 
-def slam_pairs(drive, kind: str, scans=None) -> list:
+def slam_pairs(drive, kind: str, scans=None, local_map_m: float | None = None) -> list:
     """KISS-SLAM's own local maps of ``drive`` (``kind``: kiss_slam_config's) as rows of write_pair_folder.
 
-    KISS-SLAM runs as the benchmarks run it (kiss_slam.LOCAL_MAP_M, proposals from MIN_INLIERS BEV inliers) with
+    KISS-SLAM runs as the benchmarks run it (local maps of kiss_slam.LOCAL_MAP_M, unless ``local_map_m``;
+    proposals from MIN_INLIERS BEV inliers) with
     every closure refused, so that its maps are those of its odometry alone (a refused closure changes no local
     map). Pairs of its maps (reference = the earlier one), each with the transform that is right where they meet
     (slam_evaluation.local_map_truth), refined by the gate's ICP when that stays within TRUTH_ICP_TE_M / 3 degrees
@@ -116,7 +117,7 @@ def slam_pairs(drive, kind: str, scans=None) -> list:
                                                        passes)
     from dpcr_ros.scorers.stack_gates import KissSlamOverlapScorer
 
-    config = kiss_slam_config(kind, LOCAL_MAP_M[kind], inliers_threshold=MIN_INLIERS)
+    config = kiss_slam_config(kind, local_map_m or LOCAL_MAP_M[kind], inliers_threshold=MIN_INLIERS)
     voxel_m = config.loop_closer.detector.density_map_resolution
     slam = GatedKissSLAM(config, NoClosureGate())
     for index in range(len(drive)):
