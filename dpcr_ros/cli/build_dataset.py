@@ -80,6 +80,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--non-overlap-share", type=float, default=0.0,
                         help="share of pairs drawn from non-overlapping pairs, false loop closures (default 0; "
                              "1: every non-overlapping pair and no overlapping one)")
+    parser.add_argument("--max-false-overlap", type=float, default=0.02,
+                        help="pairs below this overlap are the non-overlapping ones (false loops) that "
+                             "--non-overlap-share draws (default 0.02)")
     parser.add_argument("--boundary-share", type=float, default=0.0,
                         help="share of each overlapping pair's samples that are ground-truth perturbations around "
                              "the label boundary, half just inside (5-15 deg / 15-30 cm indoor), half just outside "
@@ -103,6 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     preset = args.preset or ("outdoor" if args.format == "kitti" else "indoor")
     overrides = dict(min_overlap=args.min_overlap, max_per_pair=args.max_per_pair,
                      correct_fraction=args.correct_fraction, non_overlap_share=args.non_overlap_share,
+                     max_false_overlap=args.max_false_overlap,
                      boundary_share=args.boundary_share,
                      near_miss_fill=not args.no_near_miss_fill, seed=args.seed,
                      high_overlap_ratio=None if args.high_overlap_ratio < 0 else args.high_overlap_ratio)
