@@ -134,14 +134,15 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="slam_calibration")
     parser.add_argument("--drives", nargs="+", default=list(HELD_OUT_DRIVES))
     parser.add_argument("--model", default=None,
-                        help="decision model checkpoint (default: the shipped gate model, local_map)")
+                        help="decision model checkpoint (default: the shipped street-map gate model, "
+                             "kiss_slam.GATE_MODELS['outdoor'])")
     parser.add_argument("--min-inliers", type=int, default=MIN_INLIERS,
                         help="BEV inliers from which a proposal is checked (KISS-SLAM's default: 5)")
     parser.add_argument("--write", default=None, help="write a copy of the checkpoint with the fitted threshold")
     args = parser.parse_args(argv)
-    from dpcr_ros.checkpoint import default_model_path
+    from dpcr_ros.integrations.kiss_slam import gate_model_path
 
-    model_path = args.model or str(default_model_path("local_map"))
+    model_path = args.model or str(gate_model_path("outdoor"))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []

@@ -60,7 +60,7 @@ def make_gate(name: str, config, model_path: str | None, kind: str, weight: str 
 
         return DecisionGate.from_scorer(load_decision_model(model_path), kind, icp_voxel_m,  # its stored threshold
                                         weight=weight)
-    # the gate's own model (trained on local maps of both kinds), at its threshold for the drive's kind
+    # the gate's own model for the drive's kind (kiss_slam.GATE_MODELS), at its threshold for that kind
     return DecisionGate.shipped(icp_voxel_m=icp_voxel_m, drive_kind=kind, weight=weight)
 
 
@@ -81,9 +81,9 @@ def run_stem(out: Path, drive_name: str, gate_name: str, model_path, kind: str, 
     """Where a (drive, gate) run is saved: named by a key of everything it depends on (the gate, the model's bytes,
     the local-map length, the decision gate's closure weight, the code version), so that a changed gate or model is
     run again, not reprinted."""
-    from dpcr_ros.checkpoint import default_model_path
+    from dpcr_ros.integrations.kiss_slam import gate_model_path
 
-    model = (model_path or default_model_path("local_map")) if gate_name == "dpcr" else None
+    model = (model_path or gate_model_path(kind)) if gate_name == "dpcr" else None
     configuration = [drive_name, gate_name, LOCAL_MAP_M[kind], min_inliers] + ([weight] if gate_name == "dpcr" else [])
     key = cache_key(configuration, model)
     return out / f"{drive_name}_{gate_name}_{key}"
@@ -231,7 +231,8 @@ def main(argv=None) -> int:
     parser.add_argument("--drives", nargs="+", default=list(DEFAULT_DRIVES), help="town:SEED / corridors:SEED")
     parser.add_argument("--gates", nargs="+", default=list(GATES), choices=GATES)
     parser.add_argument("--model", default=None,
-                        help="decision model checkpoint (default: the shipped gate model, local_map)")
+                        help="decision model checkpoint for every drive (default: the shipped gate model of each "
+                             "drive's kind, kiss_slam.GATE_MODELS)")
     parser.add_argument("--min-inliers", type=int, default=MIN_INLIERS,
                         help="BEV inliers from which a proposal is checked (KISS-SLAM's default: 5)")
     from dpcr_ros.integrations.kiss_slam import CLOSURE_WEIGHTS

@@ -54,7 +54,8 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="slam_real")
     parser.add_argument("--pool", default=str(SHARED / "real_pool"))
     parser.add_argument("--model", default=None,
-                        help="decision model checkpoint (default: the shipped gate model, local_map)")
+                        help="decision model checkpoint (default: the shipped gate model of --threshold-kind, "
+                             "kiss_slam.GATE_MODELS)")
     parser.add_argument("--local-map-m", type=float, default=5.0)
     parser.add_argument("--min-inliers", type=int, default=3,
                         help="BEV inliers from which a proposal is checked (KISS-SLAM's default: 5)")
@@ -62,8 +63,7 @@ def main(argv=None) -> int:
     parser.add_argument("--max-turn-deg", type=float, default=MAX_TURN_DEG)
     parser.add_argument("--threshold-kind", default="outdoor", choices=("outdoor", "indoor"))
     args = parser.parse_args(argv)
-    from dpcr_ros.checkpoint import default_model_path
-    from dpcr_ros.integrations.kiss_slam import kiss_slam_config
+    from dpcr_ros.integrations.kiss_slam import gate_model_path, kiss_slam_config
     from dpcr_ros.integrations.slam_evaluation import DriveRun, planted_revisits, run_drive
 
     out = Path(args.out)
@@ -76,7 +76,7 @@ def main(argv=None) -> int:
     print(f"{sequence.name}: {len(sequence)} scans, {sequence.length_m:.0f} m; KISS-SLAM on scans 0-{tracked - 1} "
           f"({prefix.length_m:.0f} m)", file=sys.stderr)
     config = kiss_slam_config("indoor", args.local_map_m, inliers_threshold=args.min_inliers)
-    model_path = args.model or str(default_model_path("local_map"))
+    model_path = args.model or str(gate_model_path(args.threshold_kind))
     rows, runs = [], {}
     for gate_name in args.gates:
         key = cache_key([prefix.name, gate_name, args.local_map_m, args.min_inliers, args.threshold_kind],

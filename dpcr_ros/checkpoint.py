@@ -24,11 +24,12 @@ CHECKPOINT_VERSION = 1
 # the shipped model of each preset, in dpcr_ros/weights (MODEL_CARD.md); local_map: KISS-SLAM's loop-closure gate
 # (integrations/kiss_slam.py), the outdoor network fine-tuned on local maps, run with the outdoor preset
 SHIPPED_MODELS = {"indoor": "decision_kpcnn.pt", "outdoor": "decision_kpcnn_outdoor.pt",
-                  "local_map": "decision_kpcnn_local_map.pt"}
+                  "local_map": "decision_kpcnn_local_map.pt", "local_map_indoor": "decision_kpcnn_local_map_indoor.pt"}
 
 
 def default_model_path(preset: str = "indoor") -> Path:
-    """The shipped model of a preset (or of the SLAM gate: local_map) inside the installed package (SHIPPED_MODELS)."""
+    """The shipped model of a preset (or of the SLAM gate: local_map, local_map_indoor) inside the installed package
+    (SHIPPED_MODELS)."""
     if preset not in SHIPPED_MODELS:
         raise DpcrError(f"no shipped model for preset {preset!r} (use one of {tuple(SHIPPED_MODELS)})")
     return Path(dpcr_ros.__file__).resolve().parent / "weights" / SHIPPED_MODELS[preset]

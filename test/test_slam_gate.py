@@ -93,6 +93,13 @@ def test_the_gate_takes_the_checkpoints_local_map_threshold_for_the_drive_kind(d
     assert stored["outdoor"] < 1.0
     indoor = DecisionGate.from_scorer(decision_gate.verifier.scorer, "indoor")
     assert indoor.verifier.config.accept_threshold == pytest.approx(stored["indoor"])
+    # corridor maps get the indoor gate model (kiss_slam.GATE_MODELS), at its own checkpoint's indoor threshold
+    indoor_stored = read_checkpoint(default_model_path("local_map_indoor"))["local_map_accept_threshold"]
+    corridors = DecisionGate.shipped(drive_kind="indoor")
+    assert corridors.verifier.config.accept_threshold == pytest.approx(indoor_stored["indoor"])
+    assert corridors.verifier.scorer is not decision_gate.verifier.scorer
+    with pytest.raises(DpcrError, match="unknown drive kind 'parking'"):
+        DecisionGate.shipped(drive_kind="parking")
     # the outdoor model's checkpoint keeps its own: none indoors (infinite: that kind's fitted threshold kept no
     # right closure there, so a gate with it refuses every corridor closure)
     outdoor_model = read_checkpoint(default_model_path("outdoor"))["local_map_accept_threshold"]

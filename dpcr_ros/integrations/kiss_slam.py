@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dpcr_ros.checkpoint import default_model_path
 from dpcr_ros.errors import DpcrError
 from dpcr_ros.geometry import invert_transform
 
@@ -51,6 +52,10 @@ CLOSURE_WEIGHTS = ("kiss_slam", "confidence")
 # (KISS-SLAM's own default is 5, from which it proposed no false closure on these drives), so that MapClosures'
 # look-alike proposals reach the gate
 LOCAL_MAP_M = {"outdoor": 50.0, "indoor": 25.0}
+# the gate's shipped model per drive kind (checkpoint.SHIPPED_MODELS): local-map v1 on street maps, local-map v2
+# (trained on KISS-SLAM's own maps too) on corridor maps; each chosen on the held-out drives of
+# benchmarks/slam_gate_calibration.py (docs/MODEL_HISTORY.md, "local-map v2")
+GATE_MODELS = {"outdoor": "local_map", "indoor": "local_map_indoor"}
 MIN_INLIERS = 3
 
 
@@ -184,17 +189,16 @@ class DecisionGate:
                    weight=weight)
 
     @classmethod
-    def shipped(cls, preset: str = "local_map", icp_voxel_m: float = 0.5, accept_threshold: float | None = None,
+    def shipped(cls, preset: str | None = None, icp_voxel_m: float = 0.5, accept_threshold: float | None = None,
                 accept_on: str = "selection_and_published", drive_kind: str = "outdoor",
                 weight: str = "kiss_slam") -> "DecisionGate":
-        """The gate with a shipped decision model (from_scorer): by default the gate's own, trained on local maps
-        (checkpoint.SHIPPED_MODELS["local_map"]); on ``drive_kind``'s local maps (kiss_slam_config's kind: outdoor,
-        indoor) at the checkpoint's threshold for them."""
-        from dpcr_ros.checkpoint import default_model_path
+        """The gate with a shipped decision model (from_scorer): by default the gate's own for ``drive_kind``'s local
+        maps (kiss_slam_config's kind: outdoor, indoor; GATE_MODELS), trained on local maps, at the checkpoint's
+        threshold for them; ``preset``: another shipped model (checkpoint.SHIPPED_MODELS)."""
         from dpcr_ros.scoring import load_decision_model
 
-        return cls.from_scorer(load_decision_model(default_model_path(preset)), drive_kind, icp_voxel_m,
-                               accept_threshold, accept_on, weight)
+        path = gate_model_path(drive_kind) if preset is None else default_model_path(preset)
+        return cls.from_scorer(load_decision_model(path), drive_kind, icp_voxel_m, accept_threshold, accept_on, weight)
 
     def check(self, reference, query, initial_guess: np.ndarray, query_trajectory) -> ClosureCheck:
         started = time.perf_counter()
@@ -216,6 +220,13 @@ class DecisionGate:
         return ClosureCheck(bool(verdict.accepted), np.asarray(transform, float), information,
                             confidence, time.perf_counter() - started,
                             {"selection": float(verdict.selection.score), "published": float(verdict.score)})
+
+
+def gate_model_path(drive_kind: str = "outdoor"):
+    """The shipped gate model for ``drive_kind``'s local maps (GATE_MODELS)."""
+    if drive_kind not in GATE_MODELS:
+        raise DpcrError(f"unknown drive kind {drive_kind!r} (use one of {tuple(GATE_MODELS)})")
+    return default_model_path(GATE_MODELS[drive_kind])
 
 
 def local_map_threshold(scorer, drive_kind: str = "outdoor") -> float | None:
