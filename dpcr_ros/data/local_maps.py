@@ -91,7 +91,8 @@ def pool_pairs(pool_root: str | Path, source: str, voxel_m: float = POOL_VOXEL_M
 SLAM_REVISIT_M = 3.0  # two of KISS-SLAM's local maps revisit a place when some of their scans were this close
 SLAM_MAX_REVISITS = 12  # per drive, besides the proposals (evenly spread over all revisiting pairs)
 TWIN_MAX_OVERLAP = 0.05  # a look-alike's maps overlap less than this under their truth (else they meet for real)
-TRUTH_ICP_TE_M = 1.0  # the gate's ICP from a revisit's truth is kept when it stays this close (and 3 degrees)
+TRUTH_ICP_TE_M = 1.0  # the gate's ICP from a revisit's truth is kept when it stays this close
+TRUTH_ICP_RE_DEG = 3.0
 
 
 def slam_pairs(drive, kind: str, scans=None, local_map_m: float | None = None) -> list:
@@ -101,7 +102,7 @@ def slam_pairs(drive, kind: str, scans=None, local_map_m: float | None = None) -
     proposals from MIN_INLIERS BEV inliers) with
     every closure refused, so that its maps are those of its odometry alone (a refused closure changes no local
     map). Pairs of its maps (reference = the earlier one), each with the transform that is right where they meet
-    (slam_evaluation.local_map_truth), refined by the gate's ICP when that stays within TRUTH_ICP_TE_M / 3 degrees
+    (slam_evaluation.local_map_truth), refined by the gate's ICP when that stays within TRUTH_ICP_TE_M / TRUTH_ICP_RE_DEG
     (a drifted map fits best a little off the one pair of scans the truth is taken at):
 
     * every closure MapClosures proposed, at its guess: right when the maps' scans pass within CLOSURE_PLACE_M
@@ -114,7 +115,7 @@ def slam_pairs(drive, kind: str, scans=None, local_map_m: float | None = None) -
     from dpcr_ros.integrations.kiss_slam import (LOCAL_MAP_M, MIN_INLIERS, GatedKissSLAM, NoClosureGate, _positions,
                                                  kiss_slam_config)
     from dpcr_ros.integrations.slam_evaluation import (CLOSURE_PLACE_M, PlantedClosure, _map_scans, local_map_truth,
-                                                       passes)
+                                                       passes, twin_shift)
     from dpcr_ros.scorers.stack_gates import KissSlamOverlapScorer
 
     config = kiss_slam_config(kind, local_map_m or LOCAL_MAP_M[kind], inliers_threshold=MIN_INLIERS)
@@ -140,7 +141,7 @@ def slam_pairs(drive, kind: str, scans=None, local_map_m: float | None = None) -
         if right:
             refined = icp.for_pair(_positions(reference), _positions(query)).refined(truth)
             re_deg, te_m = transform_errors(refined, truth)
-            truth = refined if te_m <= TRUTH_ICP_TE_M and re_deg <= 3.0 else truth
+            truth = refined if te_m <= TRUTH_ICP_TE_M and re_deg <= TRUTH_ICP_RE_DEG else truth
         if proposed is None:
             proposed = truth if place is None else local_map_truth(slam, reference_id, query_id, drive.poses,
                                                                    place)[0]
@@ -157,11 +158,11 @@ def slam_pairs(drive, kind: str, scans=None, local_map_m: float | None = None) -
                 and local_map_truth(slam, a, b, drive.poses)[1] <= SLAM_REVISIT_M]
     for k in np.unique(np.linspace(0, len(revisits) - 1, SLAM_MAX_REVISITS).round()) if revisits else []:
         closures.append(closure("revisit", *revisits[int(k)]))
-    shift = np.eye(4)
-    shift[:2, 3] = drive.scene.params["twin_offset_m"][:2] if drive.look_alikes else 0.0
+    def holder(stretch):  # the map holding most of a pass
+        return max(ids, key=lambda map_id: len(held[map_id].intersection(stretch)))
+
     for look_alike in drive.look_alikes:
-        def holder(stretch):
-            return max(ids, key=lambda map_id: len(held[map_id].intersection(stretch)))
+        shift = twin_shift(drive)
         twins = {holder(stretch) for stretch in passes(look_alike["twin"])}
         originals = {holder(stretch) for stretch in passes(look_alike["original"])} - twins
         for twin in sorted(twins):
@@ -249,7 +250,8 @@ def _rows_of(spec: str, pool_root) -> list:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m dpcr_ros.data.local_maps", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", required=True, help="folder for drives/ (one per drive) and pairs/ (all of them)")
-    parser.add_argument("--drives", nargs="+", required=True, help="town:SEED / corridors:SEED / slam:town:SEED / slam:corridors:SEED / pool:SOURCE")
+    parser.add_argument("--drives", nargs="+", required=True, help="town:SEED / corridors:SEED / slam:town:SEED / slam:corridors:SEED / "
+                                                                 "pool:SOURCE")
     parser.add_argument("--pool", default=None, help="the real_pool folder that pool:SOURCE drives read")
     args = parser.parse_args(argv)
     path = build(args.drives, args.out, pool_root=args.pool)

@@ -203,6 +203,13 @@ def look_alike_scans(drive) -> dict:
     return {k: drive.scan(k) for k in sorted(needed)}
 
 
+def twin_shift(drive) -> np.ndarray:
+    """The scene-frame move (4 x 4) that takes a look-alike's original onto its twin (the scene's twin offset)."""
+    shift = np.eye(4)
+    shift[:2, 3] = drive.scene.params["twin_offset_m"][:2]
+    return shift
+
+
 def planted_closures(drive, scans, voxel_m: float = 0.5, twin_onto_every_pass: bool = False) -> list:
     """For each look-alike of ``drive``: the twin laid onto the first pass through its original (or onto every
     pass, ``twin_onto_every_pass``), where it would lie if it were the same place (false closures), and every
@@ -213,8 +220,7 @@ def planted_closures(drive, scans, voxel_m: float = 0.5, twin_onto_every_pass: b
         original = passes(look_alike["original"])
         twin = passes(look_alike["twin"])[0]
         maps = [ground_truth_local_map(drive, scans, stretch, voxel_m) for stretch in original]
-        shift = np.eye(4)
-        shift[:2, 3] = drive.scene.params["twin_offset_m"][:2]
+        shift = twin_shift(drive)
         twin_map, twin_frame = ground_truth_local_map(drive, scans, twin, voxel_m)
         for number, (query, query_frame) in enumerate(maps if twin_onto_every_pass else maps[:1], start=1):
             trajectory = [invert_transform(query_frame) @ drive.poses[k] for k in original[number - 1]]
