@@ -19,29 +19,18 @@ import numpy as np
 import torch
 
 from dpcr_ros.data.shards import MergedCloudDataset
-from dpcr_ros.fit_features import FitFeatures
-from dpcr_ros.kpconv.kpcnn import KPCNNConfig, collate, count_parameters
-from dpcr_ros.model import DecisionModel, DecisionModelConfig, class_targets
-from dpcr_ros.point_budget import PointBudget
-from dpcr_ros.train import PreparedDataset, calibrate_caps, load_config, split_indices, worker_context
+from dpcr_ros.kpconv.kpcnn import collate, count_parameters
+from dpcr_ros.model import DecisionModel, class_targets
+from dpcr_ros.train import PreparedDataset, load_config, model_config_of, split_indices, worker_context
 
 
 def time_size(dataset, train_indices, config, widths: list[int], steps: int, warm_up: int) -> dict:
     model_settings = {**config.model, "widths": widths, "head_width": widths[-1]}
-    network = KPCNNConfig.from_dict({k: v for k, v in model_settings.items()
-                                     if k not in ("scale", "point_budget", "fit_features")}
-                                    | {"neighbour_caps": [40] * len(widths)})
-    scale = float(model_settings.get("scale", 1.0))
-    budget = PointBudget.from_dict(model_settings.get("point_budget"))
-    caps = calibrate_caps(dataset, train_indices, network, scale, config, budget)
-    network = KPCNNConfig.from_dict({**network.to_dict(), "neighbour_caps": list(caps)})
-    model_config = DecisionModelConfig.with_fit(network, scale, budget,
-                                                FitFeatures.from_dict(model_settings.get("fit_features")))
+    model_config = model_config_of(model_settings, dataset, train_indices, config)
     torch.manual_seed(0)
     model = DecisionModel(model_config)
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
-    prepared = PreparedDataset(dataset, model_config.network, scale, config, training=True,
-                               budget=budget if budget.active else None, fit=model_config.fit)
+    prepared = PreparedDataset(dataset, model_config, config, training=True)
     rng = np.random.default_rng(0)
     order = rng.permutation(train_indices)[:(steps + warm_up) * config.batch_size]
     batches = [order[s:s + config.batch_size].tolist() for s in range(0, len(order), config.batch_size)]
@@ -59,7 +48,7 @@ def time_size(dataset, train_indices, config, widths: list[int], steps: int, war
         loss.backward()
         optimiser.step()
     seconds = (time.perf_counter() - started) / steps
-    return {"widths": widths, "parameters": count_parameters(model), "caps": list(caps), "s_per_step": seconds,
+    return {"widths": widths, "parameters": count_parameters(model), "caps": list(model_config.network.neighbour_caps), "s_per_step": seconds,
             "clouds_per_s": config.batch_size / seconds}
 
 

@@ -35,6 +35,7 @@ from dpcr_ros import metrics
 from dpcr_ros.clouds import voxel_downsample
 from dpcr_ros.errors import DegenerateCorrespondencesError
 from dpcr_ros.evaluate.pairs import load_pair_list
+from dpcr_ros.features import Correspondences
 from dpcr_ros.scoring import load_decision_model
 from dpcr_ros.pipeline import VerifierConfig, fpfh_sc2_hypotheses
 from dpcr_ros.selection import choose
@@ -44,29 +45,38 @@ OVERLAP_BAND = 0.25
 
 
 def front_end(pair, config: VerifierConfig, cache: Path | None) -> dict:
-    """The pair's voxelised clouds, its hypotheses in SC2's order and their inlier counts (cached)."""
+    """The pair's voxelised clouds, its FPFH matches, its hypotheses in SC2's order and their inlier counts
+    (cached)."""
     source = voxel_downsample(pair.source, config.features.voxel_m)
     target = voxel_downsample(pair.target, config.features.voxel_m)
     path = None if cache is None else cache / f"{pair.name.replace('/', '__')}.npz"
     if path is not None and path.is_file():
         with np.load(path, allow_pickle=False) as stored:
-            return {"source": source, "target": target, "hypotheses": stored["hypotheses"],
-                    "inlier_counts": stored["inlier_counts"], "front_end_s": float(stored["front_end_s"])}
+            if "matches" in stored.files:  # caches of earlier versions lack the matches: made again
+                return {"source": source, "target": target, "hypotheses": stored["hypotheses"],
+                        "inlier_counts": stored["inlier_counts"], "front_end_s": float(stored["front_end_s"]),
+                        "correspondences": _correspondences(source, target, stored["matches"])}
     began = time.perf_counter()
     origins = [None if v is None else v.pose[:3, 3] for v in (pair.source_viewpoint, pair.target_viewpoint)]
     try:
-        _, generated = fpfh_sc2_hypotheses(source, target, config.features, config.sc2, "cpu", *origins)
+        found, generated = fpfh_sc2_hypotheses(source, target, config.features, config.sc2, "cpu", *origins)
         hypotheses, inlier_counts = generated.hypotheses, np.asarray(generated.inlier_counts, np.float64)
+        matches = np.stack([found.source_indices, found.target_indices], axis=1)
     except DegenerateCorrespondencesError:
-        hypotheses, inlier_counts = np.zeros((0, 4, 4)), np.zeros(0)
+        hypotheses, inlier_counts, matches = np.zeros((0, 4, 4)), np.zeros(0), np.zeros((0, 2), np.int64)
     seconds = time.perf_counter() - began
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         temporary = path.with_name(f".{path.stem}.tmp.npz")
-        np.savez(temporary, hypotheses=hypotheses, inlier_counts=inlier_counts, front_end_s=seconds)
+        np.savez(temporary, hypotheses=hypotheses, inlier_counts=inlier_counts, front_end_s=seconds, matches=matches)
         os.replace(temporary, path)
     return {"source": source, "target": target, "hypotheses": hypotheses, "inlier_counts": inlier_counts,
-            "front_end_s": seconds}
+            "front_end_s": seconds, "correspondences": _correspondences(source, target, matches)}
+
+
+def _correspondences(source: np.ndarray, target: np.ndarray, matches: np.ndarray) -> Correspondences:
+    matches = np.asarray(matches, np.int64).reshape(-1, 2)
+    return Correspondences(source[matches[:, 0]], target[matches[:, 1]], matches[:, 0], matches[:, 1])
 
 
 def kept_hypotheses(pair, data: dict, config: VerifierConfig, max_kept: int, use_svc: bool) -> np.ndarray:
@@ -93,7 +103,8 @@ def run_set(pairs: list, models: dict, config: VerifierConfig, criterion, max_ke
                   else criterion.labels(hypotheses, pair.transform_gt))
         for name, scorer in models.items():
             began = time.perf_counter()
-            scores = scorer.for_pair(data["source"], data["target"]).score(hypotheses) if len(kept) else np.zeros(0)
+            scores = (scorer.for_pair(data["source"], data["target"], data["correspondences"]).score(hypotheses)
+                      if len(kept) else np.zeros(0))
             seconds = time.perf_counter() - began
             threshold = float(scorer.metadata.get("accept_threshold") or VerifierConfig().accept_threshold)
             chosen = choose(scores, np.arange(len(kept)), threshold) if len(kept) else None

@@ -1,4 +1,5 @@
-# Training config of the decision model (dpcr_ros.train; paper Sec. 3.3 / ALGORITHMS.md section 4).
+# Training config of the decision model (dpcr_ros.train; paper Sec. 3.3 / ALGORITHMS.md section 4): the paper's
+# model (geometry only) at a CPU's size. config/train_indoor.yaml and train_outdoor.yaml are the shipped models'.
 # Every key can be overridden on the command line: train --data DIR --out RUN --set key=value (model.key=value nests).
 
 # data and split

@@ -1,5 +1,6 @@
 # Training config of the OUTDOOR (LiDAR) decision model: train_default.yaml with the network's cells, the point
-# budget and the fit features set for spinning-LiDAR scans (MODEL_CARD.md has the shipped model's exact commands).
+# budget, the fit features, the front end's evidence and the rigid inputs set for spinning-LiDAR scans
+# (MODEL_CARD.md has the shipped model's exact commands).
 # Build its data with the outdoor preset (30 cm voxel, 5 deg / 60 cm), from real scans (docs/REAL_DATA.md) and
 # simulated drives:
 #   simulate --kind outdoor --lidar mixed --plane-cuts 4 --self-similar-loops 2 ... --out sim_outdoor
@@ -27,6 +28,11 @@ balance: weighted_loss
 rotation: z
 scaling: 0.05
 jitter_m: 0.02   # LiDAR range noise is ~2 cm
+
+# loss weight per kind of sample: the near misses (wrong by 1-3 x the criterion) count twice
+kind_weights:
+  wrong_large_overlap_small_error: 2.0
+  wrong_small_overlap_small_error: 2.0
 
 # resumable checkpoints (RUN/last.pt) every N optimiser steps; best.pt by best_metric on the validation split
 checkpoint_every: 50
@@ -65,3 +71,11 @@ model:
   fit_features:
     near_m: 0.45
     far_m: 1.2
+  # the front end's evidence (dpcr_ros/evidence.py): the FPFH matches' residuals under the hypothesis at SC2's
+  # outdoor inlier threshold, from the preset's front end (30 cm voxel, 2,000 matches) when a caller gives none
+  evidence:
+    inlier_m: 0.6
+    voxel_m: 0.3
+    max_matches: 2000
+  # the source gridded in its own frame and the budget's subset by fixed priorities (model.DecisionModelConfig)
+  rigid_inputs: true

@@ -44,29 +44,40 @@ def calibration_figures(margins: np.ndarray, labels: np.ndarray, calibration) ->
             "ece_bins": metrics.CALIBRATION_BINS, "roc_auc": metrics.roc_auc(scores, correct)}
 
 
+def _uncalibrated(model):
+    from dpcr_ros.calibration import TemperatureCalibration
+    from dpcr_ros.model import DecisionModel
+
+    raw = DecisionModel(model.config, TemperatureCalibration())  # margins before any calibration
+    raw.load_state_dict(model.state_dict())
+    return raw.eval()
+
+
 def pair_margins(model, pairs: list, preset: str, max_kept: int = 100, use_svc: bool = False,
-                 device: str = "cpu") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 device: str = "cpu", cascade=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     """Logit margins and labels of the first ``max_kept`` front-end hypotheses of every pair, pooled, as a
-    verifier meets them (FPFH + SC2 of the preset; SVC only with ``use_svc`` and both viewpoints), labelled by the
-    preset's criterion (a false loop's are all wrong); also the pair index of each."""
+    verifier meets them (FPFH + SC2 of the preset; SVC only with ``use_svc`` and both viewpoints; every one scored:
+    no duplicate sharing), labelled by the preset's criterion (a false loop's are all wrong); also the pair index
+    of each, and the margins ``cascade`` (a second model) gives the same hypotheses, or None."""
     import dataclasses
 
     from tqdm import tqdm
 
     from dpcr_ros import metrics
     from dpcr_ros.calibration import TemperatureCalibration
-    from dpcr_ros.model import DecisionModel
+    from dpcr_ros.evaluate.pairs import _Capturing
     from dpcr_ros.scoring import DecisionScorer
     from dpcr_ros.pipeline import Verifier, VerifierConfig
 
-    raw = DecisionModel(model.config, TemperatureCalibration())  # margins before any calibration
-    raw.load_state_dict(model.state_dict())
     base = VerifierConfig.outdoor() if preset == "outdoor" else VerifierConfig.indoor()
     config = dataclasses.replace(base, max_kept=max_kept, use_svc=use_svc, device=device, score_threshold=np.inf,
-                                 refinement=dataclasses.replace(base.refinement, enabled=False))
+                                 refinement=dataclasses.replace(base.refinement, enabled=False),
+                                 duplicate_re_deg=0.0, duplicate_te_m=0.0)
     criterion = metrics.RegistrationCriterion.kitti() if preset == "outdoor" else metrics.RegistrationCriterion()
-    verifier = Verifier(config, DecisionScorer(raw, device))
-    margins, labels, owners = [], [], []
+    capture = _Capturing(DecisionScorer(_uncalibrated(model), device))
+    verifier = Verifier(config, capture)
+    second = None if cascade is None else DecisionScorer(_uncalibrated(cascade), device)
+    margins, labels, owners, second_margins = [], [], [], []
     for number, pair in enumerate(tqdm(pairs, desc="pairs", unit="pair")):
         verdict = verifier.verify(pair.source, pair.target, None, pair.source_viewpoint, pair.target_viewpoint)
         scored = np.flatnonzero(np.isfinite(verdict.selection.scores))
@@ -74,15 +85,37 @@ def pair_margins(model, pairs: list, preset: str, max_kept: int = 100, use_svc: 
         labels.append(np.zeros(len(scored), bool) if pair.false_loop
                       else criterion.labels(verdict.hypotheses[scored], pair.transform_gt))
         owners.append(np.full(len(scored), number))
-    return np.concatenate(margins), np.concatenate(labels).astype(np.int64), np.concatenate(owners)
+        if second is not None:
+            scores = second.for_pair(*capture.clouds).score(verdict.hypotheses[scored]) if len(scored) else \
+                np.zeros(0)
+            second_margins.append(TemperatureCalibration().margins(scores))
+    return (np.concatenate(margins), np.concatenate(labels).astype(np.int64), np.concatenate(owners),
+            np.concatenate(second_margins) if second is not None else None)
+
+
+def prune_threshold(cheap_scores: np.ndarray, labels: np.ndarray, max_correct_share: float,
+                    ceiling: float) -> float:
+    """The cascade's ``prune_below``: the highest cheap score under which at most ``max_correct_share`` of the
+    right hypotheses fall, and never above ``ceiling`` (a pruned hypothesis's cheap score stays far under the
+    accept threshold)."""
+    correct = np.sort(cheap_scores[labels == 1])
+    if len(correct) == 0:
+        return 0.0
+    allowed = int(np.floor(max_correct_share * len(correct)))  # this many right ones may fall under it
+    threshold = float(correct[allowed]) if allowed < len(correct) else float(correct[-1])
+    return float(min(threshold, ceiling))
 
 
 def calibrate(checkpoint: str, data: list[str], out: str, max_false_accept_rate: float = 0.01, batch_size: int = 16,
               num_workers: int = 1, device: str = "cpu", pairs: list[str] | None = None, preset: str = "indoor",
-              method: str = "temperature", max_kept: int = 100, use_svc: bool = False) -> dict:
+              method: str = "temperature", max_kept: int = 100, use_svc: bool = False, cascade: str = "",
+              max_pruned_correct: float = 0.005) -> dict:
     """Fit, measure and write; returns what was stored (and prints nothing). ``data``: dataset directories of
     labelled merged clouds; ``pairs``: pair folders whose front-end hypotheses are scored and pooled (pair_margins);
-    both may be given, and are then pooled together."""
+    both may be given, and are then pooled together. ``cascade``: an evidence-only checkpoint to carry as the
+    model's cheap first stage (scoring.Cascade): it is calibrated by the same method on the same hypotheses of
+    ``pairs``, and its ``prune_below`` is fitted there (prune_threshold: at most ``max_pruned_correct`` of the
+    right hypotheses under it, and at most half the accept threshold)."""
     from dpcr_ros import metrics
     from dpcr_ros.evaluate.merged_clouds import dataset_margins
     from dpcr_ros.evaluate.pairs import load_pair_list
@@ -93,18 +126,28 @@ def calibrate(checkpoint: str, data: list[str], out: str, max_false_accept_rate:
         raise DpcrError(f"calibration method must be temperature or platt, got {method!r}")
     model, _ = load_checkpoint(checkpoint, device)
     payload = read_checkpoint(checkpoint)
+    cheap = None
+    if cascade:
+        if not pairs:
+            raise DpcrError("calibrate --cascade fits the cascade on --pairs")
+        cheap, cheap_payload = load_checkpoint(cascade, device)
+        if cheap.config.geometry or not cheap.config.evidence.active:
+            raise DpcrError(f"the cascade {cascade} is not an evidence-only model")
+        if not model.config.evidence.active:
+            raise DpcrError(f"{checkpoint} takes no evidence: a cascade needs the evidence of its hypotheses")
     parts_margins, parts_labels, sources = [], [], []
     if data:
         margins, labels, _, _ = dataset_margins(model, payload, data, "all", batch_size, num_workers, device)
         parts_margins.append(margins)
         parts_labels.append(labels)
-        sources.append({"data": [str(Path(d).resolve()) for d in data], "merged_clouds": int(len(labels))})
+        sources.append({"data": [data_name(d) for d in data], "merged_clouds": int(len(labels))})
     if pairs:
         loaded = [pair for folder in pairs for pair in load_pair_list(folder)]
-        margins, labels, owners = pair_margins(model, loaded, preset, max_kept, use_svc, device)
+        margins, labels, owners, cheap_margins = pair_margins(model, loaded, preset, max_kept, use_svc, device,
+                                                              cheap)
         parts_margins.append(margins)
         parts_labels.append(labels)
-        sources.append({"pairs": [str(Path(p).resolve()) for p in pairs], "pair_count": len(loaded),
+        sources.append({"pairs": [data_name(p) for p in pairs], "pair_count": len(loaded),
                         "false_loops": int(sum(p.false_loop for p in loaded)), "hypotheses": int(len(labels)),
                         "preset": preset, "max_kept": max_kept, "svc": use_svc})
     if not parts_margins:
@@ -125,9 +168,41 @@ def calibrate(checkpoint: str, data: list[str], out: str, max_false_accept_rate:
         "correct_accepted": float(correct_accepted), "sources": sources,
         "rule": "the lowest calibrated score threshold (accepted = score >= threshold) at which at most "
                 "max_false_accept_rate of the wrong samples (merged clouds, pooled hypotheses) are accepted"}
+    if cheap is not None:
+        pair_labels = parts_labels[-1]
+        cheap_calibration = (fit_platt(cheap_margins, pair_labels) if method == "platt"
+                             else fit_temperature(cheap_margins, pair_labels))
+        cheap_scores = cheap_calibration.scores(cheap_margins)
+        prune_below = prune_threshold(cheap_scores, pair_labels, max_pruned_correct, 0.5 * float(threshold))
+        pruned = cheap_scores < prune_below
+        payload["cascade"] = {
+            "config": cheap.config.to_dict(), "state_dict": cheap_payload["state_dict"],
+            "calibration": {**cheap_calibration.to_dict(), "fitted_on": {
+                "sources": sources[-1:], "uncalibrated": calibration_figures(cheap_margins, pair_labels,
+                                                                             TemperatureCalibration()),
+                "calibrated": calibration_figures(cheap_margins, pair_labels, cheap_calibration)}},
+            "prune_below": float(prune_below), "checkpoint": Path(cascade).name,
+            "training_data": cheap_payload.get("training_data", {}),
+            "prune_fitted_on": {"sources": sources[-1:], "max_pruned_correct": float(max_pruned_correct),
+                                "correct_pruned": float(pruned[pair_labels == 1].mean()) if (pair_labels == 1).any()
+                                else 0.0,
+                                "wrong_pruned": float(pruned[pair_labels != 1].mean()) if (pair_labels != 1).any()
+                                else 0.0,
+                                "rule": "the highest calibrated cheap score under which at most max_pruned_correct "
+                                        "of the right hypotheses fall, at most half the accept threshold"}}
     write_payload(out, payload)
-    return {"calibration": payload["calibration"], "accept_threshold": payload["accept_threshold"],
-            "accept_threshold_fitted_on": payload["accept_threshold_fitted_on"]}
+    stored = {"calibration": payload["calibration"], "accept_threshold": payload["accept_threshold"],
+              "accept_threshold_fitted_on": payload["accept_threshold_fitted_on"]}
+    if cheap is not None:
+        stored["cascade"] = {key: payload["cascade"][key] for key in ("prune_below", "prune_fitted_on")}
+    return stored
+
+
+def data_name(path: str | Path) -> str:
+    """A data folder as a checkpoint records it: its name as the user gave it, relative, never a machine's absolute
+    path (docs name data by source, not by where it lies)."""
+    path = Path(path)
+    return path.name if path.is_absolute() else path.as_posix()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -143,6 +218,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--method", choices=("temperature", "platt"), default="temperature")
     parser.add_argument("--max-kept", type=int, default=100, help="hypotheses scored per pair of --pairs")
     parser.add_argument("--svc", action="store_true", help="SVC on for --pairs (off: as a node without viewpoints)")
+    parser.add_argument("--cascade", default="", metavar="CHECKPOINT",
+                        help="an evidence-only model to carry as the cheap first stage (calibrated and its pruning "
+                             "threshold fitted on --pairs)")
+    parser.add_argument("--max-pruned-correct", type=float, default=0.005,
+                        help="share of the right hypotheses of --pairs the cascade may prune (default 0.005)")
     parser.add_argument("--out", required=True, help="the calibrated checkpoint to write (may be --checkpoint)")
     parser.add_argument("--max-false-accept-rate", type=float, default=0.01)
     parser.add_argument("--batch-size", type=int, default=16)
@@ -154,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         stored = calibrate(args.checkpoint, args.data, args.out, args.max_false_accept_rate, args.batch_size,
                            args.num_workers, args.device, args.pairs, args.preset, args.method, args.max_kept,
-                           args.svc)
+                           args.svc, args.cascade, args.max_pruned_correct)
     except (CheckpointError, DatasetError, DpcrError, ValueError) as error:
         print(f"calibrate: error: {error}", file=sys.stderr)
         return 2

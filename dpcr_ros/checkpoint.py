@@ -94,6 +94,15 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
 def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[DecisionModel, dict]:
     """Rebuild the model a checkpoint describes and load its weights; returns (model in eval mode, payload)."""
     payload = read_checkpoint(path)
+    return model_from_payload(payload, path).to(device).eval(), payload
+
+
+def model_from_payload(payload: dict, path) -> DecisionModel:
+    """The model of a payload's ``config``, ``calibration`` and ``state_dict`` (a checkpoint's, or the cascade
+    inside one); CheckpointError names ``path`` and what is wrong."""
+    for key in ("config", "state_dict"):
+        if key not in payload:
+            raise CheckpointError(f"checkpoint {path} lacks its {key!r} entry")
     try:
         config = DecisionModelConfig.from_dict(payload["config"])
     except (KeyError, TypeError, ValueError) as error:
@@ -118,4 +127,4 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
     if broken:  # e.g. a diverged training run: it would load, then give NaN for every hypothesis
         raise CheckpointError(f"checkpoint {path} holds NaN or Inf in {len(broken)} tensors, e.g. {broken[:3]}")
     model.load_state_dict(stored)
-    return model.to(device).eval(), payload
+    return model.eval()

@@ -24,7 +24,7 @@ from dpcr_ros.errors import DpcrError
 from dpcr_ros.features import Correspondences, FeatureConfig, find_correspondences
 from dpcr_ros.refinement import Refinement, RefinementConfig, refine_and_check
 from dpcr_ros.sc2 import HypothesisSet, SC2Config, generate_hypotheses
-from dpcr_ros.selection import (DROPPED_BY_SVC, INVALID, SCORED, Scorer, Selection, check_hypotheses,
+from dpcr_ros.selection import (DROPPED_BY_SVC, INVALID, SCORED, Scorer, Selection, SharedScores, check_hypotheses,
                                 raise_if_cancelled, select_hypothesis)
 from dpcr_ros.svc import SightViewConstraint, SVCConfig, Viewpoint
 
@@ -61,6 +61,8 @@ class VerifierConfig:
     accept_threshold: float = UNCALIBRATED_ACCEPT_THRESHOLD  # presets.with_thresholds sets the scorer's own
     device: str = "cpu"
     refinement: RefinementConfig = field(default_factory=RefinementConfig.indoor)
+    duplicate_re_deg: float = 1.5    # a hypothesis this close (and duplicate_te_m) to a scored one takes its score
+    duplicate_te_m: float = 0.03     # (selection.SharedScores; a tenth of the criterion; 0: every one scored)
 
     @property
     def stop_threshold(self) -> float:
@@ -82,7 +84,7 @@ class VerifierConfig:
     @classmethod
     def outdoor(cls) -> "VerifierConfig":
         return cls(features=FeatureConfig.outdoor(), sc2=SC2Config.outdoor(), svc=SVCConfig.outdoor(),
-                   refinement=RefinementConfig.outdoor())
+                   refinement=RefinementConfig.outdoor(), duplicate_re_deg=0.5, duplicate_te_m=0.06)
 
 
 @dataclass
@@ -92,7 +94,8 @@ class Verdict:
     caller gave the hypotheses), the refinement of the selection (None when refinement is disabled or nothing was
     selected), ``accepted`` (score >= accept_threshold, and unless RefinementConfig.lifts_accept the selection's
     score too when the refinement is published), seconds per stage (STAGES) and counts ("hypotheses",
-    "invalid", "svc_rejected", "after_svc" = kept for scoring, "scored").
+    "invalid", "svc_rejected", "after_svc" = kept for scoring, "scored", "duplicates" = scored hypotheses that took
+    a near one's score, "pruned" = scored by the model's cascade without the network).
 
     ``transform`` / ``score`` are the PUBLISHED ones: the refined transform and its score when the refinement was
     published (``refinement.published``), else the selection's; ``selection.transform`` / ``selection.score``
@@ -190,17 +193,23 @@ class Verifier:
                 svc = _Timed(SightViewConstraint(source, target, source_viewpoint, target_viewpoint, config.svc),
                              timer, "svc")
         with timer("scoring"):
-            pair_scorer = _Timed(self.scorer.for_pair(source, target, correspondences), timer, "scoring")
+            raw = self.scorer.for_pair(source, target, correspondences)
+        shared = (SharedScores(raw, config.duplicate_re_deg, config.duplicate_te_m)
+                  if config.duplicate_re_deg > 0 and config.duplicate_te_m > 0 else None)
+        pair_scorer = _Timed(raw if shared is None else shared, timer, "scoring")
         selection = select_hypothesis(hypotheses, pair_scorer, svc, config.max_kept, config.stop_threshold,
                                       cancel=cancel)
         refinement = None
         if config.refinement.enabled and selection.transform is not None:
             raise_if_cancelled(cancel)
-            with timer("refine"):
+            with timer("refine"):  # the refined pose is scored afresh, never by a near one's score
                 refinement = refine_and_check(source, target, selection.transform, selection.score,
-                                              config.refinement, pair_scorer.inner, None if svc is None else svc.inner)
+                                              config.refinement, raw, None if svc is None else svc.inner)
+        counts = _counts(selection)
+        counts["duplicates"] = 0 if shared is None else shared.duplicates
+        counts["pruned"] = int(getattr(raw, "pruned", 0))
         verdict = Verdict(selection, hypotheses, inlier_counts, accepted=False, timings_s=timer.seconds,
-                          counts=_counts(selection), refinement=refinement)
+                          counts=counts, refinement=refinement)
         verdict.accepted = bool(verdict.score >= config.accept_threshold)  # NaN (nothing kept) -> False
         if refinement is not None and refinement.published and not config.refinement.lifts_accept:
             # ICP manufactures agreement (it pulls even a false loop into overlap): refinement may keep or lose an

@@ -16,7 +16,10 @@ in this order:
    part: what lies where only one scan looked (beyond the other's range, behind a plane cut, around a corner).
    What is left is where the two scans meet, plus one to two columns of margin.
 3. ``max_points``: if more are left, a random subset of this many (uniform over the merged cloud, so each part
-   keeps its share and the density stays even); scoring draws with a fixed seed, so a score is repeatable.
+   keeps its share and the density stays even); scoring draws with a fixed seed, so a score is repeatable. With
+   ``priorities`` (one random number per point of each part, drawn once per pair: the rigid inputs of
+   model.DecisionModelConfig) the subset is the points of highest priority instead, so two hypotheses that keep
+   nearly the same points keep nearly the same subset, and a small change of the pose does not redraw it.
 
 If the meeting region would keep fewer than ``min_points`` points, it is skipped (2 is then not applied): a
 hypothesis that makes the scans meet nowhere still shows the model two clouds, side by side.
@@ -101,8 +104,10 @@ def apply_budget(source: np.ndarray, target: np.ndarray, budget: PointBudget,
 
 
 def budget_masks(source: np.ndarray, target: np.ndarray, budget: PointBudget,
-                 rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Which points of each part (as for apply_budget) the budget keeps: two boolean masks."""
+                 rng: np.random.Generator | None = None,
+                 priorities: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Which points of each part (as for apply_budget) the budget keeps: two boolean masks. ``priorities``: per
+    part, one number per point; the subset of step 3 keeps the highest (module docstring) instead of drawing."""
     source, target = np.asarray(source, np.float64), np.asarray(target, np.float64)
     source_kept, target_kept = np.ones(len(source), bool), np.ones(len(target), bool)
     if not budget.active:
@@ -118,9 +123,13 @@ def budget_masks(source: np.ndarray, target: np.ndarray, budget: PointBudget,
             target_kept[np.flatnonzero(target_kept)[~target_met]] = False
     total = int(source_kept.sum() + target_kept.sum())
     if budget.max_points and total > budget.max_points:
-        rng = np.random.default_rng(SCORING_SEED) if rng is None else rng
         keep = np.zeros(total, bool)
-        keep[rng.choice(total, budget.max_points, replace=False)] = True
+        if priorities is not None:
+            eligible = np.concatenate([np.asarray(priorities[0])[source_kept], np.asarray(priorities[1])[target_kept]])
+            keep[np.argpartition(-eligible, budget.max_points - 1)[:budget.max_points]] = True
+        else:
+            rng = np.random.default_rng(SCORING_SEED) if rng is None else rng
+            keep[rng.choice(total, budget.max_points, replace=False)] = True
         source_count = int(source_kept.sum())
         source_kept[np.flatnonzero(source_kept)[~keep[:source_count]]] = False
         target_kept[np.flatnonzero(target_kept)[~keep[source_count:]]] = False

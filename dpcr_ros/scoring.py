@@ -17,18 +17,21 @@ from __future__ import annotations
 
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from dpcr_ros.checkpoint import default_model_path, load_checkpoint
+from dpcr_ros.checkpoint import default_model_path, load_checkpoint, model_from_payload
 from dpcr_ros.clouds import validate_cloud
 from dpcr_ros.errors import InvalidTransformError
 from dpcr_ros.kpconv import ops
+from dpcr_ros.evidence import Evidence, residuals_of
 from dpcr_ros.kpconv.kpcnn import (KPCNNBatch, PreparedCloud, budgeted_parts, budgeted_pyramids, cloud_pyramid,
                                    collate, collate_merged)
 from dpcr_ros.model import DecisionModel
+from dpcr_ros.point_budget import SCORING_SEED
 
 
 def _validate_hypotheses(hypotheses: np.ndarray) -> np.ndarray:
@@ -148,26 +151,50 @@ class MergedPairScorer(_BatchedPairScorer):
     With a point budget (the model's ``budget``) each hypothesis's merged cloud is limited by it, as in training;
     the target's pyramid then depends on the hypothesis, its first level does not. With fit features (the model's
     ``fit``) each point's distance to the other part is searched per hypothesis in trees built once per pair (the
-    target's in the target frame, the source's in the source frame)."""
+    target's in the target frame, the source's in the source frame). With the evidence (the model's
+    ``evidence``) the residuals of the pair's matches (``correspondences``, indices into these clouds; None: the
+    scorer's own FPFH matches, evidence.Evidence) give each hypothesis its scalars and marks. With the rigid inputs
+    the source's grid lies in the source frame and moves with the hypothesis, and the budget's priorities are
+    drawn once per pair."""
 
     def __init__(self, model: DecisionModel, source: np.ndarray, target: np.ndarray, batch_size: int = 16,
-                 device: str | torch.device = "cpu"):
+                 device: str | torch.device = "cpu", correspondences=None, cascade: "Cascade | None" = None):
         from scipy.spatial import cKDTree
 
         self.model, self.batch_size, self.device = model, max(1, int(batch_size)), device
+        config = model.config
         self.source = validate_cloud(source, "source")
         self.target = validate_cloud(target, "target")
+        self.timings = {"neighbours_s": 0.0, "network_s": 0.0, "evidence_s": 0.0}
+        self.cascade = cascade if config.evidence.active else None
+        self.pruned = 0  # hypotheses the cascade scored without the network
+        self.evidence = config.evidence if config.evidence.active else None
+        if self.evidence is not None:
+            if correspondences is None:
+                correspondences = own_matches(self.source, self.target, self.evidence)
+            self.matches = (np.asarray(correspondences.source_indices, np.int64),
+                            np.asarray(correspondences.target_indices, np.int64))
+            self.matched = (np.asarray(correspondences.source_points, np.float64),
+                            np.asarray(correspondences.target_points, np.float64))  # metres
+        if not config.geometry:
+            return
         stored_target = self._as_stored(self.target)
-        self.target_levels = cloud_pyramid(stored_target, model.config.network)
-        self.budget = model.config.budget if model.config.budget.active else None
-        self.fit = model.config.fit if model.config.fit.active else None
-        if self.fit is not None:
-            scale = model.config.scale
+        self.target_levels = cloud_pyramid(stored_target, config.network)
+        self.budget = config.budget if config.budget.active else None
+        self.fit = config.fit if config.fit.active else None
+        self.per_point = self.fit is not None or self.evidence is not None or config.rigid_inputs
+        if self.per_point:
+            cell = config.network.cell_m(0)
             self.stored_target = stored_target
-            self.target_grid = ops.grid_subsample(stored_target, model.config.network.cell_m(0))
+            self.target_grid = ops.grid_subsample(stored_target, cell)
+        if self.fit is not None:
             self.target_tree = cKDTree(stored_target)
-            self.source_tree = cKDTree(self.source * scale)  # source frame, model units
-        self.timings = {"neighbours_s": 0.0, "network_s": 0.0}
+            self.source_tree = cKDTree(self.source * config.scale)  # source frame, model units
+        self.source_grid, self.priorities = None, None
+        if config.rigid_inputs:
+            self.source_grid = ops.grid_subsample(self._as_stored(self.source), config.network.cell_m(0))
+            draw = np.random.default_rng(SCORING_SEED)
+            self.priorities = (draw.random(len(self.source_grid[0])), draw.random(len(self.target_grid[0])))
 
     def _as_stored(self, points: np.ndarray) -> np.ndarray:
         """Points as a merged cloud of the dataset holds them (float32), then scaled, in float64."""
@@ -181,29 +208,118 @@ class MergedPairScorer(_BatchedPairScorer):
         return budgeted_pyramids(moved, None, self.model.config.network, self.budget,
                                  target_level0=self.target_levels[0])
 
-    def _fitted_parts(self, transform: np.ndarray) -> tuple[list[list[np.ndarray]], list[np.ndarray]]:
-        """The pyramids and first-level fit features of the moved source and of the target for one hypothesis."""
+    def _evidence(self, transforms: np.ndarray) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
+        """The evidence scalars (k, E) of a batch of hypotheses and, per hypothesis, the marks of the source's and
+        the target's points."""
         scale = self.model.config.scale
+        residuals = residuals_of(transforms, *self.matched, scale)
+        scalars = self.evidence.scalars(residuals, self.matched[1] * scale)
+        marks = []
+        for row in residuals:
+            inlier = row < self.evidence.inlier_m
+            source_marks, target_marks = np.zeros((len(self.source), 1), np.float32), \
+                np.zeros((len(self.target), 1), np.float32)
+            source_marks[self.matches[0][inlier], 0] = 1.0
+            target_marks[self.matches[1][inlier], 0] = 1.0
+            marks.append((source_marks, target_marks))
+        return scalars, marks
+
+    def _per_point_parts(self, transform: np.ndarray, marks: tuple[np.ndarray, np.ndarray] | None
+                         ) -> tuple[list[list[np.ndarray]], list[np.ndarray] | None]:
+        """The pyramids and first-level per-point features (fit features, evidence marks) of the moved source and
+        of the target for one hypothesis."""
+        config = self.model.config
+        scale = config.scale
         rotation, shift = transform[:3, :3], transform[:3, 3] * scale
         moved = self._as_stored(self.source @ rotation.T + transform[:3, 3])
         fit = self.fit
 
         def source_values(kept: np.ndarray) -> np.ndarray:
-            return fit.values(fit.distances(moved[kept], self.target_tree, -1))
+            columns = [] if fit is None else [fit.values(fit.distances(moved[kept], self.target_tree, -1))]
+            return np.concatenate(columns + ([] if marks is None else [marks[0][kept]]), axis=1)
 
         def target_values(kept: np.ndarray) -> np.ndarray:  # searched in the source frame: R^T (q - t s)
-            return fit.values(fit.distances((self.stored_target[kept] - shift) @ rotation, self.source_tree, -1))
+            columns = [] if fit is None else [
+                fit.values(fit.distances((self.stored_target[kept] - shift) @ rotation, self.source_tree, -1))]
+            return np.concatenate(columns + ([] if marks is None else [marks[1][kept]]), axis=1)
 
-        return budgeted_parts(moved, self.stored_target, self.model.config.network, self.budget, source_values,
-                              target_values, target_grid=self.target_grid)
+        valued = fit is not None or marks is not None
+        if not config.rigid_inputs:
+            return budgeted_parts(moved, self.stored_target, config.network, self.budget,
+                                  source_values if valued else None, target_values if valued else None,
+                                  target_grid=self.target_grid)
+        frame = np.array(transform, np.float64)
+        frame[:3, 3] *= scale
+        return budgeted_parts(self.source_grid[0], self.stored_target, config.network, self.budget,
+                              source_values if valued else None, target_values if valued else None,
+                              target_grid=self.target_grid, source_frame=frame, source_grid=self.source_grid,
+                              priorities=self.priorities)
 
-    def prepare_batch(self, transforms: np.ndarray) -> KPCNNBatch:
-        if self.fit is not None:
-            parts = [self._fitted_parts(transform) for transform in transforms]
-            return collate_merged([p[0] for p in parts], [1, 0], self.model.config.network,
-                                  extras=[p[1] for p in parts])
+    def score(self, hypotheses: np.ndarray) -> np.ndarray:
+        """Score = softmax(v)_t in [0, 1] of each hypothesis ((k, 4, 4), mapping source into target). With a
+        cascade, a hypothesis whose evidence-only score is under its ``prune_below`` keeps that score (a calibrated
+        probability too, far under any accept threshold) and the network scores only the others."""
+        if self.cascade is None:
+            return super().score(hypotheses)
+        hypotheses = _validate_hypotheses(hypotheses)
+        scores = np.zeros(len(hypotheses))
+        for start in range(0, len(hypotheses), self.batch_size):
+            began = time.perf_counter()
+            transforms = hypotheses[start:start + self.batch_size]
+            scalars, marks = self._evidence(transforms)
+            cheap = self.cascade.model.scores(collate([PreparedCloud([], [], [], np.zeros(0, np.uint8), evidence=row)
+                                                       for row in scalars]).to(self.device)).cpu().numpy()
+            scores[start:start + len(transforms)] = cheap
+            survivors = np.flatnonzero(cheap >= self.cascade.prune_below)
+            self.pruned += len(transforms) - len(survivors)
+            evidenced = time.perf_counter()
+            self.timings["evidence_s"] += evidenced - began
+            if len(survivors):
+                batch = self.prepare_batch(transforms[survivors], (scalars[survivors],
+                                                                   [marks[k] for k in survivors])).to(self.device)
+                searched = time.perf_counter()
+                scores[start + survivors] = self.model.scores(batch).cpu().numpy()
+                self.timings["neighbours_s"] += searched - evidenced
+                self.timings["network_s"] += time.perf_counter() - searched
+        return scores
+
+    def prepare_batch(self, transforms: np.ndarray, evidence: tuple | None = None) -> KPCNNBatch:
+        """The network's batch of the merged clouds of ``transforms``; ``evidence``: their (scalars, marks) when
+        already computed."""
+        if evidence is not None:
+            scalars, marks = evidence
+        else:
+            scalars, marks = self._evidence(transforms) if self.evidence is not None else (None, None)
+        if not self.model.config.geometry:
+            return collate([PreparedCloud([], [], [], np.zeros(0, np.uint8), evidence=row) for row in scalars])
+        evidence = None if scalars is None else list(scalars)
+        if self.per_point:
+            parts = [self._per_point_parts(transform, None if marks is None else marks[k])
+                     for k, transform in enumerate(transforms)]
+            extras = None if parts[0][1] is None else [p[1] for p in parts]
+            return collate_merged([p[0] for p in parts], [1, 0], self.model.config.network, extras=extras,
+                                  evidence=evidence)
         return collate_merged([self._parts(transform) for transform in transforms], [1, 0],
-                              self.model.config.network)
+                              self.model.config.network, evidence=evidence)
+
+
+def own_matches(source: np.ndarray, target: np.ndarray, evidence: Evidence):
+    """The pair's FPFH matches as the preset's front end finds them (evidence.Evidence's voxel and count), for a
+    caller that gives only poses: indices into ``source`` / ``target`` as given."""
+    from dpcr_ros.features import FeatureConfig, find_correspondences
+
+    config = FeatureConfig.for_voxel(evidence.voxel_m, evidence.max_matches)
+    return find_correspondences(source, target, config)
+
+
+@dataclass
+class Cascade:
+    """The cheap first stage of a decision model (checkpoint.load_cascade): an evidence-only model, calibrated,
+    whose score of a hypothesis under ``prune_below`` stands as the hypothesis's score without the network
+    (fitted so that few right hypotheses of the calibration split fall under it)."""
+
+    model: DecisionModel
+    prune_below: float
 
 
 class DecisionScorer:
@@ -212,21 +328,32 @@ class DecisionScorer:
     features, whose merged clouds it cannot build: that model always scores through MergedPairScorer)."""
 
     name = "decision_kpcnn"
-    needs_correspondences = False  # the model looks only at the merged cloud
 
     def __init__(self, model: DecisionModel, device: str | torch.device = "cpu", batch_size: int = 16,
-                 metadata: dict | None = None, reuse_per_pair: bool = False):
+                 metadata: dict | None = None, reuse_per_pair: bool = False, cascade: Cascade | None = None):
         self.model = model.to(device).eval()
         self.device, self.batch_size = device, batch_size
         self.reuse_per_pair = reuse_per_pair
         self.metadata = dict(metadata or {})
+        self.cascade = cascade
+        if cascade is not None:
+            cascade.model.to(device).eval()
+
+    @property
+    def needs_correspondences(self) -> bool:
+        """True for a model with the front end's evidence: the pipeline then gives it the pair's FPFH matches
+        (else it finds its own); a geometry-only model looks only at the merged cloud."""
+        return self.model.config.evidence.active
 
     def for_pair(self, source: np.ndarray, target: np.ndarray, correspondences=None) -> DecisionPairScorer:
-        """Per-pair precomputation; correspondences are not used (the model looks only at the merged cloud)."""
-        del correspondences
-        if self.reuse_per_pair and not self.model.config.budget.active and not self.model.config.fit.active:
+        """Per-pair precomputation; ``correspondences`` (features.Correspondences into these clouds) feed a model
+        with the evidence (None: its own FPFH matches), and are not used by a geometry-only model."""
+        config = self.model.config
+        if (self.reuse_per_pair and not config.budget.active and not config.fit.active and not config.evidence.active
+                and not config.rigid_inputs):
             return DecisionPairScorer(self.model, source, target, self.batch_size, self.device)
-        return MergedPairScorer(self.model, source, target, self.batch_size, self.device)
+        return MergedPairScorer(self.model, source, target, self.batch_size, self.device,
+                                correspondences if config.evidence.active else None, self.cascade)
 
     def warm_up(self) -> float:
         """Score one batch of a small synthetic pair (a floor and a wall, 4 m across) once, so that the first real
@@ -262,4 +389,23 @@ def load_decision_model(path: str | os.PathLike | None = None, device: str | tor
                                                    "first_cell_m", "scale", "neighbour_caps", "calibration",
                                                    "accept_threshold", "local_map_accept_threshold")}
     metadata["path"] = str(path)
-    return DecisionScorer(model, device, batch_size, metadata)
+    cascade = load_cascade(payload, path)
+    return DecisionScorer(model, device, batch_size, metadata, cascade=cascade)
+
+
+def load_cascade(payload: dict, path) -> Cascade | None:
+    """The cascade a checkpoint carries (``cascade``: an evidence-only model's config, weights, calibration and
+    ``prune_below``, written by ``python -m dpcr_ros.calibrate --cascade``), or None."""
+    stored = payload.get("cascade")
+    if stored is None:
+        return None
+    from dpcr_ros.errors import CheckpointError
+
+    try:
+        prune_below = float(stored["prune_below"])
+    except (KeyError, TypeError, ValueError) as error:
+        raise CheckpointError(f"checkpoint {path} has a cascade without a valid prune_below: {error}") from error
+    cheap = model_from_payload(stored, f"{path} (its cascade)")
+    if cheap.config.geometry or not cheap.config.evidence.active:
+        raise CheckpointError(f"checkpoint {path}: its cascade must be an evidence-only model")
+    return Cascade(cheap, prune_below)

@@ -71,6 +71,42 @@ class Selection:
     kept_indices: np.ndarray  # hypotheses kept after SVC (at most m), in order; scored up to the early stop
 
 
+class SharedScores:
+    """A pair scorer that scores near-identical hypotheses once: a hypothesis within ``re_deg`` and ``te_m`` of
+    one already scored for this pair (earlier, or earlier in the same batch) takes that one's score, so the front
+    end's repeats (SC2's first 100 hypotheses of a full pair are often a handful of poses) cost nothing. The radius
+    is a small share of the criterion (presets: a tenth), inside which a stable score moves by far less than any
+    decision needs. ``duplicates`` counts the hypotheses that took another's score."""
+
+    def __init__(self, inner: PairScorer, re_deg: float, te_m: float):
+        self.inner, self.re_deg, self.te_m = inner, float(re_deg), float(te_m)
+        self.scored, self.scores = np.zeros((0, 4, 4)), np.zeros(0)
+        self.duplicates = 0
+
+    def score(self, hypotheses: np.ndarray) -> np.ndarray:
+        from dpcr_ros.geometry import transform_errors
+
+        hypotheses = np.asarray(hypotheses, np.float64).reshape(-1, 4, 4)
+        source = np.full(len(hypotheses), -1)  # per hypothesis: the index (in the scored ones) whose score it takes
+        fresh: list[int] = []
+        for k, hypothesis in enumerate(hypotheses):
+            known = np.concatenate([self.scored, hypotheses[fresh]])
+            if len(known):
+                re_deg, te_m = transform_errors(known, hypothesis)
+                near = np.flatnonzero((re_deg <= self.re_deg) & (te_m <= self.te_m))
+                if near.size:
+                    source[k] = near[0]
+                    continue
+            source[k] = len(self.scored) + len(fresh)
+            fresh.append(k)
+        if fresh:
+            self.scores = np.concatenate([self.scores, np.asarray(self.inner.score(hypotheses[fresh]), np.float64)
+                                          .reshape(-1)])
+            self.scored = np.concatenate([self.scored, hypotheses[fresh]])
+        self.duplicates += len(hypotheses) - len(fresh)
+        return self.scores[source]
+
+
 def check_hypotheses(hypotheses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Validate a hypothesis stack: returns (float64 (K, 4, 4) array, bool (K,) mask of the rigid, finite ones).
 

@@ -28,10 +28,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 
 from dpcr_ros import files
-from dpcr_ros.data.shards import MergedCloudDataset
+from dpcr_ros.data.shards import KIND_NAMES, MergedCloudDataset
+from dpcr_ros.evidence import Evidence
 from dpcr_ros.errors import CheckpointError, DatasetError
 from dpcr_ros.kpconv import ops
 from dpcr_ros.kpconv.kpcnn import KPCNNConfig, PreparedCloud, collate, prepare_tagged
@@ -77,6 +77,7 @@ class TrainConfig:
                                                  "head_width": 256, "blocks_per_level": 2, "scale": 1.0})
     best_metric: str = "roc_auc"         # validation figure that picks best.pt (one of BEST_METRICS)
     init_from: str = ""                  # fine-tune: start from this checkpoint's network and weights
+    kind_weights: dict = field(default_factory=dict)  # loss weight per sample kind (KIND_NAMES), e.g. near misses
 
     def check(self) -> None:
         if self.balance not in ("weighted_loss", "sampler", "none"):
@@ -87,10 +88,15 @@ class TrainConfig:
             raise ValueError(f"validation_fraction must be in (0, 1), got {self.validation_fraction}")
         if self.best_metric not in BEST_METRICS:
             raise ValueError(f"best_metric must be one of {', '.join(BEST_METRICS)}, got {self.best_metric!r}")
+        unknown = set(self.kind_weights) - set(KIND_NAMES)
+        if unknown or any(not float(w) > 0 for w in self.kind_weights.values()):
+            raise ValueError(f"kind_weights takes weights > 0 for {', '.join(KIND_NAMES)}, got {self.kind_weights}")
 
 
 def load_config(path: str | os.PathLike | None, overrides: list[str]) -> TrainConfig:
     """TrainConfig from a YAML file plus ``key=value`` overrides (values parsed as YAML; ``model.x=`` nests)."""
+    import yaml  # the "train" extra (pyyaml)
+
     values: dict = {}
     if path is not None:
         values = yaml.safe_load(Path(path).read_text()) or {}
@@ -173,13 +179,13 @@ def augment(points: np.ndarray, config: TrainConfig, rng: np.random.Generator) -
 
 
 class PreparedDataset(torch.utils.data.Dataset):
-    """Merged clouds -> network inputs (scaled, augmented when training); runs in DataLoader workers."""
+    """Merged clouds -> network inputs (scaled, augmented when training; model.DecisionModelConfig.prepare); runs
+    in DataLoader workers. ``kind_weights``: each sample's loss weight by its kind (KIND_NAMES; default 1)."""
 
-    def __init__(self, dataset: MergedCloudDataset, network: KPCNNConfig, scale: float, config: TrainConfig,
-                 training: bool, budget: PointBudget | None = None, fit: FitFeatures | None = None):
-        self.dataset, self.network, self.scale, self.config, self.training = dataset, network, scale, config, training
-        self.budget = budget
-        self.fit = fit if fit is not None and fit.active else None
+    def __init__(self, dataset: MergedCloudDataset, model_config: DecisionModelConfig, config: TrainConfig,
+                 training: bool):
+        self.dataset, self.model_config, self.config, self.training = dataset, model_config, config, training
+        self.kind_weights = np.array([float(config.kind_weights.get(name, 1.0)) for name in KIND_NAMES])
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -187,25 +193,59 @@ class PreparedDataset(torch.utils.data.Dataset):
 
     def __getitem__(self, index: int) -> PreparedCloud:
         sample = self.dataset[index]
-        points = np.asarray(sample.points, dtype=np.float64) * self.scale
-        # the fit features of the merged cloud as stored (as scoring sees it), before the augmentation's jitter
-        values = None if self.fit is None else self.fit.of_merged(points, sample.tags)
-        rng = None  # validation: the point budget's subset drawn as at scoring time
+        points = np.asarray(sample.points, dtype=np.float64) * self.model_config.scale
+        rng, moved = None, None  # validation: the point budget's subset drawn as at scoring time
         if self.training:
             # a pure function of (seed, epoch, sample): resumed runs see the same augmentation
             rng = np.random.default_rng([self.config.seed, self.epoch, index])
-            points = augment(points, self.config, rng)
-        return prepare_tagged(points, sample.tags, self.network, label=sample.label, budget=self.budget, rng=rng,
-                              values=values)
+            moved = augment(points, self.config, rng)
+        # the fit features and the evidence of the merged cloud as stored (as scoring sees it), before the
+        # augmentation's jitter; the network sees the augmented cloud
+        prepared = self.model_config.prepare(points, sample.tags, sample.matches, label=sample.label, rng=rng,
+                                             moved=moved)
+        prepared.weight = float(self.kind_weights[sample.kind])
+        return prepared
+
+
+def model_config_of(settings: dict, dataset: MergedCloudDataset, train_indices: np.ndarray,
+                    config: TrainConfig) -> DecisionModelConfig:
+    """A new model's config from the training config's ``model`` settings (network, scale, point_budget,
+    fit_features, evidence, geometry, rigid_inputs), its neighbour caps calibrated on training samples."""
+    extras = ("scale", "point_budget", "fit_features", "evidence", "geometry", "rigid_inputs")
+    network = KPCNNConfig.from_dict({k: v for k, v in settings.items() if k not in extras}
+                                    | {"neighbour_caps": [40] * len(settings["widths"])})
+    scale = float(settings.get("scale", 1.0))
+    budget = PointBudget.from_dict(settings.get("point_budget"))
+    geometry = bool(settings.get("geometry", True))
+    if geometry:
+        network = KPCNNConfig.from_dict({**network.to_dict(), "neighbour_caps": list(
+            calibrate_caps(dataset, train_indices, network, scale, config, budget))})
+    return DecisionModelConfig.with_fit(network, scale, budget, FitFeatures.from_dict(settings.get("fit_features")),
+                                        Evidence.from_dict(settings.get("evidence")), geometry,
+                                        bool(settings.get("rigid_inputs", False)))
+
+
+def widened_config(start: DecisionModelConfig, settings: dict) -> DecisionModelConfig:
+    """A fine-tune's config: the start's network, caps, scale and budget, widened by what the training config's
+    ``model`` settings add where the start has none (fit features, the evidence) and with its rigid_inputs."""
+    fit = start.fit if start.fit.active else FitFeatures.from_dict(settings.get("fit_features"))
+    evidence = start.evidence if start.evidence.active else Evidence.from_dict(settings.get("evidence"))
+    rigid = start.rigid_inputs or bool(settings.get("rigid_inputs", False))
+    return DecisionModelConfig.with_fit(start.network, start.scale, start.budget, fit, evidence, start.geometry,
+                                        rigid)
 
 
 def widened_state(start: dict, fresh: dict) -> dict:
-    """The weights of ``start`` for a model whose first convolution takes more input features: a tensor whose
-    input-feature axis grew gets the new rows as zeros (so the widened model first gives the start's outputs);
-    every other tensor must match."""
+    """The weights of ``start`` for a model whose first convolution takes more input features or whose head takes
+    the evidence: a tensor whose input axis grew gets the new rows as zeros (so the widened model first gives the
+    start's outputs); a module the start lacks (the evidence encoder) keeps its fresh weights; every other tensor
+    must match."""
     state = {}
     for key, value in fresh.items():
         stored = start.get(key)
+        if stored is None and key.startswith("evidence.") and not any(k.startswith("evidence.") for k in start):
+            state[key] = value
+            continue
         if stored is None:
             raise CheckpointError(f"init_from: the start checkpoint lacks {key}")
         if tuple(stored.shape) == tuple(value.shape):
@@ -219,6 +259,17 @@ def widened_state(start: dict, fresh: dict) -> dict:
         widened.narrow(grown[0], 0, stored.shape[grown[0]]).copy_(stored)
         state[key] = widened
     return state
+
+
+def weighted_loss(logits: torch.Tensor, targets: torch.Tensor, class_weights: torch.Tensor | None,
+                  sample_weights: torch.Tensor | None) -> torch.Tensor:
+    """Cross entropy weighted per class and per sample (its kind's weight), normalised by the weights' sum: with
+    every sample weight 1 it is torch's class-weighted cross entropy."""
+    weights = torch.ones_like(logits[:, 0]) if class_weights is None else class_weights[targets]
+    if sample_weights is not None:
+        weights = weights * sample_weights
+    losses = torch.nn.functional.cross_entropy(logits, targets, reduction="none")
+    return (weights * losses).sum() / weights.sum()
 
 
 def worker_context(num_workers: int) -> str | None:
@@ -340,26 +391,14 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
         model_config = DecisionModelConfig.from_dict(stored["config"])
     elif config.init_from:
         start = read_checkpoint(config.init_from)  # CheckpointError names the file and what is wrong
-        model_config = DecisionModelConfig.from_dict(start["config"])
-        fit = FitFeatures.from_dict(config.model.get("fit_features"))
-        if fit.active and not model_config.fit.active:  # the start's network, widened to take the fit features
-            model_config = DecisionModelConfig.with_fit(model_config.network, model_config.scale, model_config.budget,
-                                                        fit)
+        model_config = widened_config(DecisionModelConfig.from_dict(start["config"]), config.model)
         if rank == 0:
             caps = list(model_config.network.neighbour_caps)
             print(f"train: fine-tuning {config.init_from}: its network, caps {caps} and scale {model_config.scale} "
-                  f"(the config's model settings are not used{', but its fit features are' if fit.active else ''})",
-                  file=sys.stderr)
+                  f"(of the config's model settings only the fit features, the evidence and rigid_inputs are "
+                  f"used, where the start has none)", file=sys.stderr)
     else:
-        network = KPCNNConfig.from_dict({k: v for k, v in config.model.items()
-                                         if k not in ("scale", "point_budget", "fit_features")}
-                                        | {"neighbour_caps": [40] * len(config.model["widths"])})
-        scale = float(config.model.get("scale", 1.0))
-        budget = PointBudget.from_dict(config.model.get("point_budget"))
-        network = KPCNNConfig.from_dict({**network.to_dict(), "neighbour_caps": list(
-            calibrate_caps(dataset, train_indices, network, scale, config, budget))})
-        model_config = DecisionModelConfig.with_fit(network, scale, budget,
-                                                    FitFeatures.from_dict(config.model.get("fit_features")))
+        model_config = model_config_of(config.model, dataset, train_indices, config)
     torch.manual_seed(config.seed)
     model = DecisionModel(model_config)
     if start is not None:
@@ -389,11 +428,11 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
     counts = np.array([(train_labels == 1).sum(), (train_labels == 0).sum()], np.float64)  # classes (correct, wrong)
     class_weights = (torch.tensor(counts.sum() / (2.0 * np.maximum(counts, 1)), dtype=torch.float32, device=device)
                      if config.balance == "weighted_loss" else None)
-    budget = model_config.budget if model_config.budget.active else None
-    training_set = PreparedDataset(dataset, model_config.network, model_config.scale, config, training=True,
-                                   budget=budget, fit=model_config.fit)
-    validation_set = PreparedDataset(dataset, model_config.network, model_config.scale, config, training=False,
-                                     budget=budget, fit=model_config.fit)
+    if model_config.evidence.active and not dataset.has_matches:
+        raise DatasetError("the model takes the front end's evidence, but the dataset's shards hold no matches "
+                           "(rebuild it with this version's build_dataset)")
+    training_set = PreparedDataset(dataset, model_config, config, training=True)
+    validation_set = PreparedDataset(dataset, model_config, config, training=False)
     validation_batches = [validation_indices[s:s + config.batch_size].tolist()
                           for s in range(0, len(validation_indices), config.batch_size)][rank::world]
     loader_options = {"collate_fn": collate, "num_workers": config.num_workers, "persistent_workers": False,
@@ -434,7 +473,7 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
             batch = batch.to(device)
             targets = class_targets(batch.labels)
             logits = ddp(batch)
-            loss = torch.nn.functional.cross_entropy(logits, targets, weight=class_weights)
+            loss = weighted_loss(logits, targets, class_weights, batch.weights)
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             if config.grad_clip > 0:

@@ -87,6 +87,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="share of each overlapping pair's samples that are ground-truth perturbations around "
                              "the label boundary, half just inside (5-15 deg / 15-30 cm indoor), half just outside "
                              "(15-30 deg / 30-60 cm) (default 0)")
+    parser.add_argument("--boundary-outside-factor", type=float, default=0.0,
+                        help="the outside band of --boundary-share reaches this many times the thresholds "
+                             "(default 0: 2, the near-miss factor; 3 gives 15-45 deg / 30-90 cm indoor)")
     parser.add_argument("--high-overlap-ratio", type=float, default=1.0,
                         help="keep at most R pairs of overlap >= 0.3 per pair of 0.1 - 0.3, drawn at random "
                              "(default 1.0, as 3DMatch / 3DLoMatch; a negative value keeps all pairs, as the paper)")
@@ -107,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     overrides = dict(min_overlap=args.min_overlap, max_per_pair=args.max_per_pair,
                      correct_fraction=args.correct_fraction, non_overlap_share=args.non_overlap_share,
                      max_false_overlap=args.max_false_overlap,
-                     boundary_share=args.boundary_share,
+                     boundary_share=args.boundary_share, boundary_outside_factor=args.boundary_outside_factor,
                      near_miss_fill=not args.no_near_miss_fill, seed=args.seed,
                      high_overlap_ratio=None if args.high_overlap_ratio < 0 else args.high_overlap_ratio)
     if args.voxel is not None:

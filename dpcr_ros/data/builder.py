@@ -93,6 +93,7 @@ class BuilderConfig:
     boundary_share: float = 0.0        # share of a pair's samples drawn around the label boundary (docstring)
     boundary_re_from: float = 1.0 / 3.0  # inside band starts at this share of the RE threshold (5 of 15 deg)
     boundary_te_from: float = 0.5      # ... and of the TE threshold (15 of 30 cm)
+    boundary_outside_factor: float = 0.0  # the outside band reaches this x the thresholds (0: small_error_factor)
     duplicate_re_deg: float = 1.0      # two hypotheses closer than this and duplicate_te_m are one
     duplicate_te_m: float = 0.02
     preset: str = "indoor"
@@ -109,9 +110,10 @@ class BuilderConfig:
         if not 0.0 <= self.non_overlap_share <= 1.0:
             raise DpcrError(f"non_overlap_share must be in [0, 1], got {self.non_overlap_share}")
         if not (0.0 <= self.boundary_share <= 1.0 and 0.0 <= self.boundary_re_from < 1.0
-                and 0.0 <= self.boundary_te_from < 1.0 and self.small_error_factor > 1.0):
-            raise DpcrError("boundary_share must be in [0, 1], boundary_re_from / boundary_te_from in [0, 1) and "
-                            "small_error_factor > 1")
+                and 0.0 <= self.boundary_te_from < 1.0 and self.small_error_factor > 1.0
+                and (self.boundary_outside_factor == 0.0 or self.boundary_outside_factor > 1.0)):
+            raise DpcrError("boundary_share must be in [0, 1], boundary_re_from / boundary_te_from in [0, 1), "
+                            "small_error_factor > 1 and boundary_outside_factor 0 or > 1")
         if self.preset not in ("indoor", "outdoor"):
             raise DpcrError(f"preset must be 'indoor' or 'outdoor', got {self.preset!r}")
 
@@ -206,7 +208,11 @@ def build_pair(pair, pair_id: int, config: BuilderConfig, false_loop: bool = Fal
         hypotheses = hypothesis_set.hypotheses[:config.max_hypotheses]
         inlier_ratio = float(inliers.mean())
     except DegenerateCorrespondencesError:
-        hypotheses, inlier_ratio = np.zeros((0, 4, 4)), 0.0
+        hypotheses, inlier_ratio, correspondences = np.zeros((0, 4, 4)), 0.0, None
+    # the front end's matches as indices into every merged cloud of the pair (source rows first): the evidence
+    # inputs (evidence.py) a scorer computes from the same matches
+    matches = (np.zeros((0, 2), np.int64) if correspondences is None else
+               np.stack([correspondences.source_indices, len(source) + correspondences.target_indices], axis=1))
     re_deg, te_m = transform_errors(hypotheses, transform_gt) if len(hypotheses) else (np.zeros(0), np.zeros(0))
     overlaps = overlap_ratios(source, target_tree, hypotheses, config.overlap_distance_m) if len(hypotheses) \
         else np.zeros(0)
@@ -265,7 +271,7 @@ def build_pair(pair, pair_id: int, config: BuilderConfig, false_loop: bool = Fal
         points, tags = merge_clouds(transform_points(transform, source), target)
         samples.append(MergedCloud(points=points, tags=tags, label=int(kind == CORRECT), kind=kind,
                                    re_deg=float(sample_re), te_m=float(sample_te), overlap=pair_overlap,
-                                   pair_id=pair_id))
+                                   pair_id=pair_id, matches=matches))
         details.append({"kind": kind, "origin": origin_name, "rank": int(rank), "re_deg": round(float(sample_re), 4),
                         "te_m": round(float(sample_te), 5), "overlap": round(float(sample_overlap), 5),
                         "points": int(len(points))})
@@ -309,8 +315,9 @@ def boundary_transform(transform_gt: np.ndarray, correct: bool, rng: np.random.G
         re_band, te_band = inside_re, inside_te
         re_rest, te_rest = (0.0, inside_re[0]), (0.0, inside_te[0])
     else:
-        re_band = ((1 + margin) * re_max, config.small_error_factor * re_max)
-        te_band = ((1 + margin) * te_max, config.small_error_factor * te_max)
+        factor = config.boundary_outside_factor or config.small_error_factor
+        re_band = ((1 + margin) * re_max, factor * re_max)
+        te_band = ((1 + margin) * te_max, factor * te_max)
         re_rest, te_rest = (0.0, inside_re[1]), (0.0, inside_te[1])
     which = int(rng.integers(3))  # 0: RE in its band, 1: TE in its band, 2: both
     angle = rng.uniform(*(re_band if which in (0, 2) else re_rest))

@@ -12,8 +12,10 @@ scans: write them outside the package, whose releases must not contain them.
 **Three splits.** The scans of each kind come from a few sources (repositories). One source per kind is kept out
 of training whole (``HELD_OUT``): everything of it goes to ``held_out``, the set whose figures are reported. Of
 every other sequence of at least ``calibration_min_scans`` scans, the last ``calibration_share`` of its scans go to
-``calibration``: pairs for fitting the accept threshold and the calibration, apart from both training and the
-reported figures. The rest is ``train``. A pair's two scans are always of one split.
+``calibration``, and so do whole sources named in ``CALIBRATION_SOURCES`` (indoors: no sequence is long enough):
+pairs for fitting the accept threshold and the calibration, apart from both training and the reported figures. The
+rest is ``train``. A pair's two scans are always of one split. One-scan pairs draw their scan source by source, so
+every sensor counts alike however many scans it brought.
 
 **Pairs** (deterministic from ``seed``; overlap = share of the source's voxels within a distance of the target's
 under the ground truth, data.overlap: 5 cm on 2 cm voxels indoors, 45 cm on 30 cm voxels for LiDAR):
@@ -55,10 +57,15 @@ from dpcr_ros.geometry import invert_transform, make_transform, project_to_rotat
 from dpcr_ros.svc import Viewpoint
 
 KINDS = ("indoor", "outdoor")
-SOURCES = {"indoor": ("regtr_3dmatch", "nvblox_3dmatch", "apc_vision_toolbox"),
-           "outdoor": ("balm_realworld", "scancontext_kitti00")}
+SOURCES = {"indoor": ("regtr_3dmatch", "nvblox_3dmatch", "apc_vision_toolbox", "slambook2_rgbd", "arc_robot_vision",
+                      "icp_camera_tracking"),
+           "outdoor": ("balm_realworld", "scancontext_kitti00", "apollo_southbay_lrb", "av2_api_testdata",
+                       "ouster_sdk", "mlcc_livox", "mmdet3d_nuscenes", "vreloc_sample")}
 # one source of each kind never seen in training: an unseen building (Kinect frames) and an unseen LiDAR (HDL-64E)
 HELD_OUT = {"indoor": ("nvblox_3dmatch",), "outdoor": ("scancontext_kitti00",)}
+# whole sources whose every scan goes to the calibration split (indoors no sequence is long enough to give its last
+# scans to it: the home frames of a Kinect-type camera calibrate the indoor model instead)
+CALIBRATION_SOURCES = {"indoor": ("slambook2_rgbd",), "outdoor": ()}
 POSITIVE_QUALITY = {"indoor": ("verified", "verified_after_icp", "plausible"),
                     "outdoor": ("verified", "verified_after_icp")}
 # fragments are fused in the camera frame of their first depth frame; 3DMatch's intrinsics
@@ -73,6 +80,7 @@ class PoolRecipe:
     kind: str = "outdoor"
     seed: int = 0
     held_out: tuple[str, ...] = ()                  # () = HELD_OUT[kind]
+    calibration_sources: tuple[str, ...] | None = None  # None = CALIBRATION_SOURCES[kind]; () = none
     posed_per_stride: int = 80                      # posed pairs kept per distinct stride of a sequence (0: all)
     cut_bands: tuple[tuple[float, float], ...] = ((0.10, 0.25), (0.25, 0.50))
     cuts_per_band: int = 150
@@ -102,6 +110,10 @@ class PoolRecipe:
     @property
     def held_out_sources(self) -> tuple[str, ...]:
         return tuple(self.held_out) or HELD_OUT[self.kind]
+
+    @property
+    def whole_calibration_sources(self) -> tuple[str, ...]:
+        return CALIBRATION_SOURCES[self.kind] if self.calibration_sources is None else tuple(self.calibration_sources)
 
     @property
     def overlap_voxel_m(self) -> float:
@@ -460,7 +472,11 @@ class _Builder:
                 self._draw(lambda: self._one_scan(low, high), f"one_scan {low}-{high}")
 
     def _random_scan(self) -> PoolScan:
-        keys = sorted(self.scans)
+        """A source drawn uniformly, then one of its scans: each sensor counts alike, however many scans it
+        brought (a long sequence of one LiDAR would otherwise make nearly every one-scan pair)."""
+        sources = sorted({scan.source for scan in self.scans.values()})
+        source = sources[int(self.rng.integers(len(sources)))]
+        keys = sorted(key for key, scan in self.scans.items() if scan.source == source)
         return self.scans[keys[int(self.rng.integers(len(keys)))]]
 
     def _one_scan(self, low: float, high: float) -> bool:
@@ -524,10 +540,13 @@ class _Builder:
 def split_of_scans(scans: dict[str, PoolScan], recipe: PoolRecipe) -> dict[str, str]:
     """The split of every scan: ``held_out`` (its source is held out), ``calibration`` (among the last
     ``calibration_share`` of a long sequence's scans) or ``train``."""
-    held = recipe.held_out_sources
-    unknown = set(held) - set(SOURCES[recipe.kind])
+    held, calibrating = recipe.held_out_sources, recipe.whole_calibration_sources
+    unknown = (set(held) | set(calibrating)) - set(SOURCES[recipe.kind])
     if unknown:
-        raise DatasetError(f"held-out sources {sorted(unknown)} are not {recipe.kind} sources {SOURCES[recipe.kind]}")
+        raise DatasetError(f"held-out / calibration sources {sorted(unknown)} are not {recipe.kind} sources "
+                           f"{SOURCES[recipe.kind]}")
+    if set(held) & set(calibrating):
+        raise DatasetError(f"sources {sorted(set(held) & set(calibrating))} cannot be both held out and calibration")
     sequences: dict = {}
     for scan in scans.values():
         sequences.setdefault(scan.sequence, []).append(scan)
@@ -538,7 +557,7 @@ def split_of_scans(scans: dict[str, PoolScan], recipe: PoolRecipe) -> dict[str, 
                              if len(members) >= recipe.calibration_min_scans else len(members))
         for rank, scan in enumerate(members):
             splits[scan.key] = ("held_out" if scan.source in held else
-                                "calibration" if rank >= first_calibration else "train")
+                                "calibration" if rank >= first_calibration or scan.source in calibrating else "train")
     return splits
 
 

@@ -15,6 +15,13 @@ Arrays of a shard holding S merged clouds with N points in all:
     re_deg, te_m, overlap  float32 (S,)  errors against ground truth and the overlap of the pair
     pair_ids int32   (S,)    index of the source pair in the manifest's "pairs" list
 
+Version 2 adds the front end's correspondences (the evidence inputs of evidence.py), optional per shard:
+
+    matches        int32 (C, 2)   per match, (source point, target point) as indices into its merged cloud
+    match_offsets  int64 (S + 1)  cloud s has matches[match_offsets[s]:match_offsets[s + 1]]
+
+A version-1 shard (or one written without matches) reads with ``matches`` None for every sample.
+
 Shards are written atomically (temp file + rename) so an interrupted build never leaves a half shard.
 """
 
@@ -34,7 +41,7 @@ from dpcr_ros import files
 from dpcr_ros.errors import DatasetError
 
 FORMAT_NAME = "dpcr-merged-clouds"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 KIND_NAMES = (
     "correct",
     "wrong_large_overlap_large_error",
@@ -43,6 +50,7 @@ KIND_NAMES = (
     "wrong_small_overlap_small_error",
 )
 _ARRAYS = ("points", "tags", "offsets", "labels", "kinds", "re_deg", "te_m", "overlap", "pair_ids")
+_MATCH_ARRAYS = ("matches", "match_offsets")
 MAX_SHARD_POINTS = 200_000_000
 
 
@@ -58,6 +66,7 @@ class MergedCloud:
     te_m: float = float("nan")
     overlap: float = float("nan")
     pair_id: int = -1
+    matches: np.ndarray | None = None  # (C, 2) int: the front end's matches as indices into points, or None
 
 
 def write_shard(path: str | os.PathLike, samples: list[MergedCloud]) -> None:
@@ -76,6 +85,13 @@ def write_shard(path: str | os.PathLike, samples: list[MergedCloud]) -> None:
         "overlap": np.array([s.overlap for s in samples], np.float32),
         "pair_ids": np.array([s.pair_id for s in samples], np.int32),
     }
+    if samples and all(s.matches is not None for s in samples):
+        matches = [np.asarray(s.matches, np.int64).reshape(-1, 2) for s in samples]
+        for sample, own in zip(samples, matches):
+            if len(own) and (own.min() < 0 or own.max() >= len(sample.points)):
+                raise DatasetError("a sample's matches index outside its merged cloud")
+        arrays["matches"] = np.concatenate(matches).astype(np.int32)
+        arrays["match_offsets"] = np.concatenate([[0], np.cumsum([len(m) for m in matches])]).astype(np.int64)
     with files.atomic_path(path) as temporary, open(temporary, "wb") as handle:
         np.savez(handle, **arrays)
 
@@ -86,9 +102,22 @@ def read_shard(path: str | os.PathLike) -> dict[str, np.ndarray]:
     _shard_layout(path)  # every array there, sizes consistent
     try:
         with np.load(path, allow_pickle=False) as archive:
-            return {name: archive[name] for name in _ARRAYS}
+            arrays = {name: archive[name] for name in _ARRAYS}
+            if all(name in archive.files for name in _MATCH_ARRAYS):
+                arrays.update({name: archive[name] for name in _MATCH_ARRAYS})
     except Exception as error:
         raise DatasetError(f"shard {path} could not be read: {error}") from error
+    if "matches" in arrays:
+        offsets, matches = arrays["match_offsets"], arrays["matches"]
+        if (len(offsets) != len(arrays["labels"]) + 1 or (len(offsets) and offsets[0] != 0)
+                or offsets[-1] != len(matches) or np.any(np.diff(offsets) < 0)
+                or matches.ndim != 2 or matches.shape[1] != 2):
+            raise DatasetError(f"shard {path} has inconsistent match offsets / sizes")
+        sizes = np.diff(arrays["offsets"])
+        owner = np.repeat(np.arange(len(sizes)), np.diff(offsets))
+        if len(matches) and (matches.min() < 0 or np.any(matches.max(axis=1) >= sizes[owner])):
+            raise DatasetError(f"shard {path} has matches outside their merged clouds")
+    return arrays
 
 
 def write_manifest(root: str | os.PathLike, manifest: dict) -> None:
@@ -140,6 +169,11 @@ def _shard_layout(path: Path) -> dict[str, np.ndarray]:
             or offsets[-1] != points or shapes["tags"] != (points,) or np.any(np.diff(offsets) < 0)):
         raise DatasetError(f"shard {path} has inconsistent offsets / sizes")
     return small
+
+
+def _has_matches(path: Path) -> bool:
+    with np.load(path, allow_pickle=False) as archive:
+        return all(name in archive.files for name in _MATCH_ARRAYS)
 
 
 def _renumbered(manifest: dict, directory: Path, position: int, offset: int) -> dict:
@@ -226,7 +260,15 @@ class MergedCloudDataset:
         shard_number, i = (int(value) for value in self._index[index])
         shard = self._shard(shard_number)
         start, stop = shard["offsets"][i], shard["offsets"][i + 1]
+        matches = None
+        if "matches" in shard:
+            matches = shard["matches"][shard["match_offsets"][i]:shard["match_offsets"][i + 1]]
         return MergedCloud(points=shard["points"][start:stop], tags=shard["tags"][start:stop],
                            label=int(shard["labels"][i]), kind=int(shard["kinds"][i]),
                            re_deg=float(shard["re_deg"][i]), te_m=float(shard["te_m"][i]),
-                           overlap=float(shard["overlap"][i]), pair_id=int(self.pair_ids[index]))
+                           overlap=float(shard["overlap"][i]), pair_id=int(self.pair_ids[index]), matches=matches)
+
+    @property
+    def has_matches(self) -> bool:
+        """Whether every shard holds the front end's matches (format version 2 written with them)."""
+        return all(_has_matches(path) for path in self._paths)

@@ -41,9 +41,7 @@ def dataset_margins(model, config_payload: dict, data: list[str], split: str, ba
         _, indices = split_indices(dataset, float(train_config.get("validation_fraction", 0.2)),
                                    int(train_config.get("seed", 0)))
     # as training's validation prepares them: the model's point budget and fit features applied
-    prepared = PreparedDataset(dataset, model.config.network, model.config.scale, TrainConfig(), training=False,
-                               budget=model.config.budget if model.config.budget.active else None,
-                               fit=model.config.fit)
+    prepared = PreparedDataset(dataset, model.config, TrainConfig(), training=False)
     batches = [indices[s:s + batch_size].tolist() for s in range(0, len(indices), batch_size)]
     loader = torch.utils.data.DataLoader(prepared, batch_sampler=batches, collate_fn=collate,
                                          num_workers=num_workers, multiprocessing_context=worker_context(num_workers))

@@ -28,10 +28,11 @@ import numpy as np
 import torch
 from torch import nn
 
+from dpcr_ros.geometry import invert_transform
 from dpcr_ros.kpconv import ops
 from dpcr_ros.kpconv.layers import ResnetBottleneckBlock, SimpleBlock, UnaryBlock, global_average
 from dpcr_ros.fit_features import cell_means
-from dpcr_ros.point_budget import PointBudget, apply_budget, budget_masks
+from dpcr_ros.point_budget import SCORING_SEED, PointBudget, apply_budget, budget_masks
 
 
 @dataclass(frozen=True)
@@ -47,6 +48,7 @@ class KPCNNConfig:
     in_features: int = 2                 # [1, tag], and the fit features when the model has them (4)
     num_classes: int = 2                 # (v_t, v_f)
     bn_momentum: float = 0.05
+    context_features: int = 0            # per-cloud features joined to the global feature before the head (evidence)
     # neighbour caps per level (conv lists; pooling lists into the level use the same cap); calibrate on data
     neighbour_caps: tuple[int, ...] = (40, 40, 40, 40)
 
@@ -111,6 +113,8 @@ class PreparedCloud:
     tags: np.ndarray               # uint8 (n_0,), 1 = source, 0 = target
     label: int = -1
     extra: np.ndarray | None = None  # float32 (n_0, F): input features after [1, tag] (fit_features), or None
+    evidence: np.ndarray | None = None  # float32 (E,): the front end's evidence scalars (evidence.py), or None
+    weight: float = 1.0            # the sample's loss weight (training)
 
     @property
     def sizes(self) -> list[int]:
@@ -118,7 +122,8 @@ class PreparedCloud:
 
 
 def prepare_merged(part_pyramids: list[list[np.ndarray]], part_tags: list[int], config: KPCNNConfig,
-                   label: int = -1, extras: list[np.ndarray] | None = None) -> PreparedCloud:
+                   label: int = -1, extras: list[np.ndarray] | None = None,
+                   evidence: np.ndarray | None = None) -> PreparedCloud:
     """Inputs of one merged cloud from its parts' pyramids: union per level, one neighbour search per level.
     ``extras``: per part, its first level's further input features (fit_features), or None.
 
@@ -135,7 +140,8 @@ def prepare_merged(part_pyramids: list[list[np.ndarray]], part_tags: list[int], 
             pools.append(ops.trim_missing_columns(index.query_indices(points[level + 1], cap)))
     tags = np.concatenate([np.full(len(pyramid[0]), tag, np.uint8) for pyramid, tag in zip(part_pyramids, part_tags)])
     extra = None if extras is None else np.concatenate(extras).astype(np.float32)
-    return PreparedCloud([p.astype(np.float32) for p in points], neighbours, pools, tags, label, extra)
+    evidence = None if evidence is None else np.asarray(evidence, np.float32)
+    return PreparedCloud([p.astype(np.float32) for p in points], neighbours, pools, tags, label, extra, evidence)
 
 
 def budgeted_pyramids(source: np.ndarray, target: np.ndarray, config: KPCNNConfig, budget: PointBudget | None,
@@ -155,47 +161,84 @@ def budgeted_pyramids(source: np.ndarray, target: np.ndarray, config: KPCNNConfi
 
 def budgeted_parts(source: np.ndarray, target: np.ndarray, config: KPCNNConfig, budget: PointBudget | None,
                    source_values, target_values, rng: np.random.Generator | None = None,
-                   target_grid: tuple[np.ndarray, np.ndarray] | None = None
-                   ) -> tuple[list[list[np.ndarray]], list[np.ndarray]]:
-    """Like budgeted_pyramids, with per-point further input features (fit_features): each first-level cell carries
-    the mean of its points' values, and the budget keeps the values of the cells it keeps. ``*_values``: the
-    values, (N, F), or a function of point indices giving the values of those points only, so that a scorer
-    computes them just for the points of the cells the budget keeps (the same figures: a kept cell's mean is over
-    all its points). ``target_grid``: the target's (first level, cell of each point) when already known. Returns
-    (pyramids, first-level values per part)."""
+                   target_grid: tuple[np.ndarray, np.ndarray] | None = None, source_frame: np.ndarray | None = None,
+                   source_grid: tuple[np.ndarray, np.ndarray] | None = None,
+                   priorities: tuple[np.ndarray, np.ndarray] | None = None
+                   ) -> tuple[list[list[np.ndarray]], list[np.ndarray] | None]:
+    """Like budgeted_pyramids, with per-point further input features (fit_features, evidence marks): each
+    first-level cell carries the mean of its points' values, and the budget keeps the values of the cells it keeps.
+    ``*_values``: the values, (N, F), or a function of point indices giving the values of those points only, so
+    that a scorer computes them just for the points of the cells the budget keeps (the same figures: a kept cell's
+    mean is over all its points); None for no further features. ``target_grid``: the target's (first level, cell
+    of each point) when already known. Returns (pyramids, first-level values per part, or None).
+
+    The rigid inputs (``source_frame`` given: model.DecisionModelConfig.rigid_inputs): ``source`` lies in the frame
+    its grid is laid in, and ``source_frame`` (4 x 4) maps that frame into the merged cloud's. The source's pyramid
+    is built there and moved rigidly, so a small change of the pose moves its cells instead of regridding them;
+    ``source_grid`` is its (first level, cell of each point) in that frame when already known. The budget's subset
+    then keeps the cells of highest ``priorities`` (per part, per first-level cell; None: drawn from ``rng``, or
+    from the fixed scoring seed)."""
     cell = config.cell_m(0)
-    grids = [ops.grid_subsample(source, cell),
+    grids = [source_grid if source_grid is not None else ops.grid_subsample(source, cell),
              target_grid if target_grid is not None else ops.grid_subsample(target, cell)]
+    frame = None if source_frame is None else np.asarray(source_frame, np.float64)
+    placed = grids[0][0] if frame is None else grids[0][0] @ frame[:3, :3].T + frame[:3, 3]
+    if frame is not None and priorities is None:
+        draw = rng if rng is not None else np.random.default_rng(SCORING_SEED)
+        priorities = (draw.random(len(grids[0][0])), draw.random(len(grids[1][0])))
     if budget is not None and budget.active:
-        masks = budget_masks(grids[0][0], grids[1][0], budget, rng)
+        masks = budget_masks(placed, grids[1][0], budget, rng, priorities if frame is not None else None)
     else:
         masks = [np.ones(len(level0), bool) for level0, _ in grids]
     parts, extras = [], []
     for (level0, inverse), mask, values in zip(grids, masks, (source_values, target_values)):
+        parts.append(level0[mask])
+        if values is None:
+            continue
         kept_points = np.flatnonzero(mask[inverse])  # the points of the kept cells
         kept_values = values(kept_points) if callable(values) else np.asarray(values)[kept_points]
         renumbered = np.cumsum(mask) - 1  # a kept cell's index among the kept ones
-        parts.append(level0[mask])
         extras.append(cell_means(renumbered[inverse[kept_points]], int(mask.sum()), kept_values))
-    return [cloud_pyramid(part, config) for part in parts], extras
+    pyramids = [cloud_pyramid(part, config) for part in parts]
+    if frame is not None:
+        pyramids[0] = [level @ frame[:3, :3].T + frame[:3, 3] for level in pyramids[0]]
+    return pyramids, (extras if extras else None)
+
+
+def grid_frame(rng: np.random.Generator, cell_m: float) -> np.ndarray:
+    """A random frame to lay a part's grid in (training's rigid inputs): a turn about z and a shift within a cell,
+    as arbitrary against the other part's grid as a source's own frame is at scoring time."""
+    angle = rng.uniform(0.0, 2.0 * np.pi)
+    frame = np.eye(4)
+    frame[:2, :2] = [[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]]
+    frame[:3, 3] = rng.uniform(0.0, cell_m, size=3)
+    return frame
 
 
 def prepare_tagged(points: np.ndarray, tags: np.ndarray, config: KPCNNConfig, label: int = -1,
                    budget: PointBudget | None = None, rng: np.random.Generator | None = None,
-                   values: np.ndarray | None = None) -> PreparedCloud:
+                   values: np.ndarray | None = None, source_grid_frame: np.ndarray | None = None,
+                   evidence: np.ndarray | None = None) -> PreparedCloud:
     """Inputs of a stored merged cloud (points + tags, as in a dataset shard): split by tag, limit the parts by
     ``budget`` (None: no limit; ``rng`` draws its random subset), subsample each part. ``values``: per point, the
-    further input features (fit_features.FitFeatures.of_merged), or None for [1, tag] alone."""
+    further input features (fit_features.FitFeatures.of_merged, evidence marks), or None for [1, tag] alone.
+    ``source_grid_frame`` (4 x 4, the rigid inputs): the frame the source's grid is laid in, as a map from the
+    merged cloud's frame (budgeted_parts). ``evidence``: the cloud's evidence scalars (evidence.py), or None."""
     points = np.asarray(points, dtype=np.float64)
     tags = np.asarray(tags)
     part_tags = [1, 0]  # source first, as in scoring.py's fast path
-    if values is None:
+    if values is None and source_grid_frame is None:
         pyramids = budgeted_pyramids(points[tags == 1], points[tags == 0], config, budget, rng)
-        return prepare_merged(pyramids, part_tags, config, label)
-    values = np.asarray(values, np.float32)
-    pyramids, extras = budgeted_parts(points[tags == 1], points[tags == 0], config, budget, values[tags == 1],
-                                      values[tags == 0], rng)
-    return prepare_merged(pyramids, part_tags, config, label, extras)
+        return prepare_merged(pyramids, part_tags, config, label, evidence=evidence)
+    source, frame = points[tags == 1], None
+    if source_grid_frame is not None:
+        grid = np.asarray(source_grid_frame, np.float64)
+        source, frame = source @ grid[:3, :3].T + grid[:3, 3], invert_transform(grid)
+    values = None if values is None else np.asarray(values, np.float32)
+    pyramids, extras = budgeted_parts(source, points[tags == 0], config, budget,
+                                      None if values is None else values[tags == 1],
+                                      None if values is None else values[tags == 0], rng, source_frame=frame)
+    return prepare_merged(pyramids, part_tags, config, label, extras, evidence)
 
 
 @dataclass
@@ -208,11 +251,15 @@ class KPCNNBatch:
     lengths: list[torch.Tensor]
     features: torch.Tensor
     labels: torch.Tensor
+    evidence: torch.Tensor | None = None  # (B, E): the front end's evidence scalars (evidence.py), or None
+    weights: torch.Tensor | None = None   # (B,): the samples' loss weights (training), or None
 
     def to(self, device: str | torch.device) -> "KPCNNBatch":
         move = lambda tensors: [t.to(device, non_blocking=True) for t in tensors]  # noqa: E731
+        optional = lambda tensor: None if tensor is None else tensor.to(device)  # noqa: E731
         return KPCNNBatch(move(self.points), move(self.neighbours), move(self.pools), move(self.lengths),
-                          self.features.to(device), self.labels.to(device))
+                          self.features.to(device), self.labels.to(device), optional(self.evidence),
+                          optional(self.weights))
 
     def __len__(self) -> int:
         return len(self.labels)
@@ -244,18 +291,29 @@ def collate(clouds: list[PreparedCloud]) -> KPCNNBatch:
     tags = torch.from_numpy(np.concatenate([c.tags for c in clouds]).astype(np.float32))
     labels = torch.tensor([c.label for c in clouds], dtype=torch.int64)
     extra = None if clouds[0].extra is None else np.concatenate([c.extra for c in clouds])
-    return KPCNNBatch(points, neighbours, pools, lengths, input_features(tags, extra), labels)
+    return KPCNNBatch(points, neighbours, pools, lengths, input_features(tags, extra), labels,
+                      stack_evidence([c.evidence for c in clouds]),
+                      torch.tensor([c.weight for c in clouds], dtype=torch.float32))
+
+
+def stack_evidence(evidence: list[np.ndarray | None] | None) -> torch.Tensor | None:
+    """The batch's (B, E) evidence tensor from one vector per cloud (None when the clouds carry none)."""
+    if not evidence or evidence[0] is None:
+        return None
+    return torch.from_numpy(np.stack(evidence).astype(np.float32))
 
 
 def collate_merged(clouds: list[list[list[np.ndarray]]], part_tags: list[int], config: KPCNNConfig,
-                   labels: list[int] | None = None, extras: list[list[np.ndarray]] | None = None) -> KPCNNBatch:
+                   labels: list[int] | None = None, extras: list[list[np.ndarray]] | None = None,
+                   evidence: list[np.ndarray] | None = None) -> KPCNNBatch:
     """The batch of several merged clouds straight from their parts' pyramids (``clouds[b][part][level]``):
     equal to ``collate([prepare_merged(parts, part_tags, config) for parts in clouds])``, with one neighbour index
     and one search per level for the whole batch instead of one per cloud.
 
     For the search only, every cloud is moved along x to its own stretch of space, farther from the others than
     any radius, so no list reaches into another cloud; the network gets the points where they are.
-    ``extras[b][part]``: that part's first-level further input features (fit_features), or None.
+    ``extras[b][part]``: that part's first-level further input features (fit_features), or None; ``evidence[b]``:
+    the cloud's evidence scalars, or None.
     """
     num_levels = config.num_levels
     unions = [[np.concatenate([parts[i][level] for i in range(len(parts))]) for level in range(num_levels)]
@@ -283,7 +341,8 @@ def collate_merged(clouds: list[list[list[np.ndarray]]], part_tags: list[int], c
                                             for parts in clouds]))
     labels = torch.tensor(labels if labels is not None else [-1] * len(clouds), dtype=torch.int64)
     extra = None if extras is None else np.concatenate([np.concatenate(parts) for parts in extras])
-    return KPCNNBatch(points, neighbours, pools, lengths, input_features(tags, extra), labels)
+    return KPCNNBatch(points, neighbours, pools, lengths, input_features(tags, extra), labels,
+                      stack_evidence(evidence))
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -311,10 +370,12 @@ class KPCNN(nn.Module):
                                              sigma(level), strided=False, bn_momentum=momentum)
                        for _ in range(config.blocks_per_level)]
             self.levels.append(nn.ModuleList(blocks))
-        self.head = nn.Sequential(UnaryBlock(config.widths[-1], config.head_width, batch_norm=False),
+        self.head = nn.Sequential(UnaryBlock(config.widths[-1] + config.context_features, config.head_width,
+                                             batch_norm=False),
                                   nn.Linear(config.head_width, config.num_classes))
 
-    def forward(self, batch: KPCNNBatch) -> torch.Tensor:
+    def forward(self, batch: KPCNNBatch, context: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, num_classes) logits; ``context`` (B, context_features) joins the global feature before the head."""
         points, neighbours, pools = batch.points, batch.neighbours, batch.pools
         # one influence tensor per neighbour structure, shared by every convolution that uses it
         influence = self.first.conv.influence(points[0], points[0], neighbours[0])
@@ -327,7 +388,12 @@ class KPCNN(nn.Module):
                 influence = blocks[1].conv.influence(points[level], points[level], neighbours[level])
             for block in blocks[1:]:
                 features = block(influence, neighbours[level], features)
-        return self.head(global_average(features, batch.lengths[-1]))
+        pooled = global_average(features, batch.lengths[-1])
+        if self.config.context_features:
+            if context is None or context.shape != (pooled.shape[0], self.config.context_features):
+                raise ValueError(f"the network takes {self.config.context_features} context features per cloud")
+            pooled = torch.cat([pooled, context], dim=1)
+        return self.head(pooled)
 
 
 def count_parameters(module: nn.Module) -> int:
@@ -335,4 +401,5 @@ def count_parameters(module: nn.Module) -> int:
 
 
 __all__ = ["KPCNNConfig", "KPCNN", "KPCNNBatch", "PreparedCloud", "cloud_pyramid", "prepare_merged",
-           "prepare_tagged", "budgeted_pyramids", "budgeted_parts", "collate", "collate_merged", "count_parameters"]
+           "prepare_tagged", "budgeted_pyramids", "budgeted_parts", "grid_frame", "collate", "collate_merged",
+           "count_parameters", "stack_evidence"]

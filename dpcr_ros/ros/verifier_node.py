@@ -344,7 +344,9 @@ class _VerifierServer:
         self._reporter.publish(level, message, values)
         self.get_logger().info(f"pair {format_stamp(match.stamp_ns)} s: {message} "
                                f"({verdict.counts.get('hypotheses', 0)} in, {verdict.counts.get('after_svc', 0)} "
-                               f"after SVC, {verdict.counts.get('scored', 0)} scored, {total_s:.3f} s)")
+                               f"after SVC, {verdict.counts.get('scored', 0)} scored: "
+                               f"{verdict.counts.get('duplicates', 0)} as duplicates, "
+                               f"{verdict.counts.get('pruned', 0)} by the cascade; {total_s:.3f} s)")
 
     def _refuse(self, match: Match, reason: str, kind: str, level: int = ERROR, log_detail: str = "") -> None:
         """A pair that could not be verified: a diagnostics status (always) and a log line (throttled per kind);
