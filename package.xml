@@ -20,12 +20,9 @@
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-torch-pip</exec_depend>
   <exec_depend>python3-open3d-pip</exec_depend>
-  <!-- the package's offline executables (setup.py extras "train" and "bags"): train, build_dataset, evaluate,
-       simulate; bag_replay, bag_record, demo -->
-  <exec_depend>python3-yaml</exec_depend>
-  <exec_depend>python3-tqdm</exec_depend>
-  <exec_depend>python3-matplotlib</exec_depend>
-  <exec_depend>python3-rosbags-pip</exec_depend>
+  <!-- Only what the node imports. The offline executables (train, build_dataset, evaluate, calibrate, simulate;
+       bag_replay, bag_record, demo) import their own needs where they are used; install them with
+       pip install "dpcr_ros[train,bags]" (setup.py extras: pyyaml, tqdm, matplotlib; rosbags) -->
 
   <test_depend>python3-pytest</test_depend>
 

@@ -1,6 +1,12 @@
 """verifier_node end to end on the sample bag, next to the library alone on the same pairs, in one run.
 
     python benchmarks/bench_node.py [--bag BAG] [--scorer decision|chamfer|...] [--repeats 3] [--in-process]
+    python benchmarks/bench_node.py --pairs real_outdoor/held_out --preset outdoor --max-pairs 40 --no-svc \
+        --repeats 1 [--model-path CHECKPOINT] [--bag-out BAG]
+
+``--pairs``: a pair folder (evaluate --pairs layout) instead of a bag: every ``len / max-pairs``-th pair,
+voxelised at the preset's voxel, with SC2's first 100 hypotheses, written as a bag (``--bag-out``, else a temporary
+one) and played like the sample bag; the table ends with the median and 95th percentile of the latency.
 
 Per pair: the library's time (pipeline.Verifier.verify on the decoded clouds and hypotheses, same configuration as
 the node), and the node's latency from the input stamp to the arrival of selected_transform (inputs re-stamped with
@@ -232,7 +238,13 @@ def main() -> None:
     parser.add_argument("--in-process", action="store_true")
     parser.add_argument("--no-svc", action="store_true")
     parser.add_argument("--timeout", type=float, default=300.0)
+    parser.add_argument("--pairs", type=Path, help="a pair folder to play instead of a bag")
+    parser.add_argument("--preset", choices=("indoor", "outdoor"), default="indoor", help="of --pairs")
+    parser.add_argument("--max-pairs", type=int, default=40, help="of --pairs")
+    parser.add_argument("--bag-out", type=Path, help="where --pairs' bag is written (default: a temporary folder)")
     args = parser.parse_args()
+    if args.pairs is not None:
+        args.bag = pairs_bag(args.pairs, args.preset, args.max_pairs, args.bag_out)
     bag = args.bag or default_sample_bag()
     if bag is None:
         raise SystemExit("bench_node: no sample bag in dpcr_ros/samples/; pass --bag (bag_tools.make_sample_bag)")
@@ -242,7 +254,7 @@ def main() -> None:
     bag_pairs = [p for p in bag_tools.read_pairs(bag) if p.hypotheses is not None]
     info = bag_tools.read_info(bag)
     options = argparse.Namespace(scorer=scorer, model_path=args.model_path, fallback_scorer="",
-                                 accept_threshold=0.5, no_svc=args.no_svc)
+                                 accept_threshold=0.0, no_svc=args.no_svc)  # 0: the model's own
     parameters = _node_parameters(options, info, len(bag_pairs))
     parameters.pop("use_sim_time")  # wall-clock stamps here
     library, latencies, inside, throughput, answered = _measure(bag_pairs, parameters, args.repeats, args.in_process,
@@ -257,8 +269,27 @@ def main() -> None:
         points = f"{pair.source.width * pair.source.height} / {pair.target.width * pair.target.height}"
         print(f"| {names.get(pair.stamp_ns, pair.stamp_ns)} | {points} | {len(pair.hypotheses.poses)} | "
               f"{lib_s:.3f} | {node_s:.3f} | {inside_s:.3f} | {node_s - inside_s:.3f} |")
+    print(f"\nlatency per pair, stamp -> selected_transform: median {np.percentile(latencies, 50):.3f} s, "
+          f"95th percentile {np.percentile(latencies, 95):.3f} s, largest {np.max(latencies):.3f} s "
+          f"({len(latencies)} pairs); library alone: median {np.percentile(library, 50):.3f} s, "
+          f"95th percentile {np.percentile(library, 95):.3f} s")
     print(f"\nthroughput, {answered[1]} pairs published back to back: node {throughput:.2f} pairs/s "
           f"({answered[0]} of {answered[1]} answered); library alone {1.0 / np.mean(library):.2f} pairs/s")
+
+
+def pairs_bag(folder: Path, preset: str, max_pairs: int, out: Path | None) -> Path:
+    """A bag of every ``len / max_pairs``-th pair of ``folder`` with SC2's first 100 hypotheses (bag_tools)."""
+    import tempfile
+
+    from dpcr_ros.evaluate.pairs import load_pair_list
+    from dpcr_ros.pipeline import VerifierConfig
+    from dpcr_ros.ros import bag_tools
+
+    pairs = load_pair_list(folder)
+    pairs = pairs[:: max(1, len(pairs) // max_pairs)][:max_pairs]
+    voxel = (VerifierConfig.outdoor() if preset == "outdoor" else VerifierConfig.indoor()).features.voxel_m
+    out = out or Path(tempfile.mkdtemp(prefix="bench_node_")) / folder.name
+    return bag_tools.write_sample_bag(out, pairs, voxel_m=voxel, max_hypotheses=100, preset=preset, overwrite=True)
 
 
 if __name__ == "__main__":

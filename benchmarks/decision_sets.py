@@ -12,8 +12,13 @@ preset's criterion (a false loop's are all wrong). Every model scores the same h
 * pooled over all hypotheses: ROC-AUC, share of the correct ones kept at 1 % false accepts (each scorer at its own
   threshold on this set: a threshold-free comparison), ECE (15 equal-width bins) for the models;
 * Algorithm 1 at the model's own accept threshold (the early stop at it): correct selections accepted by the pair's
-  overlap (>= 25 %, below), wrong selections accepted (share of the overlapping pairs), false loops accepted;
-* seconds of scoring per pair.
+  overlap (>= 25 %, below), wrong selections accepted (share of the overlapping pairs), the near misses among them
+  (wrong by at most 3 x the criterion), false loops accepted;
+* seconds of scoring per pair, and the share of hypotheses the network did not score (duplicates of a scored one,
+  selection.SharedScores as the node runs it; pruned by the model's cascade).
+
+``--compare-cascade`` adds, for a model with a cascade, the same model without it ("NAME (no cascade)"): what the
+speed-up costs. ``--no-shared-scores`` scores every hypothesis (duplicates too).
 
 SC2's inlier count selects the best of m (its top-1 is SC2's first hypothesis); it has no accept threshold. Writes
 ``decision_sets.md``, ``decision_sets.json`` and a reliability diagram per set (``reliability_<set>.png``).
@@ -90,11 +95,18 @@ def kept_hypotheses(pair, data: dict, config: VerifierConfig, max_kept: int, use
     return np.flatnonzero(passes)[:max_kept]
 
 
+NEAR_MISS_FACTOR = 3.0  # a wrong selection within this many times the criterion is a near miss
+
+
 def run_set(pairs: list, models: dict, config: VerifierConfig, criterion, max_kept: int, use_svc: bool,
-            cache: Path | None) -> dict:
+            cache: Path | None, shared_scores: bool = True) -> dict:
     from tqdm import tqdm
 
-    rows = {name: {"scores": [], "labels": [], "selected": [], "seconds": []} for name in [*models, "inlier count"]}
+    from dpcr_ros.geometry import transform_errors
+    from dpcr_ros.selection import SharedScores
+
+    rows = {name: {"scores": [], "labels": [], "selected": [], "seconds": [], "unscored": [0, 0]}
+            for name in [*models, "inlier count"]}
     for pair in tqdm(pairs, desc="pairs", unit="pair"):
         data = front_end(pair, config, cache)
         kept = kept_hypotheses(pair, data, config, max_kept, use_svc)
@@ -103,14 +115,26 @@ def run_set(pairs: list, models: dict, config: VerifierConfig, criterion, max_ke
                   else criterion.labels(hypotheses, pair.transform_gt))
         for name, scorer in models.items():
             began = time.perf_counter()
-            scores = (scorer.for_pair(data["source"], data["target"], data["correspondences"]).score(hypotheses)
-                      if len(kept) else np.zeros(0))
+            scores = np.zeros(0)
+            if len(kept):
+                raw = scorer.for_pair(data["source"], data["target"], data["correspondences"])
+                pair_scorer = (SharedScores(raw, config.duplicate_re_deg, config.duplicate_te_m) if shared_scores
+                               else raw)
+                scores = pair_scorer.score(hypotheses)
+                rows[name]["unscored"][0] += getattr(pair_scorer, "duplicates", 0) + getattr(raw, "pruned", 0)
+                rows[name]["unscored"][1] += len(kept)
             seconds = time.perf_counter() - began
             threshold = float(scorer.metadata.get("accept_threshold") or VerifierConfig().accept_threshold)
             chosen = choose(scores, np.arange(len(kept)), threshold) if len(kept) else None
+            near = False
+            if chosen is not None and not pair.false_loop and not labels[chosen]:
+                re_deg, te_m = transform_errors(hypotheses[chosen], pair.transform_gt)
+                near = bool(re_deg <= NEAR_MISS_FACTOR * criterion.max_re_deg
+                            and te_m <= NEAR_MISS_FACTOR * criterion.max_te_m)
             rows[name]["selected"].append({"score": np.nan if chosen is None else float(scores[chosen]),
                                            "correct": chosen is not None and bool(labels[chosen]),
-                                           "accepted": chosen is not None and bool(scores[chosen] >= threshold)})
+                                           "accepted": chosen is not None and bool(scores[chosen] >= threshold),
+                                           "near_miss": near})
             rows[name]["scores"].append(scores)
             rows[name]["labels"].append(labels)
             rows[name]["seconds"].append(seconds)
@@ -145,6 +169,9 @@ def run_set(pairs: list, models: dict, config: VerifierConfig, criterion, max_ke
             entry["correct_accepted_low"] = [int((low & correct & accepted).sum()), int((low & correct).sum())]
             entry["wrong_selections_accepted"] = [int((overlapping & ~correct & accepted).sum()),
                                                   int(overlapping.sum())]
+            near = np.array([s["near_miss"] for s in row["selected"]])
+            entry["near_misses_accepted"] = [int((near & accepted).sum()), int(overlapping.sum())]
+            entry["unscored_share"] = row["unscored"][0] / max(1, row["unscored"][1])
             entry["false_loops_accepted"] = [int((~overlapping & accepted).sum()), int((~overlapping).sum())]
             entry["pooled"] = (scores, labels)
         figures[name] = entry
@@ -163,8 +190,9 @@ def markdown(results: dict, criterion, max_kept: int, use_svc: bool) -> str:
         lines += [f"### {set_name}: {figures['pairs']} pairs ({figures['false_loops']} false loops, "
                   f"{figures['high_overlap_pairs']} overlapping pairs with overlap >= {OVERLAP_BAND:.0%})", "",
                   "| scorer | ROC-AUC | kept at 1 % FA | ECE | RR | accept threshold | correct sel. accepted, overlap "
-                  f">= {OVERLAP_BAND:.0%} | below | wrong sel. accepted | false loops accepted | scoring s / pair |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+                  f">= {OVERLAP_BAND:.0%} | below | wrong sel. accepted | near misses accepted | false loops accepted "
+                  "| scoring s / pair | not scored by the network |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for name, f in figures.items():
             if not isinstance(f, dict):
                 continue
@@ -174,8 +202,10 @@ def markdown(results: dict, criterion, max_kept: int, use_svc: bool) -> str:
                 + (f"{f['ece']:.3f} | " if model else "- | ") + f"{100 * f['rr']:.1f} % | "
                 + (f"{f['accept_threshold']:.3f} | {_ratio(f['correct_accepted_high'])} | "
                    f"{_ratio(f['correct_accepted_low'])} | {_ratio(f['wrong_selections_accepted'])} | "
-                   f"{_ratio(f['false_loops_accepted'])} | " if model else "- | - | - | - | - | ")
-                + f"{f['scoring_s_per_pair']:.2f} |")
+                   f"{_ratio(f['near_misses_accepted'])} | "
+                   f"{_ratio(f['false_loops_accepted'])} | " if model else "- | - | - | - | - | - | ")
+                + f"{f['scoring_s_per_pair']:.2f} | "
+                + (f"{100 * f['unscored_share']:.0f} % |" if model else "- |"))
         lines.append("")
     return "\n".join(lines)
 
@@ -212,6 +242,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-kept", type=int, default=100)
     parser.add_argument("--max-pairs", type=int, default=0, help="at most this many pairs per set (0: all)")
     parser.add_argument("--svc", action="store_true")
+    parser.add_argument("--compare-cascade", action="store_true",
+                        help="also score each model that has a cascade without it")
+    parser.add_argument("--no-shared-scores", action="store_true",
+                        help="score every hypothesis (the node scores a near duplicate of a scored one once)")
     parser.add_argument("--cache", type=Path, help="folder keeping each pair's hypotheses")
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--threads", type=int, default=2)
@@ -223,6 +257,9 @@ def main(argv: list[str] | None = None) -> int:
     for item in args.models:
         name, _, path = item.partition("=")
         models[name] = load_decision_model(path)
+        if args.compare_cascade and models[name].cascade is not None:
+            models[f"{name} (no cascade)"] = load_decision_model(path)
+            models[f"{name} (no cascade)"].cascade = None
     results = {}
     args.out.mkdir(parents=True, exist_ok=True)
     for item in args.sets:
@@ -231,7 +268,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.max_pairs:
             pairs = pairs[:: max(1, len(pairs) // args.max_pairs)][:args.max_pairs]
         cache = None if args.cache is None else args.cache / f"{args.preset}_{name}"
-        results[name] = run_set(pairs, models, config, criterion, args.max_kept, args.svc, cache)
+        results[name] = run_set(pairs, models, config, criterion, args.max_kept, args.svc, cache,
+                                not args.no_shared_scores)
         plot_reliability(results[name], args.out / f"reliability_{name}.png", f"{name} ({args.preset})")
     text = markdown(results, criterion, args.max_kept, args.svc)
     print(text)

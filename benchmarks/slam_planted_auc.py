@@ -23,7 +23,7 @@ def main(argv=None) -> int:
     parser.add_argument("models", nargs="+", help="decision model checkpoints")
     parser.add_argument("--drives", nargs="+", default=list(HELD_OUT_DRIVES))
     args = parser.parse_args(argv)
-    from sklearn.metrics import roc_auc_score
+    from dpcr_ros.metrics import roc_auc
 
     from dpcr_ros.data.local_maps import VOXEL_M, drive_from_spec
     from dpcr_ros.integrations.kiss_slam import DecisionGate
@@ -50,7 +50,7 @@ def main(argv=None) -> int:
         labels = np.array([r["right"] for r in mine])
         for name in scorers:
             scores = np.array([r[name] for r in mine])
-            print(f"| {kind} | {name} | {labels.sum()} | {(~labels).sum()} | {roc_auc_score(labels, scores):.3f} | "
+            print(f"| {kind} | {name} | {labels.sum()} | {(~labels).sum()} | {roc_auc(scores, labels):.3f} | "
                   f"{scores[labels].min():.3f} | {scores[~labels].max():.3f} |")
     return 0
 

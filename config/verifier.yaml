@@ -26,9 +26,9 @@
     score_threshold: 0.0
     # accepted = selected score >= this: a probability for the decision model; for baselines their own units
     # (inlier count, ICP fitness in [0, 1], chamfer = -mean distance in m, -LIO-SAM fitness m^2, KISS-SLAM overlap).
-    # 0 = the scorer's own: the model checkpoint's accept_threshold, else 0.958 (the shipped indoor model: at most
-    # 1 % of the wrong merged clouds of 12 held-out simulated scenes accepted; MODEL_CARD.md, "Calibration");
-    # LIO-SAM's gate -0.3 (fitness <= 0.3 m^2), KISS-SLAM's 0.4. Set a value to accept more or less. (run time)
+    # 0 = the scorer's own: the model checkpoint's accept_threshold (every shipped model stores the one that accepts
+    # at most 1 % of the wrong hypotheses of its calibration split; MODEL_CARD.md), 0.5 for a checkpoint that stores
+    # none; LIO-SAM's gate -0.3 (fitness <= 0.3 m^2), KISS-SLAM's 0.4. Set a value to accept more or less. (run time)
     accept_threshold: 0.0
     # Voxel grid edge in metres (features, SVC, scoring); 0 = the preset's (0.05 indoor, 0.30 outdoor).
     voxel_size: 0.0

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dpcr_ros import files
 from dpcr_ros.errors import CheckpointError, DatasetError, DpcrError
 
 
@@ -140,14 +141,14 @@ def calibrate(checkpoint: str, data: list[str], out: str, max_false_accept_rate:
         margins, labels, _, _ = dataset_margins(model, payload, data, "all", batch_size, num_workers, device)
         parts_margins.append(margins)
         parts_labels.append(labels)
-        sources.append({"data": [data_name(d) for d in data], "merged_clouds": int(len(labels))})
+        sources.append({"data": [files.data_name(d) for d in data], "merged_clouds": int(len(labels))})
     if pairs:
         loaded = [pair for folder in pairs for pair in load_pair_list(folder)]
         margins, labels, owners, cheap_margins = pair_margins(model, loaded, preset, max_kept, use_svc, device,
                                                               cheap)
         parts_margins.append(margins)
         parts_labels.append(labels)
-        sources.append({"pairs": [data_name(p) for p in pairs], "pair_count": len(loaded),
+        sources.append({"pairs": [files.data_name(p) for p in pairs], "pair_count": len(loaded),
                         "false_loops": int(sum(p.false_loop for p in loaded)), "hypotheses": int(len(labels)),
                         "preset": preset, "max_kept": max_kept, "svc": use_svc})
     if not parts_margins:
@@ -197,12 +198,6 @@ def calibrate(checkpoint: str, data: list[str], out: str, max_false_accept_rate:
         stored["cascade"] = {key: payload["cascade"][key] for key in ("prune_below", "prune_fitted_on")}
     return stored
 
-
-def data_name(path: str | Path) -> str:
-    """A data folder as a checkpoint records it: its name as the user gave it, relative, never a machine's absolute
-    path (docs name data by source, not by where it lies)."""
-    path = Path(path)
-    return path.name if path.is_absolute() else path.as_posix()
 
 
 def main(argv: list[str] | None = None) -> int:

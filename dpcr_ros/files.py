@@ -12,6 +12,14 @@ from pathlib import Path
 from typing import Iterator
 
 
+def data_name(path) -> str:
+    """A data folder or file as records name it (checkpoints, manifests, reports): as the user gave it when
+    relative, else its last component; never a machine's absolute path (docs name data by source, not by where
+    it lies)."""
+    path = Path(path)
+    return path.name if path.is_absolute() else path.as_posix()
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str = "", sync: bool = False) -> Iterator[Path]:
     """A temporary path beside ``path`` (``.<name>.tmp<suffix>``: ``suffix`` keeps an extension a writer insists

@@ -22,6 +22,7 @@ import numpy as np
 from dpcr_ros.clouds import validate_cloud, voxel_downsample
 from dpcr_ros.errors import DpcrError
 from dpcr_ros.features import Correspondences, FeatureConfig, find_correspondences
+from dpcr_ros.presets import UNCALIBRATED_ACCEPT_THRESHOLD
 from dpcr_ros.refinement import Refinement, RefinementConfig, refine_and_check
 from dpcr_ros.sc2 import HypothesisSet, SC2Config, generate_hypotheses
 from dpcr_ros.selection import (DROPPED_BY_SVC, INVALID, SCORED, Scorer, Selection, SharedScores, check_hypotheses,
@@ -29,9 +30,6 @@ from dpcr_ros.selection import (DROPPED_BY_SVC, INVALID, SCORED, Scorer, Selecti
 from dpcr_ros.svc import SightViewConstraint, SVCConfig, Viewpoint
 
 STAGES = ("downsample", "features", "matching", "sc2", "svc", "scoring", "refine", "total")
-# the accept threshold of a decision checkpoint that stores none (one trained but not calibrated): the indoor v3
-# model's threshold of at most 1 % false accepts on held-out simulated scenes; every shipped checkpoint stores its own
-UNCALIBRATED_ACCEPT_THRESHOLD = 0.958
 
 
 @dataclass

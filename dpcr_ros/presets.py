@@ -19,9 +19,11 @@ import dataclasses
 import math
 
 from dpcr_ros.errors import DpcrError
-from dpcr_ros.pipeline import UNCALIBRATED_ACCEPT_THRESHOLD
 
 PRESETS = ("indoor", "outdoor")
+# the accept threshold of a decision checkpoint that stores none (one trained but never calibrated): its softmax's
+# argmax, the paper's decision rule; every shipped checkpoint stores its own, fitted by python -m dpcr_ros.calibrate
+UNCALIBRATED_ACCEPT_THRESHOLD = 0.5
 # the scorers Algorithm 1 can select with; the rule-based ones and the SLAM stacks' loop checks are the baselines
 SCORERS = ("decision", "inlier_count", "icp_fitness", "chamfer", "lio_sam_fitness", "kiss_slam_overlap")
 BASELINES = SCORERS[1:]

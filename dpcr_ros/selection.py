@@ -134,9 +134,10 @@ def check_hypotheses(hypotheses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def select_hypothesis(hypotheses: np.ndarray, pair_scorer: PairScorer, svc=None, max_kept: int = 100,
-                      score_threshold: float = 0.6, batch_size: int = 16, cancel=None) -> Selection:
+                      score_threshold: float = float("inf"), batch_size: int = 16, cancel=None) -> Selection:
     """Algorithm 1: SVC filter up to ``max_kept`` hypotheses in order, score them in order, stop early above
-    ``score_threshold``, else return the best-scored one.
+    ``score_threshold`` (the verifier passes its accept threshold; default inf: score all m), else return the
+    best-scored one.
 
     ``svc`` is a svc.SightViewConstraint (anything with ``.check(hypotheses) -> (ratios, passes)``) or None (no
     filter). SVC is evaluated only as far as needed to keep ``max_kept``. Scoring runs in batches of

@@ -438,14 +438,17 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
     loader_options = {"collate_fn": collate, "num_workers": config.num_workers, "persistent_workers": False,
                       "pin_memory": device.type == "cuda",
                       "multiprocessing_context": worker_context(config.num_workers)}
-    description = {"dataset": (str(dataset.root.resolve()) if len(dataset.roots) == 1 else
-                               [str(root.resolve()) for root in dataset.roots]),
+    description = {"dataset": (files.data_name(dataset.root) if len(dataset.roots) == 1 else
+                               [files.data_name(root) for root in dataset.roots]),
                    "manifest": {k: v for k, v in dataset.manifest.items() if k != "shards" and k != "pairs"},
                    "train_samples": int(len(train_indices)), "validation_samples": int(len(validation_indices)),
                    "train_correct": int(counts[0]), "train_wrong": int(counts[1]), "split_seed": config.seed,
-                   "train_config": asdict(config)}
+                   "train_config": {**asdict(config), "data": (files.data_name(config.data) if isinstance(
+                       config.data, str) else [files.data_name(d) for d in config.data]),
+                                    "out": files.data_name(config.out), "init_from": files.data_name(config.init_from)
+                                    if config.init_from else ""}}
     if start is not None:  # what the fine-tuned model started from (a resumed run keeps it from its last.pt)
-        description["init_from"] = {"checkpoint": str(Path(config.init_from).resolve()),
+        description["init_from"] = {"checkpoint": files.data_name(config.init_from),
                                     "training_data": start.get("training_data", {}),
                                     "validation_metrics": start.get("validation_metrics", {})}
     elif stored is not None and "init_from" in stored.get("training_data", {}):

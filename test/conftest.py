@@ -14,12 +14,29 @@ _SHARED_DATA = Path(os.environ.get("DPCR_SHARED_DATA", Path(__file__).resolve().
 def shared_data() -> Path:
     """Path of ../shared/data with its manifest; skips the test when the folder is not beside the checkout, or
     fails it when DPCR_REQUIRE_SHARED_DATA=1 (CI, which must see the real scans: .ci/run sets it)."""
+    return shared_data_root()
+
+
+def shared_data_root() -> Path:
+    """What the shared_data fixture gives, for fixtures of a wider scope."""
     if not (_SHARED_DATA / "manifest.json").is_file():
         message = f"real scans not found at {_SHARED_DATA} (they live beside the checkout, not in it)"
         if os.environ.get("DPCR_REQUIRE_SHARED_DATA") == "1":
             pytest.fail(message + "; DPCR_REQUIRE_SHARED_DATA=1 asks for them")
         pytest.skip(message)
     return _SHARED_DATA
+
+
+@pytest.fixture
+def real_pool(shared_data) -> Path:
+    """Path of ../shared/data/real_pool; skips without it, or fails when DPCR_REQUIRE_SHARED_DATA=1."""
+    root = shared_data / "real_pool"
+    if not (root / "manifest.json").is_file():
+        message = f"no real_pool at {root}"
+        if os.environ.get("DPCR_REQUIRE_SHARED_DATA") == "1":
+            pytest.fail(message + "; DPCR_REQUIRE_SHARED_DATA=1 asks for it")
+        pytest.skip(message)
+    return root
 
 
 @pytest.fixture

@@ -117,7 +117,6 @@ def test_train_step_benchmark_times_each_network_size(tiny_dataset, capsys):
 
 
 def test_odometry_drift_prints_the_drift_table_and_the_pull_of_consecutive_scans(capsys):
-    pytest.importorskip("kiss_icp", reason="needs the pip extra slam (requirements-dev.txt installs it)")
     assert _script("odometry_drift").main(["--seed", "20", "--scans", "12", "--pairs", "3"]) == 0
     printed = capsys.readouterr().out
     rows = {line.split("|")[1].strip(): line for line in printed.splitlines() if line.startswith("| ")}

@@ -52,12 +52,51 @@ def test_ros_entry_points_are_executables_under_lib(install, executable):
     assert path.is_file() and os.access(path, os.X_OK)
 
 
-def test_launch_file_parses_and_starts_the_node_with_the_shipped_parameters(install):
-    text = (install / "dpcr_ros" / "share" / "dpcr_ros" / "launch" / "verifier.launch.py").read_text()
-    tree = ast.parse(text)
-    functions = {node.name for node in ast.walk(tree) if isinstance(node, ast.FunctionDef)}
-    assert "generate_launch_description" in functions
-    assert 'executable="verifier_node"' in text and '"verifier.yaml"' in text
+def test_the_launch_file_describes_the_installed_node_with_its_shipped_parameters(install, monkeypatch):
+    """launch_ros is not on PyPI, so the installed launch file runs against stand-ins of launch's classes that
+    record what they are given: its Node must be the installed verifier_node with the installed verifier.yaml,
+    whose parameters the node declares (test_installed_verifier_node_starts_and_answers starts it with them)."""
+    import types
+
+    import yaml
+
+    from dpcr_ros.ros.parameters import PARAMETERS
+
+    class Recorded:
+        def __init__(self, *args, **kwargs):
+            self.args, self.kwargs = args, kwargs
+
+    def module(name, **members):
+        stand_in = types.ModuleType(name)
+        stand_in.__dict__.update(members)
+        monkeypatch.setitem(sys.modules, name, stand_in)
+
+    module("launch", LaunchDescription=Recorded)
+    module("launch.actions", DeclareLaunchArgument=Recorded, SetEnvironmentVariable=Recorded)
+    module("launch.conditions", IfCondition=Recorded)
+    module("launch.substitutions", LaunchConfiguration=Recorded)
+    module("launch_ros")
+    module("launch_ros.actions", Node=Recorded)
+    module("launch_ros.parameter_descriptions", ParameterValue=Recorded)
+    prefix = install / "dpcr_ros"
+    monkeypatch.setenv("AMENT_PREFIX_PATH", f"{prefix}{os.pathsep}{os.environ.get('AMENT_PREFIX_PATH', '')}")
+    namespace: dict = {}
+    launch_file = prefix / "share" / "dpcr_ros" / "launch" / "verifier.launch.py"
+    exec(compile(launch_file.read_text(), str(launch_file), "exec"), namespace)  # noqa: S102 - our own file
+    actions = namespace["generate_launch_description"]().args[0]
+    node = next(action for action in actions if "executable" in action.kwargs)
+    assert node.kwargs["package"] == "dpcr_ros" and node.kwargs["executable"] == "verifier_node"
+    assert (prefix / "lib" / "dpcr_ros" / node.kwargs["executable"]).is_file()
+    params_default = next(action.kwargs["default_value"] for action in actions if action.args == ("params_file",))
+    assert Path(params_default) == prefix / "share" / "dpcr_ros" / "config" / "verifier.yaml"
+    declared = yaml.safe_load(Path(params_default).read_text())["/**"]["ros__parameters"]
+    names = set(PARAMETERS)
+
+    def flat(values, stem=""):
+        for key, value in values.items():
+            yield from flat(value, f"{stem}{key}.") if isinstance(value, dict) else [f"{stem}{key}"]
+
+    assert set(flat(declared)) <= names
 
 
 def _site_packages(prefix: Path) -> Path:

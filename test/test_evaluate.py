@@ -86,15 +86,15 @@ def test_dataset_report_breaks_results_down_by_kind_and_pair_overlap():
     labels = np.array([1, 1, 1, 1, 0, 0])
     kinds = np.array([0, 0, 0, 0, 1, 1], np.uint8)
     overlaps = np.array([0.6, 0.5, 0.2, 0.15, 0.0, 0.0], np.float32)
-    scores = np.array([0.97, 0.7, 0.96, 0.3, 0.99, 0.1])  # accepted: 0.96 and above (default threshold 0.958)
-    rows = dataset_report(scores, labels, kinds, overlaps)["by_kind"]
+    scores = np.array([0.97, 0.7, 0.96, 0.3, 0.99, 0.1])  # accepted: 0.96 and above (the model's own 0.958)
+    rows = dataset_report(scores, labels, kinds, overlaps, accept_threshold=0.958)["by_kind"]
     table = {(row["kind"], row["pair_overlap"]): row for row in rows}
     assert set(table) == {("correct", ">= 0.3"), ("correct", "0.1 - 0.3"), ("wrong_large_overlap_large_error", "< 0.1")}
     assert table["correct", ">= 0.3"]["judged_right"] == 1.0 and table["correct", ">= 0.3"]["accepted"] == 0.5
     assert table["correct", "0.1 - 0.3"]["judged_right"] == 0.5
     false_loop = table["wrong_large_overlap_large_error", "< 0.1"]
     assert false_loop["samples"] == 2 and false_loop["judged_right"] == 0.5 and false_loop["accepted"] == 0.5
-    markdown = dataset_markdown(dataset_report(scores, labels, kinds, overlaps), "toy")
+    markdown = dataset_markdown(dataset_report(scores, labels, kinds, overlaps, accept_threshold=0.958), "toy")
     assert "| correct | 0.1 - 0.3 | 2 | 50.0 % | 50.0 % |" in markdown
 
 

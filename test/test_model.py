@@ -177,7 +177,6 @@ def test_default_model_path_is_inside_the_package():
     assert path.parent.parent == __import__("pathlib").Path(dpcr_ros.__file__).resolve().parent
 
 
-@pytest.mark.skipif(not default_model_path().is_file(), reason="the shipped model is not trained yet")
 def test_shipped_model_ranks_the_aligned_merged_cloud_above_a_misaligned_one(shared_data, shared_manifest):
     pair = next(p for p in shared_manifest["pairs"] if p["name"] == "redkitchen_1_to_0")
     source = voxel_downsample(np.load(shared_data / f"{pair['src']}.npy"), 0.05)

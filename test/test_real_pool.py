@@ -102,10 +102,8 @@ def test_written_pairs_load_with_their_viewpoints_and_false_loop_flags(pool, tmp
         assert read.overlap == pytest.approx(pair.overlap, abs=1e-4)
 
 
-def test_the_shared_pool_holds_out_a_source_of_each_kind(shared_data):
-    root = shared_data / "real_pool"
-    if not (root / "manifest.json").is_file():
-        pytest.skip("no real_pool beside the checkout")
+def test_the_shared_pool_holds_out_a_source_of_each_kind(real_pool):
+    root = real_pool
     for kind, held in (("indoor", "nvblox_3dmatch"), ("outdoor", "scancontext_kitti00")):
         scans, _ = load_pool(root, kind)
         split_of = split_of_scans(scans, PoolRecipe(kind=kind))

@@ -15,18 +15,16 @@ SMALL = RecipeConfig(seed=3, overlap_bands=((0.10, 0.25),), pairs_per_band=(1,),
 
 
 @pytest.fixture(scope="module")
-def small_set(request):
-    shared = request.getfixturevalue("shared_data")
-    return shared, build_real_validation(shared, SMALL, progress=False)
+def shared_data():
+    """conftest's shared_data (skips, or fails under DPCR_REQUIRE_SHARED_DATA=1), once per module."""
+    from conftest import shared_data_root
+
+    return shared_data_root()
 
 
 @pytest.fixture(scope="module")
-def shared_data():
-    from conftest import _SHARED_DATA
-
-    if not (_SHARED_DATA / "manifest.json").is_file():
-        pytest.skip(f"real scans not found at {_SHARED_DATA}")
-    return _SHARED_DATA
+def small_set(shared_data):
+    return shared_data, build_real_validation(shared_data, SMALL, progress=False)
 
 
 def test_a_narrowed_view_keeps_exactly_what_its_narrowed_pinhole_sees(shared_data):

@@ -154,13 +154,11 @@ def test_kiss_slams_own_local_maps_give_right_pairs_at_their_truth_and_look_alik
         assert overlap > 0.2 and overlap > overlap_ratio(source, target, moved, 0.45)
 
 
-def test_a_real_sequences_revisits_are_right_local_map_pairs_of_its_training_scans(shared_data):
+def test_a_real_sequences_revisits_are_right_local_map_pairs_of_its_training_scans(real_pool):
     from dpcr_ros.data.local_maps import pool_pairs
     from dpcr_ros.data.real_pool import load_sequence
 
-    root = shared_data / "real_pool"
-    if not (root / "manifest.json").is_file():
-        pytest.skip("no real_pool beside the checkout")
+    root = real_pool
     training = len(load_sequence(root, "balm_realworld", split="train"))
     assert training < len(load_sequence(root, "balm_realworld"))  # its calibration scans are left out
     rows = pool_pairs(root, "balm_realworld", stretches=(10,))

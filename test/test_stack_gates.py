@@ -56,12 +56,14 @@ def test_kiss_slam_overlap_of_a_true_revisit_and_of_clouds_apart(revisit):
     assert same.overlap(np.eye(4)) == pytest.approx(1.0)
 
 
-def test_the_gates_on_a_false_loop_of_a_look_alike_street(revisit):
-    """What the stacks do with a false loop placed where it looks right: the figures are recorded, not tuned (the
-    stacks' own rules); both must at least give finite scores and refined poses."""
-    source, target, look_alike = revisit["false"]
+def test_the_gates_score_a_look_alike_street_below_the_true_revisit_and_refuse_it(revisit):
+    """What the stacks' own rules do with a false loop placed where it looks right (the twin street 300 m away):
+    each scores it below the true revisit, and neither accepts it (single scans: LIO-SAM's 0.3 m^2 refuses the
+    true revisit too, see test_lio_sam_fitness_is_pcl_mean_squared_distance_after_icp)."""
     for gate in (LioSamFitnessScorer(), KissSlamOverlapScorer()):
+        true_score = gate.for_pair(*revisit["true"][:2]).score(revisit["true"][2][None])[0]
+        source, target, look_alike = revisit["false"]
         pair = gate.for_pair(source, target)
         score = pair.score(look_alike[None])[0]
-        assert np.isfinite(score)
+        assert score < true_score and not gate.accepts(score), type(gate).__name__
         assert np.isfinite(pair.refined(look_alike)).all()

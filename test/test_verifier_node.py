@@ -463,10 +463,6 @@ def test_decision_model_checkpoint_is_loaded_and_scores_in_unit_interval(context
 
 
 def test_shipped_decision_model_selects_the_correct_hypothesis(context, pair):
-    from dpcr_ros.checkpoint import default_model_path
-
-    if not default_model_path().is_file():
-        pytest.skip(f"the shipped model {default_model_path()} is not there yet")
     rig = Rig(context, "shipped", {"scorer": "decision"})
     try:
         stamp, done = rig.answer(pair, timeout_s=90.0)

@@ -1,14 +1,15 @@
 """``register``: register two cloud files with FPFH + SC2 (+ SVC + a scorer) and print the verdict.
 
-    register source.ply target.ply --preset indoor --scorer decision --json verdict.json
+    register source.ply target.ply --preset indoor --json verdict.json
 
 Reads .ply / .pcd / .npy / .npz (clouds.load_cloud), runs ``pipeline.Verifier`` (voxel grid, FPFH, matching,
 SC2-PCR, SVC, Algorithm 1 over the chosen scorer, refinement) and prints the selected hypothesis with its score,
 its ICP refinement with the refined score (``--no-refine`` skips it), the published transform (source -> target)
-and whether it is accepted, and the seconds spent in each stage. SVC needs the sensor viewpoint of each cloud; this
-command assumes each cloud is expressed in its own sensor frame (the 3DMatch fragment / KITTI scan convention:
-sensor at the origin, a pinhole camera looking along +z indoors, a spinning LiDAR outdoors). When that is not true,
-pass ``--no-svc``: an unknown viewpoint must switch SVC off rather than be guessed (docs/METHOD.md section 3).
+and whether it is accepted, and the seconds spent in each stage. Its defaults are the node's (presets.py): the
+preset's shipped decision model, its own accept threshold, and no sight-view constraint, since a viewpoint is
+not known unless given. ``--svc`` assumes each cloud is expressed in its own sensor frame (the 3DMatch fragment /
+KITTI scan convention: sensor at the origin, a pinhole camera looking along +z indoors, a spinning LiDAR
+outdoors) and checks SVC with those viewpoints; never pass it when that is not true (docs/METHOD.md section 3).
 Exit status: 0 when a hypothesis was selected, 1 when none survived, 2 on bad input.
 """
 
@@ -31,8 +32,8 @@ from dpcr_ros.presets import SCORERS
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="register", description="Register two cloud files with FPFH + SC2 (+ SVC + a scorer) and print the "
-        "selected transform (source -> target), its score and the seconds spent in each stage. SVC assumes each "
-        "cloud is in its own sensor frame; pass --no-svc when it is not.")
+        "selected transform (source -> target), its score and the seconds spent in each stage. Defaults are the "
+        "node's: the decision model, no SVC unless --svc says each cloud is in its own sensor frame.")
     parser.add_argument("source", type=Path, help="source cloud file (.ply, .pcd, .npy, .npz), metres")
     parser.add_argument("target", type=Path, help="target cloud file")
     parser.add_argument("--preset", choices=("indoor", "outdoor"), default="indoor",
@@ -40,12 +41,14 @@ def build_parser() -> argparse.ArgumentParser:
                              "LiDAR scans, 30 cm voxel")
     parser.add_argument("--voxel", type=float, default=None, metavar="M",
                         help="voxel size in metres (FPFH radii scale with it); default: the preset's")
-    parser.add_argument("--scorer", choices=SCORERS, default="inlier_count",
-                        help="how Algorithm 1 scores hypotheses: SC2 inlier count (default), ICP fitness, "
-                             "truncated chamfer, LIO-SAM's / KISS-SLAM's loop checks, or the decision model")
+    parser.add_argument("--scorer", choices=SCORERS, default="decision",
+                        help="how Algorithm 1 scores hypotheses: the decision model (default, as the node), SC2's "
+                             "inlier count, ICP fitness, truncated chamfer, LIO-SAM's / KISS-SLAM's loop checks")
     parser.add_argument("--model", type=Path, default=None,
                         help="decision model checkpoint for --scorer decision (default: the preset's shipped model)")
-    parser.add_argument("--no-svc", action="store_true", help="switch the sight-view constraint off")
+    parser.add_argument("--svc", action=argparse.BooleanOptionalAction, default=False,
+                        help="check the sight-view constraint, assuming each cloud is in its own sensor frame "
+                             "(default: off, as the node without viewpoints)")
     parser.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
                         help="refine the selected hypothesis by coarse-to-fine point-to-plane ICP and re-score it "
                              "with the same scorer (default: the preset's RefinementConfig.enabled)")
@@ -64,12 +67,12 @@ def _verifier_config(args: argparse.Namespace):
 
     if args.voxel is not None and not (math.isfinite(args.voxel) and args.voxel > 0):
         raise DpcrError(f"--voxel must be a distance > 0 m, got {args.voxel}")
-    return presets.verifier_config(args.preset, args.voxel or 0.0, args.max_kept or 0, args.device, not args.no_svc,
+    return presets.verifier_config(args.preset, args.voxel or 0.0, args.max_kept or 0, args.device, args.svc,
                                    None if args.refine is None else {"enabled": args.refine})
 
 
 def _viewpoints(args: argparse.Namespace):
-    if args.no_svc:
+    if not args.svc:
         return None, None
     from dpcr_ros.svc import Viewpoint
 

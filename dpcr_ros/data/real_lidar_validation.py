@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dpcr_ros import files
 from dpcr_ros.clouds import voxel_downsample
 from dpcr_ros.data.datasets.base import viewpoint_to_dict
 from dpcr_ros.data.datasets.shared import write_pair_folder
@@ -136,7 +137,7 @@ def write_lidar_validation(pairs: list[LidarPair], out: str | Path, recipe: Lida
     viewpoint = viewpoint_to_dict(Viewpoint.spherical())  # each scan is in its scanner's frame
     dataset = "derived from the shared real scans by dpcr_ros.data.real_lidar_validation"
     return write_pair_folder(out, {"module": "dpcr_ros.data.real_lidar_validation",
-                                   "shared_data": str(Path(shared_root).resolve()),
+                                   "shared_data": files.data_name(shared_root),
                                    **json.loads(json.dumps(asdict(recipe)))}, (
         ({"name": pair.name, "group": f"real_lidar_validation/{pair.kind}", "kind": pair.kind,
           "false_loop": pair.false_loop, "T_src_to_tgt": pair.transform_gt.tolist(),

@@ -49,6 +49,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from dpcr_ros import files
 from dpcr_ros.clouds import voxel_downsample
 from dpcr_ros.data.datasets.base import viewpoint_to_dict
 from dpcr_ros.data.datasets.shared import write_pair_folder
@@ -589,7 +590,7 @@ def build_pool_pairs(pool_root: str | Path, recipe: PoolRecipe, progress: bool =
 
 def write_pool_pairs(pairs: list[PoolPair], out: str | Path, recipe: PoolRecipe, pool_root) -> Path:
     """A pairs folder in the layout ``evaluate --pairs`` and ``build_dataset --format shared`` read, atomically."""
-    return write_pair_folder(out, {"module": "dpcr_ros.data.real_pool", "pool": str(Path(pool_root).resolve()),
+    return write_pair_folder(out, {"module": "dpcr_ros.data.real_pool", "pool": files.data_name(pool_root),
                                    "warning": "clouds derived from third-party scans: do not ship them",
                                    **json.loads(json.dumps(asdict(recipe)))}, (
         ({"name": pair.name, "group": pair.group, "kind": pair.kind, "false_loop": pair.false_loop,

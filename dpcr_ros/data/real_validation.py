@@ -53,6 +53,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from dpcr_ros import files
 from dpcr_ros.clouds import load_cloud, voxel_downsample
 from dpcr_ros.data.datasets.base import viewpoint_to_dict
 from dpcr_ros.data.datasets.shared import write_pair_folder
@@ -350,7 +351,7 @@ def write_real_validation(pairs: list[RealValidationPair], out: str | os.PathLik
                           shared_root: str | os.PathLike) -> Path:
     """A pairs folder that ``evaluate --pairs`` reads (the shared-samples layout), plus per pair its viewpoints,
     ``false_loop`` and how it was made; written atomically (datasets.shared.write_pair_folder)."""
-    recipe = {"module": "dpcr_ros.data.real_validation", "shared_data": str(Path(shared_root).resolve()),
+    recipe = {"module": "dpcr_ros.data.real_validation", "shared_data": files.data_name(shared_root),
               **json.loads(json.dumps(asdict(config)))}
     dataset = "derived from the shared real scans by dpcr_ros.data.real_validation"
     return write_pair_folder(out, recipe, (

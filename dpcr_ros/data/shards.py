@@ -188,7 +188,7 @@ def _renumbered(manifest: dict, directory: Path, position: int, offset: int) -> 
             if "group" in entry:
                 entry["group"] = f"{position}/{entry['group']}"
         pairs.append(entry)
-    return {**manifest, "path": str(directory.resolve()), "pairs": pairs}
+    return {**manifest, "path": files.data_name(directory), "pairs": pairs}
 
 
 class MergedCloudDataset:

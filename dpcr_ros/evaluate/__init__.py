@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         model, payload = load_checkpoint(args.checkpoint, args.device)
         out.mkdir(parents=True, exist_ok=True)
-        report: dict = {"checkpoint": str(Path(args.checkpoint).resolve()), "package_version":
+        report: dict = {"checkpoint": files.data_name(args.checkpoint), "package_version":
                         payload.get("package_version"), "model": payload.get("config")}
         markdown = [f"# Decision model evaluation\n\ncheckpoint `{args.checkpoint}` (dpcr_ros "
                     f"{payload.get('package_version')}), first cell {payload.get('first_cell_m')} m, scale "
@@ -81,9 +81,9 @@ def main(argv: list[str] | None = None) -> int:
                                                                args.num_workers, args.device)
             scores = model.calibration.scores(margins)
             uncalibrated = None if model.calibration.is_identity else TemperatureCalibration().scores(margins)
-            paths = [str(Path(d).resolve()) for d in args.data]
+            paths = [files.data_name(d) for d in args.data]
             report["dataset"] = {"path": paths[0] if len(paths) == 1 else paths, "split": args.split, **dataset_report(
-                scores, labels, kinds, overlaps, uncalibrated), "seconds": time.perf_counter() - began}
+                scores, labels, kinds, overlaps, uncalibrated, payload.get("accept_threshold")), "seconds": time.perf_counter() - began}
             plot_dataset(scores, labels, out)
             curves = {"this model": (scores, labels == 1)}
             if uncalibrated is not None:

@@ -122,13 +122,12 @@ def _save_figure(figure, path: Path) -> None:
         figure.savefig(temporary, dpi=110)
 
 
-def _kind_rows(scores: np.ndarray, labels: np.ndarray, kinds: np.ndarray, overlaps: np.ndarray) -> list[dict]:
+def _kind_rows(scores: np.ndarray, labels: np.ndarray, kinds: np.ndarray, overlaps: np.ndarray,
+               accept: float) -> list[dict]:
     """Per kind of sample and band of its pair's overlap: how many, the share judged right at 0.5, and the share the
-    node's default accept_threshold would accept."""
+    model's own accept threshold ``accept`` accepts."""
     from dpcr_ros.data.shards import KIND_NAMES
-    from dpcr_ros.pipeline import VerifierConfig
 
-    accept = VerifierConfig().accept_threshold
     rows = []
     for kind, name in enumerate(KIND_NAMES):
         for band, (low, high) in OVERLAP_BANDS.items():
@@ -143,7 +142,12 @@ def _kind_rows(scores: np.ndarray, labels: np.ndarray, kinds: np.ndarray, overla
 
 
 def dataset_report(scores: np.ndarray, labels: np.ndarray, kinds: np.ndarray | None = None,
-                   overlaps: np.ndarray | None = None, uncalibrated_scores: np.ndarray | None = None) -> dict:
+                   overlaps: np.ndarray | None = None, uncalibrated_scores: np.ndarray | None = None,
+                   accept_threshold: float | None = None) -> dict:
+    """Table 1, ROC-AUC, kept at 1 % false accepts, calibration and, with ``kinds`` and ``overlaps``, the figures
+    per kind, the accepted share at ``accept_threshold`` (the model's own, presets.own_accept_threshold; None: the
+    one a checkpoint without its own gets)."""
+    from dpcr_ros import presets
     from dpcr_ros.metrics import accepted_at_false_accept_rate, roc_auc
 
     report = {"table1": metrics.table1_metrics(scores, labels, THRESHOLD), "confusion_matrix_at_0.5": {
@@ -155,13 +159,14 @@ def dataset_report(scores: np.ndarray, labels: np.ndarray, kinds: np.ndarray | N
         # the decision version (docs/METHOD.md section 1): ONE accept threshold; what it keeps at 1 % false accepts
         rate, threshold = accepted_at_false_accept_rate(scores, labels == 1, 0.01)
         report["accepted_at_1pct_false_accepts"] = {"correct_accepted": rate, "threshold": threshold}
-    # what the node's accept_threshold would let through: shares of correct / wrong clouds scoring at or above it
+    # what a few accept thresholds let through: shares of correct / wrong clouds scoring at or above each
     report["accepted_at_thresholds"] = [
         {"threshold": t, "correct_accepted": float((scores[labels == 1] >= t).mean()) if (labels == 1).any() else None,
          "wrong_accepted": float((scores[labels == 0] >= t).mean()) if (labels == 0).any() else None}
         for t in ACCEPT_THRESHOLDS]
     if kinds is not None and overlaps is not None:
-        report["by_kind"] = _kind_rows(scores, labels, kinds, overlaps)
+        report["by_kind"] = _kind_rows(scores, labels, kinds, overlaps, presets.UNCALIBRATED_ACCEPT_THRESHOLD
+                                       if accept_threshold is None else float(accept_threshold))
     report["calibration"] = calibration_report(scores, labels, uncalibrated_scores)
     return report
 
