@@ -3,7 +3,6 @@ lib/dpcr_ros/verifier_node starts and answers a pair over DDS (ROS.md: "Building
 
 from __future__ import annotations
 
-import ast
 import json
 import os
 import random

@@ -26,7 +26,7 @@ from dpcr_ros.scoring import DecisionScorer
 from dpcr_ros.checkpoint import read_checkpoint
 from dpcr_ros.train import run
 
-from test_train import TINY_MODEL, tiny_config, write_tiny_dataset
+from test_train import TINY_MODEL, tiny_config
 
 torch.set_num_threads(1)
 
