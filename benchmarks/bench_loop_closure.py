@@ -42,7 +42,7 @@ HYPOTHESES = 100
 
 def simulated_pairs(count: int, seed: int) -> list:
     from dpcr_ros.data import simulator
-    from dpcr_ros.data.datasets.base import RegistrationPair
+    from dpcr_ros.data.registration import RegistrationPair
 
     scene = simulator.make_outdoor_scene(seed)
     rng = np.random.default_rng([seed, 1])

@@ -14,7 +14,7 @@ overlap; the paper's 3DLoMatch FPFH pairs mostly have inlier ratios under 5 %.
 ``--sim`` reads benchmarks written by ``simulate`` (3DMatch layout; several: a column each); ``--simulate-scenes N``
 simulates N indoor scenes into a temporary folder first. The real set is the RGB-D pairs of ../shared/data (only 3
 pairs: a sanity anchor, not a distribution), split into fused fragments and single frames; ``--real-pairs`` adds
-columns of other real pair manifests (e.g. the low-overlap crops of dpcr_ros.data.real_validation).
+columns of other real pair manifests (e.g. the low-overlap crops of dpcr_ros.data.sources.real_validation).
 """
 
 from __future__ import annotations
@@ -33,8 +33,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dpcr_ros.clouds import voxel_downsample  # noqa: E402
-from dpcr_ros.data.datasets import ConcatenatedPairs, PairList, RegistrationPair, SharedSamples  # noqa: E402
-from dpcr_ros.data.datasets.threedmatch import three_d_match_scenes  # noqa: E402
+from dpcr_ros.data.registration import ConcatenatedPairs, PairList, RegistrationPair  # noqa: E402
+from dpcr_ros.data.sources.shared import SharedSamples  # noqa: E402
+from dpcr_ros.data.sources.threedmatch import three_d_match_scenes  # noqa: E402
 from dpcr_ros.data.overlap import overlap_ratio  # noqa: E402
 from dpcr_ros.errors import DegenerateCorrespondencesError  # noqa: E402
 from dpcr_ros.features import FeatureConfig, find_correspondences  # noqa: E402

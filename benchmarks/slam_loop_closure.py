@@ -38,7 +38,7 @@ DEFAULT_DRIVES = tuple(f"town:{seed}" for seed in range(5)) + tuple(f"corridors:
 
 
 def make_drive(spec: str):
-    from dpcr_ros.data.local_maps import drive_from_spec
+    from dpcr_ros.integrations.local_maps import drive_from_spec
     from dpcr_ros.errors import DpcrError
 
     try:

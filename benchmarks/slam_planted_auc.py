@@ -25,7 +25,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     from dpcr_ros.metrics import roc_auc
 
-    from dpcr_ros.data.local_maps import VOXEL_M, drive_from_spec
+    from dpcr_ros.integrations.local_maps import VOXEL_M, drive_from_spec
     from dpcr_ros.integrations.kiss_slam import DecisionGate
     from dpcr_ros.integrations.slam_evaluation import look_alike_scans, planted_closures
     from dpcr_ros.scoring import load_decision_model

@@ -68,7 +68,7 @@ def main(argv=None) -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    from dpcr_ros.data.real_pool import load_sequence
+    from dpcr_ros.data.sources.real_pool import load_sequence
 
     sequence = load_sequence(Path(args.pool), SOURCE)
     tracked = trackable_prefix(sequence.poses, args.max_turn_deg)

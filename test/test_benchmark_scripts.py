@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from dpcr_ros.data.datasets.base import viewpoint_to_dict
+from dpcr_ros.data.registration import viewpoint_to_dict
 from dpcr_ros.data.shards import MergedCloud, write_manifest, write_shard
 from dpcr_ros.data.simulator.box_views import outdoor_scan_pair
 from dpcr_ros.kpconv.kpcnn import KPCNNConfig

@@ -11,7 +11,7 @@ import pytest
 
 from dpcr_ros.clouds import SOURCE_TAG, voxel_downsample
 from dpcr_ros.data import builder, shards, simulator
-from dpcr_ros.data.datasets.base import PairList
+from dpcr_ros.data.registration import PairList
 from dpcr_ros.errors import DpcrError
 from dpcr_ros.geometry import make_transform, project_to_rotation, transform_errors
 
@@ -129,7 +129,7 @@ def test_samples_per_pair_are_capped_and_pairs_below_min_overlap_skipped(pairs, 
 
 
 def test_high_overlap_pairs_are_thinned_to_the_requested_ratio():
-    from dpcr_ros.data.datasets.base import PairEntry
+    from dpcr_ros.data.registration import PairEntry
 
     overlaps = [0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.25, 0.15, 0.05, 0.0]
     entries = [PairEntry(f"p{k}", "a", "b", np.eye(4), o) for k, o in enumerate(overlaps)]
@@ -190,7 +190,7 @@ def test_boundary_share_adds_samples_on_both_sides_and_leaves_the_rest_of_the_bu
 
 
 def test_non_overlap_share_one_uses_every_non_overlapping_pair_and_no_other():
-    from dpcr_ros.data.datasets.base import PairEntry
+    from dpcr_ros.data.registration import PairEntry
 
     overlaps = [0.9, 0.25, 0.0, 0.01, 0.0]
     entries = [PairEntry(f"p{k}", "a", "b", np.eye(4), o) for k, o in enumerate(overlaps)]

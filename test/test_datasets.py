@@ -1,4 +1,4 @@
-"""Dataset loaders (data/datasets/): 3DMatch layout, PREDATOR split, ETH, KITTI, shared samples, and the simulate entry point."""
+"""Pair sources (data/sources/): 3DMatch layout, PREDATOR split, ETH, KITTI, shared samples, and the simulate entry point."""
 
 import os
 
@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 
 from dpcr_ros.clouds import save_cloud, voxel_downsample
-from dpcr_ros.data.datasets import load_pairs
-from dpcr_ros.data.datasets.base import ConcatenatedPairs
-from dpcr_ros.data.datasets.eth import ETHScene
-from dpcr_ros.data.datasets.kitti import KittiPairs, read_velodyne_bin
-from dpcr_ros.data.datasets.predator import PredatorSplit
-from dpcr_ros.data.datasets.shared import SharedSamples
-from dpcr_ros.data.datasets.threedmatch import (ThreeDMatchScene, load_trusted_pickle, read_redwood_log, three_d_match_scenes, write_overlap_log, write_redwood_log)
+from dpcr_ros.data import pairs as load_pairs
+from dpcr_ros.data.registration import ConcatenatedPairs
+from dpcr_ros.data.sources.eth import ETHScene
+from dpcr_ros.data.sources.kitti import KittiPairs, read_velodyne_bin
+from dpcr_ros.data.sources.predator import PredatorSplit
+from dpcr_ros.data.sources.shared import SharedSamples
+from dpcr_ros.data.sources.threedmatch import (ThreeDMatchScene, load_trusted_pickle, read_redwood_log, three_d_match_scenes, write_overlap_log, write_redwood_log)
 from dpcr_ros.data.overlap import overlap_ratio
 from dpcr_ros.errors import DatasetError
 from dpcr_ros.geometry import invert_transform, make_transform, random_rotation, transform_points

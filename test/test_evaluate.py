@@ -1,4 +1,4 @@
-"""evaluate --pairs on a 3DMatch-layout scene folder (dpcr_ros.data.datasets.load_pairs), end to end."""
+"""evaluate --pairs on a 3DMatch-layout scene folder (dpcr_ros.data.pairs), end to end."""
 
 import os
 

@@ -13,7 +13,7 @@ import torch
 
 from dpcr_ros.clouds import merge_clouds, voxel_downsample
 from dpcr_ros.data import builder, shards, simulator
-from dpcr_ros.data.datasets.base import PairList
+from dpcr_ros.data.registration import PairList
 from dpcr_ros.errors import DatasetError
 from dpcr_ros.evidence import EVIDENCE_NAMES, Evidence, residuals_of
 from dpcr_ros.features import FeatureConfig, find_correspondences

@@ -8,9 +8,9 @@ import pytest
 from scipy.spatial import cKDTree
 
 from dpcr_ros.clouds import voxel_downsample
-from dpcr_ros.data.datasets.shared import SharedSamples
+from dpcr_ros.data.sources.shared import SharedSamples
 from dpcr_ros.data.overlap import overlap_ratio
-from dpcr_ros.data.real_pool import PoolRecipe, build_pool_pairs, split_of_scans, load_pool, write_pool_pairs
+from dpcr_ros.data.sources.real_pool import PoolRecipe, build_pool_pairs, split_of_scans, load_pool, write_pool_pairs
 from dpcr_ros.data.simulator.box_views import outdoor_scan_pair
 
 SMALL = dict(posed_per_stride=0, cuts_per_band=2, one_scan_per_band=1, false_loops_one_scan=2,
@@ -58,8 +58,8 @@ def test_splits_keep_every_scan_in_one_split_and_the_held_out_source_out_of_trai
     splits = build_pool_pairs(pool, recipe, progress=False)
     for split, pairs in splits.items():
         for pair in pairs:
-            assert split_of[pair.source_scan] == split_of[pair.target_scan] == split
-    assert not any("scancontext" in p.source_scan for p in splits["train"])
+            assert split_of[pair.details["source"]["scan"]] == split_of[pair.details["target"]["scan"]] == split
+    assert not any("scancontext" in p.details["source"]["scan"] for p in splits["train"])
 
 
 def test_pairs_carry_their_ground_truth_and_false_loops_do_not_overlap(pool):
@@ -109,3 +109,21 @@ def test_the_shared_pool_holds_out_a_source_of_each_kind(real_pool):
         split_of = split_of_scans(scans, PoolRecipe(kind=kind))
         assert {split_of[k] for k, scan in scans.items() if scan.source == held} == {"held_out"}
         assert {split_of[k] for k, scan in scans.items() if scan.source != held} <= {"train", "calibration"}
+
+
+def test_the_catalogue_makes_the_recipe_s_pairs_and_a_written_folder_reads_back_the_same_pairs(pool, tmp_path):
+    """One pair type: the recipe's pairs, the catalogue's spec of them and the folder they are written to."""
+    from dpcr_ros.data import pairs as catalogue
+
+    recipe = PoolRecipe(kind="outdoor", **SMALL)
+    made = build_pool_pairs(pool, recipe, progress=False)["train"]
+    query = "&".join(f"{key}={json.dumps(value)}" for key, value in SMALL.items())
+    listed = list(catalogue(f"pool:{pool}?kind=outdoor&split=train&{query}"))
+    write_pool_pairs(made, tmp_path / "train", recipe, pool)
+    read = list(catalogue(tmp_path / "train"))
+    assert [p.name for p in listed] == [p.name for p in read] == [p.name for p in made]
+    for one, two, three in zip(made, listed, read):
+        assert one.kind == two.kind == three.kind and one.group == three.group and one.quality == three.quality
+        assert one.details == three.details and one.false_loop == three.false_loop
+        np.testing.assert_array_equal(one.source, two.source)
+        np.testing.assert_allclose(one.transform_gt, three.transform_gt, atol=1e-6)

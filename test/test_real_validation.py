@@ -1,11 +1,11 @@
-"""The real validation set's recipe (dpcr_ros.data.real_validation) on ../shared/data; skipped without it."""
+"""The real validation set's recipe (dpcr_ros.data.sources.real_validation) on ../shared/data; skipped without it."""
 
 import numpy as np
 import pytest
 
 from dpcr_ros.clouds import voxel_downsample
 from dpcr_ros.data.overlap import overlap_ratio
-from dpcr_ros.data.real_validation import (Band, RecipeConfig, band_mask, build_real_validation, load_real_clouds,
+from dpcr_ros.data.sources.real_validation import (Band, RecipeConfig, band_mask, build_real_validation, load_real_clouds,
                                            write_real_validation)
 from dpcr_ros.geometry import invert_transform, transform_points
 from dpcr_ros.svc import SightViewConstraint
@@ -63,7 +63,7 @@ def test_false_loops_do_not_overlap_where_the_source_really_is(small_set):
         # its viewpoint moved with it: the moved source is still all inside its narrowed view
         sensor = transform_points(invert_transform(pair.source_viewpoint.pose), pair.source.astype(np.float64))
         assert pair.source_viewpoint.project(sensor, 8)[2].mean() > 0.99  # float32 storage moves edge pixels
-        assert np.linalg.norm(pair.offset[:3, 3]) >= SMALL.offset_translation_m[0]
+        assert np.linalg.norm(np.asarray(pair.details["entry"]["offset"])[:3, 3]) >= SMALL.offset_translation_m[0]
 
 
 def test_the_recipe_is_deterministic_from_its_seed(small_set):

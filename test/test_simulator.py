@@ -213,7 +213,7 @@ def test_room_halves_are_disjoint_parts_of_one_scan_placed_apart(indoor_scene):
 
 def test_simulate_writes_self_similar_loops_only_against_each_other(tmp_path):
     from dpcr_ros.cli import simulate
-    from dpcr_ros.data.datasets.threedmatch import ThreeDMatchScene
+    from dpcr_ros.data.sources.threedmatch import ThreeDMatchScene
 
     folder = simulate.write_scene(tmp_path, 0, "indoor", 0, seed=2, config=_FAST, self_similar_loops=2)
     scene = ThreeDMatchScene(folder)

@@ -112,9 +112,9 @@ def test_the_gate_takes_the_checkpoints_local_map_threshold_for_the_drive_kind(d
 
 
 def test_local_map_pairs_are_the_gates_clouds_with_their_ground_truth(tmp_path):
-    from dpcr_ros.data.datasets import load_pairs
-    from dpcr_ros.data.local_maps import local_map_pairs
-    from dpcr_ros.data.datasets.shared import write_pair_folder
+    from dpcr_ros.data import pairs as load_pairs
+    from dpcr_ros.integrations.local_maps import local_map_pairs
+    from dpcr_ros.data.sources.shared import write_pair_folder
     from dpcr_ros.geometry import transform_errors
 
     drive = small_block(SEEDS[0])
@@ -133,7 +133,7 @@ def test_local_map_pairs_are_the_gates_clouds_with_their_ground_truth(tmp_path):
 
 
 def test_kiss_slams_own_local_maps_give_right_pairs_at_their_truth_and_look_alikes_far_off(drive, scans):
-    from dpcr_ros.data.local_maps import slam_pairs
+    from dpcr_ros.integrations.local_maps import slam_pairs
     from dpcr_ros.data.overlap import overlap_ratio
     from dpcr_ros.geometry import transform_errors
 
@@ -155,8 +155,8 @@ def test_kiss_slams_own_local_maps_give_right_pairs_at_their_truth_and_look_alik
 
 
 def test_a_real_sequences_revisits_are_right_local_map_pairs_of_its_training_scans(real_pool):
-    from dpcr_ros.data.local_maps import pool_pairs
-    from dpcr_ros.data.real_pool import load_sequence
+    from dpcr_ros.integrations.local_maps import pool_pairs
+    from dpcr_ros.data.sources.real_pool import load_sequence
 
     root = real_pool
     training = len(load_sequence(root, "balm_realworld", split="train"))

@@ -22,30 +22,28 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # before torch / open3d: one thread per worker process
 
 
-def _loader(args):
-    from dpcr_ros.data.datasets.base import ConcatenatedPairs
-    from dpcr_ros.data.datasets.eth import ETHScene
-    from dpcr_ros.data.datasets.kitti import KittiPairs
-    from dpcr_ros.data.datasets.predator import PredatorSplit
-    from dpcr_ros.data.datasets.shared import SharedSamples
-    from dpcr_ros.data.datasets.threedmatch import three_d_match_scenes
+def _spec(args) -> str:
+    """The data.pairs spec of the command line: --format and --data, with the options a format takes."""
+    options = {"kitti": {"poses": args.poses, "calib": args.calib, "pairs": args.pairs},
+               "predator": {"split": args.split}}.get(args.format, {})
+    if args.format == "kitti" and args.poses is None:
+        raise SystemExit("--format kitti needs --poses (and usually --calib)")
+    if args.format == "predator" and args.split is None:
+        raise SystemExit("--format predator needs --split (3DMatch.pkl / 3DLoMatch.pkl)")
+    query = "&".join(f"{key}={value}" for key, value in options.items() if value is not None)
+    from dpcr_ros.data.catalogue import parse_spec
 
-    if args.format == "3dmatch":
-        # every listed pair (min_overlap 0): the builder selects, and may use non-overlapping ones as false loops
-        return ConcatenatedPairs(three_d_match_scenes(args.data, trust_pickle=args.trust_pickle))
-    if args.format == "predator":
-        if args.split is None:
-            raise SystemExit("--format predator needs --split (3DMatch.pkl / 3DLoMatch.pkl)")
-        return PredatorSplit(args.split, args.data, trust_pickle=args.trust_pickle)
-    if args.format == "eth":
-        folders = [args.data] if (args.data / "gt.log").is_file() else sorted(
-            f for f in args.data.iterdir() if (f / "gt.log").is_file())
-        return ConcatenatedPairs([ETHScene(f) for f in folders])
-    if args.format == "kitti":
-        if args.poses is None:
-            raise SystemExit("--format kitti needs --poses (and usually --calib)")
-        return KittiPairs(args.data, args.poses, args.calib, args.pairs)
-    return SharedSamples(args.data)
+    if parse_spec(args.data)[0]:  # a spec of its own
+        return args.data
+    return f"{args.format}:{args.data}" + (f"?{query}" if query else "")
+
+
+def _loader(args):
+    """Every pair of the spec, overlapping or not (min_overlap 0): the builder selects, and may use the
+    non-overlapping ones as false loops."""
+    from dpcr_ros.data import pairs
+
+    return pairs(_spec(args), trust_pickle=args.trust_pickle)
 
 
 def _shard(text: str) -> tuple[int, int]:
@@ -62,7 +60,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="build_dataset", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     parser.add_argument("--format", choices=("3dmatch", "predator", "eth", "kitti", "shared"), default="3dmatch")
-    parser.add_argument("--data", type=Path, required=True, help="scene folder / benchmark root / sequence folder")
+    parser.add_argument("--data", required=True,
+                        help="scene folder / benchmark root / sequence folder, or any data.pairs spec (e.g. "
+                             "pool:POOL?kind=outdoor&split=train), which then overrides --format")
     parser.add_argument("--out", type=Path, required=True, help="dataset folder (created; resumed if present)")
     parser.add_argument("--split", type=Path, help="PREDATOR split file (a pickle: needs --trust-pickle)")
     parser.add_argument("--trust-pickle", action="store_true",
@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
         config = builder.BuilderConfig.outdoor(**overrides) if preset == "outdoor" else \
             builder.BuilderConfig.indoor(**overrides)
         loader = _loader(args)
-        description = f"{args.format}:{args.data}"
+        description = _spec(args)
         if args.manifest_only:
             selection = builder.select_pairs(loader.entries, config)
             if args.max_pairs is not None:

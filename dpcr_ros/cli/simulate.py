@@ -7,7 +7,7 @@ Each scene becomes a folder ``scene_NNNN`` with ``cloud_bin_k.npy`` (or .ply), `
 i < j: the matrix maps fragment j into fragment i), ``gt_overlap.log``, ``viewpoints.json`` (sensor pose in the
 fragment frame + camera model) and ``scene.json`` (scene parameters, fragment poses in the scene frame). Files are
 written atomically and ``scene.json`` last, so an interrupted run resumes at the first unfinished scene.
-The same loaders read it as real 3DMatch data (``dpcr_ros.data.datasets.ThreeDMatchScene``).
+The same loaders read it as real 3DMatch data (``dpcr_ros.data.sources.threedmatch.ThreeDMatchScene``, through ``dpcr_ros.data.pairs``).
 
 ``--self-similar-loops K`` adds K false loop closures per scene that look like true ones
 (simulator.make_self_similar_pair, alternating twin_room / room_halves indoors, twin_street / other_street
@@ -44,7 +44,7 @@ def write_scene(out: Path, index: int, kind: str, fragments_per_scene: int, seed
 
     from dpcr_ros.clouds import save_cloud
     from dpcr_ros.data import simulator
-    from dpcr_ros.data.datasets.threedmatch import write_overlap_log, write_redwood_log
+    from dpcr_ros.data.sources.threedmatch import write_overlap_log, write_redwood_log
 
     folder = out / f"scene_{index:04d}"
     folder.mkdir(parents=True, exist_ok=True)

@@ -19,12 +19,12 @@ from dpcr_ros.selection import choose
 
 
 def load_pair_list(path: str | os.PathLike, min_overlap: float = 0.0) -> list:
-    """The pairs ``evaluate --pairs`` judges: any layout data.datasets.load_pairs reads, as a list, with viewpoints
+    """The pairs ``evaluate --pairs`` judges: any spec data.pairs reads (a folder, a recipe), as a list, with viewpoints
     only where a pair has its own (SVC runs on exact views, never on guesses). ``min_overlap``: keep pairs with at
     least this overlap (unknown overlap only at 0)."""
-    from dpcr_ros.data.datasets import load_pairs
+    from dpcr_ros.data import pairs
 
-    return list(load_pairs(path, min_overlap=min_overlap, group_viewpoints=False))
+    return list(pairs(path, min_overlap=min_overlap, group_viewpoints=False))
 
 
 class _Capturing:

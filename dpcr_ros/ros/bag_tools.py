@@ -31,7 +31,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from dpcr_ros.data.sample_pairs import SAMPLE_DEFAULTS, SAMPLE_KINDS, sample_pairs, sc2_hypotheses
+from dpcr_ros.data.sources.samples import SAMPLE_DEFAULTS, SAMPLE_KINDS, sample_pairs, sc2_hypotheses
 
 SOURCE_TOPIC, TARGET_TOPIC, HYPOTHESES_TOPIC = "/source_cloud", "/target_cloud", "/hypotheses"
 GROUND_TRUTH_TOPIC, INFO_TOPIC = "/ground_truth", "/sample_info"
@@ -86,7 +86,7 @@ def write_sample_bag(path: str | os.PathLike, pairs: Sequence, storage: str = "m
                      start_ns: int = 1_000_000_000, period_s: float = 1.0, source_frame: str = "camera",
                      target_frame: str = "map", overwrite: bool = False, preset: str = "indoor") -> Path:
     """Write simulated pairs (objects with ``source``, ``target``, ``transform_gt`` and optionally ``name``,
-    ``overlap``, ``source_viewpoint``, ``target_viewpoint``: data.datasets.RegistrationPair) as a bag.
+    ``overlap``, ``source_viewpoint``, ``target_viewpoint``: data.registration.RegistrationPair) as a bag.
 
     Clouds are voxelised at ``voxel_m`` (keeps the bag small). Hypotheses: ``hypotheses[k]`` (K, 4, 4) when given,
     else FPFH + SC2 on the voxelised clouds with the ``preset``'s front end (indoor or outdoor, at ``voxel_m``), the

@@ -8,19 +8,12 @@ SC2 tests know exactly which surfaces both views share. Kept small: about 9k poi
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 
 import numpy as np
 
 from dpcr_ros.clouds import voxel_downsample
+from dpcr_ros.data.registration import RegistrationPair
 from dpcr_ros.geometry import invert_transform, make_transform, random_rotation, transform_points
-
-
-@dataclass
-class SampledPair:
-    source: np.ndarray  # N x 3, source frame (m)
-    target: np.ndarray  # M x 3, target frame (m)
-    transform_gt: np.ndarray  # 4 x 4, maps source into target
 
 
 def _sample_rectangle(rng: np.random.Generator, corner: np.ndarray, edge_u: np.ndarray, edge_v: np.ndarray,
@@ -59,7 +52,7 @@ def room_corner_points(layout_rng: np.random.Generator, sample_rng: np.random.Ge
     return np.concatenate(parts)
 
 
-def room_corner_pair(seed: int = 0, voxel_m: float = 0.05, noise_m: float = 0.004) -> SampledPair:
+def room_corner_pair(seed: int = 0, voxel_m: float = 0.05, noise_m: float = 0.004) -> RegistrationPair:
     """Two overlapping partial views (x < 2.0 m and x > 1.0 m of the room), independently sampled and noised,
     voxelised to ``voxel_m``; the source is expressed in its own frame, moved by a random pose."""
     rng = np.random.default_rng(seed + 7919)
@@ -72,4 +65,5 @@ def room_corner_pair(seed: int = 0, voxel_m: float = 0.05, noise_m: float = 0.00
     transform_gt = make_transform(random_rotation(rng), rng.uniform(-1.0, 1.0, 3))
     # The source frame is the world moved by inverse(transform_gt), so transform_gt maps source into the target.
     source = transform_points(invert_transform(transform_gt), view_a)
-    return SampledPair(voxel_downsample(source, voxel_m), voxel_downsample(view_b, voxel_m), transform_gt)
+    return RegistrationPair(f"room_corner_{seed}", voxel_downsample(source, voxel_m),
+                            voxel_downsample(view_b, voxel_m), transform_gt)

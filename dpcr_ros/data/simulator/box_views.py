@@ -14,19 +14,12 @@ Clouds are in their sensor (first-frame) frame; ``transform_gt`` maps source int
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 
 import numpy as np
 
+from dpcr_ros.data.registration import RegistrationPair
 from dpcr_ros.data.simulator.scene import Scene, _look_rotation, _MeshBuilder, _yaw_matrix
 from dpcr_ros.geometry import invert_transform, make_transform, transform_points
-
-
-@dataclass
-class RenderedPair:
-    source: np.ndarray  # N x 3, source sensor frame (m)
-    target: np.ndarray  # M x 3, target sensor frame (m)
-    transform_gt: np.ndarray  # 4 x 4, source -> target
 
 
 def _box_scene(kind: str, boxes: list) -> Scene:
@@ -143,27 +136,27 @@ def _trajectory(rng: np.random.Generator, start: np.ndarray, frames: int, step_m
     return poses
 
 
-def indoor_frame_pair(seed: int, move_m: float = 0.8, turn_m: float = 0.8) -> RenderedPair:
+def indoor_frame_pair(seed: int, move_m: float = 0.8, turn_m: float = 0.8) -> RegistrationPair:
     """Two single depth frames of one room from nearby cameras."""
     rng = np.random.default_rng(seed)
     scene = _room_scene(rng)
     target_pose = _random_room_pose(rng)
     source_pose = _nearby_pose(rng, target_pose, move_m, turn_m)
-    return RenderedPair(_render_pinhole(scene, source_pose, rng), _render_pinhole(scene, target_pose, rng),
-                        invert_transform(target_pose) @ source_pose)
+    return RegistrationPair(f"indoor_frames_{seed}", _render_pinhole(scene, source_pose, rng),
+                            _render_pinhole(scene, target_pose, rng), invert_transform(target_pose) @ source_pose)
 
 
-def indoor_fragment_pair(seed: int, frames: int = 10, move_m: float = 1.0, turn_m: float = 1.0) -> RenderedPair:
+def indoor_fragment_pair(seed: int, frames: int = 10, move_m: float = 1.0, turn_m: float = 1.0) -> RegistrationPair:
     """Two fused fragments (``frames`` frames each) of one room; each in the frame of its first camera."""
     rng = np.random.default_rng(seed)
     scene = _room_scene(rng)
     target_path = _trajectory(rng, _random_room_pose(rng), frames)
     source_path = _trajectory(rng, _nearby_pose(rng, target_path[0], move_m, turn_m), frames)
-    return RenderedPair(_render_fragment(scene, source_path, rng), _render_fragment(scene, target_path, rng),
-                        invert_transform(target_path[0]) @ source_path[0])
+    return RegistrationPair(f"indoor_fragments_{seed}", _render_fragment(scene, source_path, rng),
+                            _render_fragment(scene, target_path, rng), invert_transform(target_path[0]) @ source_path[0])
 
 
-def outdoor_scan_pair(seed: int, distance_m: float = 5.0) -> RenderedPair:
+def outdoor_scan_pair(seed: int, distance_m: float = 5.0) -> RegistrationPair:
     """Two LiDAR scans ``distance_m`` apart along the street (sensor 1.7 m above the ground, small yaw change)."""
     rng = np.random.default_rng(seed)
     scene = _street_scene(rng)
@@ -171,5 +164,5 @@ def outdoor_scan_pair(seed: int, distance_m: float = 5.0) -> RenderedPair:
     yaw = np.radians(rng.uniform(-10, 10))
     target_pose = make_transform(np.eye(3), [start, rng.uniform(-1.5, 1.5), 1.7])
     source_pose = make_transform(_yaw_matrix(yaw), [start + distance_m, rng.uniform(-1.5, 1.5), 1.7])
-    return RenderedPair(_render_lidar(scene, source_pose, rng), _render_lidar(scene, target_pose, rng),
-                        invert_transform(target_pose) @ source_pose)
+    return RegistrationPair(f"outdoor_scans_{seed}", _render_lidar(scene, source_pose, rng),
+                            _render_lidar(scene, target_pose, rng), invert_transform(target_pose) @ source_pose)

@@ -69,7 +69,7 @@ def make_sample_pairs(seed: int = 0, overlaps: tuple = (0.7, 0.35, 0.15, 0.0), k
     One pair per requested overlap, from one scene; defaults give a 3DMatch-like, two 3DLoMatch-like and one
     non-overlapping pair. Clouds are at 2 cm (indoor) so the sample stays small.
     """
-    from dpcr_ros.data.datasets.base import RegistrationPair
+    from dpcr_ros.data.registration import RegistrationPair
 
     if config is None:
         config = FragmentConfig(frames=6, camera=PinholeCamera(stride=8), resolution_m=0.02) if kind == "indoor" \

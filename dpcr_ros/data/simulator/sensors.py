@@ -128,7 +128,7 @@ class Fragment:
 
     def viewpoint(self):
         """The svc.Viewpoint of this fragment."""
-        from dpcr_ros.data.datasets.base import viewpoint_from_dict
+        from dpcr_ros.data.registration import viewpoint_from_dict
 
         return viewpoint_from_dict(self.viewpoint_dict())
 

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from dpcr_ros.clouds import load_cloud
-from dpcr_ros.data.datasets.base import PairEntry, RegistrationPair, _PairLoader, read_text
-from dpcr_ros.data.datasets.threedmatch import read_redwood_log
+from dpcr_ros.data.registration import PairEntry, RegistrationPair, _PairLoader, read_text
+from dpcr_ros.data.sources.threedmatch import read_redwood_log
 from dpcr_ros.errors import DatasetError
 
 

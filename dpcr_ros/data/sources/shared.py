@@ -14,7 +14,7 @@ import numpy as np
 import dpcr_ros
 from dpcr_ros import files
 from dpcr_ros.clouds import load_cloud
-from dpcr_ros.data.datasets.base import PairEntry, RegistrationPair, _PairLoader, read_text, viewpoint_from_dict
+from dpcr_ros.data.registration import PairEntry, RegistrationPair, _PairLoader, read_text, viewpoint_from_dict
 from dpcr_ros.errors import DatasetError
 from dpcr_ros.geometry import project_to_rotation, validate_transform
 
@@ -85,9 +85,40 @@ class SharedSamples(_PairLoader):
         viewpoint = self._viewpoint(self._groups[entry.name]) if self.group_viewpoints else None
         source_viewpoint, target_viewpoint = (viewpoint_from_dict(pair[key]) if key in pair else viewpoint
                                               for key in ("source_viewpoint", "target_viewpoint"))
+        infos = {role: {k: v for k, v in clouds[key].items() if k not in ("file", "n_points")}
+                 for role, key in (("source", entry.source), ("target", entry.target))}
+        extra = {k: v for k, v in pair.items() if k not in _ENTRY_FIELDS}
         return RegistrationPair(entry.name, load_cloud(self.root / clouds[entry.source]["file"]),
                                 load_cloud(self.root / clouds[entry.target]["file"]), entry.transform_gt.copy(),
-                                entry.overlap, source_viewpoint, target_viewpoint, bool(pair.get("false_loop", False)))
+                                entry.overlap, source_viewpoint, target_viewpoint, bool(pair.get("false_loop", False)),
+                                kind=pair.get("kind", ""), group=pair.get("group", ""),
+                                quality=pair.get("quality", ""), details={**infos, **({"entry": extra} if extra else {})})
+
+
+# the manifest fields of a pair that RegistrationPair holds itself; the others go to its details["entry"]
+_ENTRY_FIELDS = ("name", "src", "tgt", "T_src_to_tgt", "overlap_gt", "source_viewpoint", "target_viewpoint",
+                 "false_loop", "kind", "group", "quality")
+
+
+def write_pairs(out: str | os.PathLike, recipe: dict, pairs, overlap_key: str) -> Path:
+    """Write RegistrationPairs in the shared-samples layout (write_pair_folder), each pair's overlap under
+    ``overlap_key`` (``5cm`` indoors, ``45cm`` for LiDAR: manifest_overlap), its kind, group, quality, viewpoints
+    and details with it, so that SharedSamples reads back the same pairs."""
+    from dpcr_ros.data.registration import viewpoint_to_dict
+
+    def entry(pair) -> dict:
+        fields = {"name": pair.name, "false_loop": bool(pair.false_loop),
+                  "T_src_to_tgt": np.asarray(pair.transform_gt).tolist(),
+                  "overlap_gt": {overlap_key: round(float(pair.overlap), 4)}}
+        fields.update({key: value for key, value in (("kind", pair.kind), ("group", pair.group),
+                                                     ("quality", pair.quality)) if value})
+        for key in ("source_viewpoint", "target_viewpoint"):
+            if getattr(pair, key) is not None:
+                fields[key] = viewpoint_to_dict(getattr(pair, key))
+        return {**fields, **pair.details.get("entry", {})}
+
+    return write_pair_folder(out, recipe, ((entry(pair), pair.source, pair.target, pair.details.get("source", {}),
+                                            pair.details.get("target", {})) for pair in pairs))
 
 
 def write_pair_folder(out: str | os.PathLike, recipe: dict, pairs) -> Path:

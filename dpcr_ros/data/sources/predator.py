@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dpcr_ros.data.datasets.base import PairEntry, RegistrationPair, _PairLoader
-from dpcr_ros.data.datasets.threedmatch import _load_pth_cloud, load_trusted_pickle
+from dpcr_ros.data.registration import PairEntry, RegistrationPair, _PairLoader
+from dpcr_ros.data.sources.threedmatch import _load_pth_cloud, load_trusted_pickle
 from dpcr_ros.errors import DatasetError
 from dpcr_ros.clouds import load_cloud
 from dpcr_ros.geometry import make_transform, project_to_rotation

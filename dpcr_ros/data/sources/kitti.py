@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from dpcr_ros.clouds import MAX_CLOUD_POINTS, validate_cloud
-from dpcr_ros.data.datasets.base import PairEntry, RegistrationPair, _PairLoader, read_text
+from dpcr_ros.data.registration import PairEntry, RegistrationPair, _PairLoader, read_text
 from dpcr_ros.errors import DatasetError
 from dpcr_ros.geometry import invert_transform, project_to_rotation, validate_transform
 

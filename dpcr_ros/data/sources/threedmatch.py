@@ -18,7 +18,7 @@ import numpy as np
 
 from dpcr_ros import files
 from dpcr_ros.clouds import load_cloud, validate_cloud
-from dpcr_ros.data.datasets.base import (CLOUD_SUFFIXES, FALSE_LOOP_MAX_OVERLAP, PairEntry, RegistrationPair, _PairLoader, read_text,
+from dpcr_ros.data.registration import (CLOUD_SUFFIXES, FALSE_LOOP_MAX_OVERLAP, PairEntry, RegistrationPair, _PairLoader, read_text,
                                          viewpoint_from_dict)
 from dpcr_ros.errors import DatasetError
 from dpcr_ros.geometry import project_to_rotation, validate_transform

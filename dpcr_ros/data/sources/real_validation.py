@@ -2,7 +2,7 @@
 overlap and false loop closures, each with its exact (narrowed) viewpoints so that SVC can stay on. For reporting,
 not fitting.
 
-    python -m dpcr_ros.data.real_validation --shared ../shared/data --out real_val --seed 0
+    python -m dpcr_ros.data.sources.real_validation --shared ../shared/data --out real_val --seed 0
     evaluate --checkpoint dpcr_ros/weights/decision_kpcnn.pt --pairs real_val [--no-svc]
 
 The clouds are derived from the shared scans and written outside the package (their licences forbid shipping them).
@@ -47,7 +47,7 @@ import argparse
 import json
 import os
 import sys
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -55,8 +55,8 @@ from scipy.spatial import cKDTree
 
 from dpcr_ros import files
 from dpcr_ros.clouds import load_cloud, voxel_downsample
-from dpcr_ros.data.datasets.base import viewpoint_to_dict
-from dpcr_ros.data.datasets.shared import write_pair_folder
+from dpcr_ros.data.registration import RegistrationPair
+from dpcr_ros.data.sources.shared import write_pairs
 from dpcr_ros.data.overlap import INDOOR_OVERLAP_DISTANCE_M, overlap_ratio
 from dpcr_ros.errors import DatasetError
 from dpcr_ros.geometry import invert_transform, make_transform, project_to_rotation, random_rotation, transform_points
@@ -116,26 +116,6 @@ class RecipeConfig:
     search_step_px: int = 8
     max_attempts: int = 200
 
-
-@dataclass
-class RealValidationPair:
-    name: str
-    kind: str                      # "overlap", "false_loop_one_scan", "false_loop_two_scans"
-    source_cloud: str
-    target_cloud: str
-    source_band: Band
-    target_band: Band
-    source: np.ndarray             # float32 N x 3, in the source's frame (moved by the offset for a false loop)
-    target: np.ndarray
-    transform_gt: np.ndarray       # maps source into target
-    overlap: float
-    source_viewpoint: Viewpoint
-    target_viewpoint: Viewpoint
-    offset: np.ndarray = field(default_factory=lambda: np.eye(4))
-
-    @property
-    def false_loop(self) -> bool:
-        return self.kind != "overlap"
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -245,7 +225,7 @@ def _target_bands(rng, config: RecipeConfig, target: _Searchable, axis: str):
 
 
 def _pair_from_bands(name, kind, source_cloud: RealCloud, target_cloud: RealCloud, source_band: Band,
-                     target_band: Band, offset: np.ndarray) -> RealValidationPair:
+                     target_band: Band, offset: np.ndarray) -> RegistrationPair:
     source, source_viewpoint = _crop(source_cloud, source_band)
     target, target_viewpoint = _crop(target_cloud, target_band)
     transform_true = invert_transform(target_cloud.world_from_cloud) @ source_cloud.world_from_cloud
@@ -255,10 +235,15 @@ def _pair_from_bands(name, kind, source_cloud: RealCloud, target_cloud: RealClou
     moved_viewpoint = Viewpoint.pinhole(offset @ source_viewpoint.pose, source_viewpoint.fx, source_viewpoint.fy,
                                         source_viewpoint.cx, source_viewpoint.cy, source_viewpoint.width,
                                         source_viewpoint.height)
-    return RealValidationPair(name, kind, source_cloud.key, target_cloud.key, source_band, target_band,
-                              moved.astype(np.float32), target.astype(np.float32),
-                              transform_true @ invert_transform(offset), overlap, moved_viewpoint, target_viewpoint,
-                              offset)
+    dataset = "derived from the shared real scans by dpcr_ros.data.sources.real_validation"
+    return RegistrationPair(name, moved.astype(np.float32), target.astype(np.float32),
+                            transform_true @ invert_transform(offset), overlap, moved_viewpoint, target_viewpoint,
+                            false_loop=kind != "overlap", kind=kind, group=f"real_validation/{kind}",
+                            details={"source": {"dataset": dataset, "from": source_cloud.key,
+                                                "band": asdict(source_band)},
+                                     "target": {"dataset": dataset, "from": target_cloud.key,
+                                                "band": asdict(target_band)},
+                                     "entry": {"offset": np.asarray(offset).tolist()}})
 
 
 def _pairable(clouds: dict[str, RealCloud]) -> list[tuple[str, str]]:
@@ -268,7 +253,7 @@ def _pairable(clouds: dict[str, RealCloud]) -> list[tuple[str, str]]:
 
 
 def build_real_validation(shared_root: str | os.PathLike, config: RecipeConfig = RecipeConfig(),
-                          progress: bool = True) -> list[RealValidationPair]:
+                          progress: bool = True) -> list[RegistrationPair]:
     """The pairs of the recipe (module docstring); deterministic from ``config.seed``."""
     from tqdm import tqdm
 
@@ -347,23 +332,16 @@ def _one_scan_false_loop(rng, config, clouds, searchable, number):
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def write_real_validation(pairs: list[RealValidationPair], out: str | os.PathLike, config: RecipeConfig,
+def write_real_validation(pairs: list[RegistrationPair], out: str | os.PathLike, config: RecipeConfig,
                           shared_root: str | os.PathLike) -> Path:
     """A pairs folder that ``evaluate --pairs`` reads (the shared-samples layout), plus per pair its viewpoints,
-    ``false_loop`` and how it was made; written atomically (datasets.shared.write_pair_folder)."""
-    recipe = {"module": "dpcr_ros.data.real_validation", "shared_data": files.data_name(shared_root),
+    ``false_loop`` and how it was made; written atomically (sources.shared.write_pairs)."""
+    recipe = {"module": "dpcr_ros.data.sources.real_validation", "shared_data": files.data_name(shared_root),
               **json.loads(json.dumps(asdict(config)))}
-    dataset = "derived from the shared real scans by dpcr_ros.data.real_validation"
-    return write_pair_folder(out, recipe, (
-        ({"name": pair.name, "group": f"real_validation/{pair.kind}", "kind": pair.kind, "false_loop": pair.false_loop,
-          "T_src_to_tgt": np.asarray(pair.transform_gt).tolist(), "overlap_gt": {"5cm": round(float(pair.overlap), 4)},
-          "source_viewpoint": viewpoint_to_dict(pair.source_viewpoint),
-          "target_viewpoint": viewpoint_to_dict(pair.target_viewpoint), "offset": np.asarray(pair.offset).tolist()},
-         pair.source, pair.target, {"dataset": dataset, "from": pair.source_cloud, "band": asdict(pair.source_band)},
-         {"dataset": dataset, "from": pair.target_cloud, "band": asdict(pair.target_band)}) for pair in pairs))
+    return write_pairs(out, recipe, pairs, "5cm")
 
 
-def summary(pairs: list[RealValidationPair], bands=((0.0, 0.10), (0.10, 0.25), (0.25, 1.01))) -> str:
+def summary(pairs: list[RegistrationPair], bands=((0.0, 0.10), (0.10, 0.25), (0.25, 1.01))) -> str:
     overlapping = [pair.overlap for pair in pairs if not pair.false_loop]
     counts = [sum(low <= o < high for o in overlapping) for low, high in bands]
     loops = sum(pair.false_loop for pair in pairs)
@@ -372,7 +350,7 @@ def summary(pairs: list[RealValidationPair], bands=((0.0, 0.10), (0.10, 0.25), (
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m dpcr_ros.data.real_validation",
+    parser = argparse.ArgumentParser(prog="python -m dpcr_ros.data.sources.real_validation",
                                      description="Build the real validation set from ../shared/data by recipe.")
     parser.add_argument("--shared", default="../shared/data", help="the shared real scans (manifest.json)")
     parser.add_argument("--out", required=True, help="pairs folder to write (outside the package)")

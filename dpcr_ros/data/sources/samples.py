@@ -27,7 +27,7 @@ def sample_pairs(kind: str = "indoor", seed: int | None = None) -> list:
 
 
 def outdoor_sample_pairs(seed: int = 101, lidar: str = "hdl32", style: str = "street") -> list:
-    """Four LiDAR loop-closure candidates (data.datasets.RegistrationPair) of one simulated drive through
+    """Four LiDAR loop-closure candidates (data.registration.RegistrationPair) of one simulated drive through
     ``make_outdoor_scene(seed, style)``, scanned by LIDAR_MODELS[``lidar``]:
 
     * ``loop_same_direction``: the place revisited driving the same way (high overlap, ~0.7 asked);
@@ -38,7 +38,7 @@ def outdoor_sample_pairs(seed: int = 101, lidar: str = "hdl32", style: str = "st
 
     Training scenes come from SeedSequence-drawn seeds, so a small seed passed straight to the scene is not one of
     them. Overlaps are measured (source points within the outdoor overlap distance of the target)."""
-    from dpcr_ros.data.datasets.base import RegistrationPair
+    from dpcr_ros.data.registration import RegistrationPair
     from dpcr_ros.data.simulator import (LIDAR_MODELS, FragmentConfig, make_outdoor_scene, make_pair_with_overlap,
                                          make_plane_cut_pair, make_self_similar_pair)
 

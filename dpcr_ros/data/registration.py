@@ -1,10 +1,12 @@
-"""What every registration dataset loader is: a sequence of RegistrationPair (``len``, ``loader[i]`` loads the two
-clouds, ``loader.entries[i]`` a PairEntry with name, ground truth and overlap, without touching the clouds);
-``transform_gt`` always maps SOURCE points into the TARGET frame. Viewpoints as stored in manifests."""
+"""The one pair type of the package, RegistrationPair, and what every source of pairs is: a sequence of them
+(``len``, ``loader[i]`` loads the two clouds, ``loader.entries[i]`` a PairEntry with name, ground truth and overlap,
+without touching the clouds); ``transform_gt`` always maps SOURCE points into the TARGET frame. Viewpoints as
+stored in manifests. Every source (data/sources/, one module each) yields RegistrationPair; data.pairs(spec)
+(catalogue.py) is the one way to ask for them."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +35,12 @@ class RegistrationPair:
     source_viewpoint: object | None = None
     target_viewpoint: object | None = None
     false_loop: bool = False  # the clouds do not overlap at all: no hypothesis is correct, accepting one is a false loop
+    kind: str = ""            # how a recipe made it (real_pool: posed, posed_cut, one_scan, false_loop_...)
+    group: str = ""           # the unit a training split keeps together (a scene, a stretch of a sequence)
+    quality: str = ""         # how sure its ground truth is (real_pool: verified, verified_after_icp, plausible)
+    # what a recipe records beside it: "source" / "target" (each cloud's origin: scan, view, band, sector),
+    # "entry" (further manifest fields of the pair)
+    details: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,7 @@
 scans in KITTI format (``kitti_like``), as the whole pair, as low-overlap pairs and as false loops. For reporting,
 not fitting.
 
-    python -m dpcr_ros.data.real_lidar_validation --shared ../shared/data --out real_lidar_val --seed 0
+    python -m dpcr_ros.data.sources.real_lidar_validation --shared ../shared/data --out real_lidar_val --seed 0
     evaluate --checkpoint dpcr_ros/weights/decision_kpcnn_outdoor.pt --preset outdoor --pairs real_lidar_val
 
 **Lower overlap by narrowing the scanner's azimuth, not by plane cuts** (the reason of real_validation.py, for a
@@ -36,8 +36,8 @@ import numpy as np
 
 from dpcr_ros import files
 from dpcr_ros.clouds import voxel_downsample
-from dpcr_ros.data.datasets.base import viewpoint_to_dict
-from dpcr_ros.data.datasets.shared import write_pair_folder
+from dpcr_ros.data.registration import RegistrationPair
+from dpcr_ros.data.sources.shared import write_pairs
 from dpcr_ros.data.overlap import OUTDOOR_OVERLAP_DISTANCE_M, overlap_ratio
 from dpcr_ros.errors import DatasetError
 from dpcr_ros.svc import Viewpoint
@@ -58,21 +58,6 @@ class LidarRecipe:
     max_attempts: int = 400
 
 
-@dataclass
-class LidarPair:
-    name: str
-    kind: str                   # "whole", "sector", "false_loop"
-    source: np.ndarray
-    target: np.ndarray
-    transform_gt: np.ndarray
-    overlap: float
-    source_sector: tuple[float, float]  # (start, width) in degrees; (0, 360) = whole scan
-    target_sector: tuple[float, float]
-
-    @property
-    def false_loop(self) -> bool:
-        return self.kind == "false_loop"
-
 
 def _bearing_deg(points: np.ndarray) -> np.ndarray:
     return np.degrees(np.arctan2(points[:, 1], points[:, 0])) % 360.0
@@ -83,7 +68,7 @@ def sector_mask(points: np.ndarray, start_deg: float, width_deg: float) -> np.nd
     return (_bearing_deg(points) - start_deg) % 360.0 < width_deg
 
 
-def build_lidar_validation(shared_root: str | Path, recipe: LidarRecipe = LidarRecipe()) -> list[LidarPair]:
+def build_lidar_validation(shared_root: str | Path, recipe: LidarRecipe = LidarRecipe()) -> list[RegistrationPair]:
     shared_root = Path(shared_root)
     manifest_path = shared_root / "manifest.json"
     if not manifest_path.is_file():
@@ -104,9 +89,16 @@ def build_lidar_validation(shared_root: str | Path, recipe: LidarRecipe = LidarR
             return 0.0
         return overlap_ratio(kept_source, kept_target, transform_gt, OUTDOOR_OVERLAP_DISTANCE_M)
 
-    def make(name, kind, source_sector, target_sector, value) -> LidarPair:
-        return LidarPair(name, kind, source[sector_mask(source, *source_sector)],
-                         target[sector_mask(target, *target_sector)], transform_gt, value, source_sector, target_sector)
+    viewpoint = Viewpoint.spherical()  # each scan is in its scanner's frame
+    dataset = "derived from the shared real scans by dpcr_ros.data.sources.real_lidar_validation"
+
+    def make(name, kind, source_sector, target_sector, value) -> RegistrationPair:
+        return RegistrationPair(name, source[sector_mask(source, *source_sector)],
+                                target[sector_mask(target, *target_sector)], transform_gt, value, viewpoint,
+                                viewpoint, false_loop=kind == "false_loop", kind=kind,
+                                group=f"real_lidar_validation/{kind}",
+                                details={"source": {"dataset": dataset, "sector_deg": list(source_sector)},
+                                         "target": {"dataset": dataset, "sector_deg": list(target_sector)}})
 
     rng = np.random.default_rng(recipe.seed)
     whole = (0.0, 360.0)
@@ -132,23 +124,15 @@ def build_lidar_validation(shared_root: str | Path, recipe: LidarRecipe = LidarR
     return pairs
 
 
-def write_lidar_validation(pairs: list[LidarPair], out: str | Path, recipe: LidarRecipe, shared_root) -> Path:
+def write_lidar_validation(pairs: list[RegistrationPair], out: str | Path, recipe: LidarRecipe, shared_root) -> Path:
     """A pairs folder that ``evaluate --pairs`` reads (the shared-samples layout), written atomically."""
-    viewpoint = viewpoint_to_dict(Viewpoint.spherical())  # each scan is in its scanner's frame
-    dataset = "derived from the shared real scans by dpcr_ros.data.real_lidar_validation"
-    return write_pair_folder(out, {"module": "dpcr_ros.data.real_lidar_validation",
-                                   "shared_data": files.data_name(shared_root),
-                                   **json.loads(json.dumps(asdict(recipe)))}, (
-        ({"name": pair.name, "group": f"real_lidar_validation/{pair.kind}", "kind": pair.kind,
-          "false_loop": pair.false_loop, "T_src_to_tgt": pair.transform_gt.tolist(),
-          "overlap_gt": {"45cm": round(float(pair.overlap), 4)}, "source_viewpoint": viewpoint,
-          "target_viewpoint": viewpoint},
-         pair.source, pair.target, {"dataset": dataset, "sector_deg": list(pair.source_sector)},
-         {"dataset": dataset, "sector_deg": list(pair.target_sector)}) for pair in pairs))
+    return write_pairs(out, {"module": "dpcr_ros.data.sources.real_lidar_validation",
+                             "shared_data": files.data_name(shared_root), **json.loads(json.dumps(asdict(recipe)))},
+                       pairs, "45cm")
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m dpcr_ros.data.real_lidar_validation",
+    parser = argparse.ArgumentParser(prog="python -m dpcr_ros.data.sources.real_lidar_validation",
                                      description="Build the real LiDAR validation set from ../shared/data by recipe.")
     parser.add_argument("--shared", default="../shared/data", help="the shared real scans (manifest.json)")
     parser.add_argument("--out", required=True, help="pairs folder to write (outside the package)")

@@ -9,7 +9,7 @@ to where the maps meet under the proposed transform): source = the reference map
 frame, ``T_src_to_tgt`` its ground truth. Written in the shared-samples layout, which ``build_dataset --format
 shared`` and ``evaluate --pairs`` read. Needs the pip extra ``slam`` (kiss-slam's VoxelMap).
 
-    python -m dpcr_ros.data.local_maps --out local_maps --drives town:20 town:21 corridors:20 \
+    python -m dpcr_ros.integrations.local_maps --out local_maps --drives town:20 town:21 corridors:20 \
         slam:corridors:20 pool:balm_realworld --pool ../shared/data/real_pool
 
 A ``pool:SOURCE`` spec takes a real sequence of the pool (data.real_pool) instead: its revisits
@@ -36,8 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dpcr_ros.data.datasets.base import viewpoint_to_dict
-from dpcr_ros.data.datasets.shared import write_pair_folder
+from dpcr_ros.data.registration import viewpoint_to_dict
+from dpcr_ros.data.sources.shared import write_pair_folder
 from dpcr_ros.data.overlap import overlap_ratio
 from dpcr_ros.errors import DpcrError
 from dpcr_ros.geometry import invert_transform, transform_errors
@@ -78,7 +78,7 @@ def pool_pairs(pool_root: str | Path, source: str, voxel_m: float = POOL_VOXEL_M
                stretches: tuple = POOL_STRETCH_SCANS) -> list:
     """A real sequence's revisits (right closures) as rows of write_pair_folder: stretches of ``stretches`` scans
     of its training split that pass the same place, at most POOL_MAX_PAIRS pairs per stretch length."""
-    from dpcr_ros.data.real_pool import load_sequence
+    from dpcr_ros.data.sources.real_pool import load_sequence
     from dpcr_ros.integrations.slam_evaluation import planted_revisits
 
     training = load_sequence(pool_root, source, split="train")
@@ -197,7 +197,7 @@ def closure_rows(drive_name: str, closures, voxel_m: float) -> list:
                  # a local map is seen from a stretch of path: its viewpoint is only where the gate frames it
                  "source_viewpoint": viewpoint_to_dict(Viewpoint.spherical()),
                  "target_viewpoint": viewpoint_to_dict(Viewpoint.spherical())}
-        info = {"dataset": "dpcr_ros.data.local_maps", "drive": drive_name, "voxel_m": voxel_m}
+        info = {"dataset": "dpcr_ros.integrations.local_maps", "drive": drive_name, "voxel_m": voxel_m}
         rows.append((entry, reference, target, {**info, "map": "reference"}, {**info, "map": "query"}))
     return rows
 
@@ -226,11 +226,11 @@ def build(specs: list, out: str | Path, progress: bool = True, pool_root: str | 
     for spec in tqdm(specs, desc="local maps", unit="drive", disable=not progress):
         folder = out / "drives" / spec.replace(":", "_")
         if not (folder / "manifest.json").is_file():
-            write_pair_folder(folder, {"module": "dpcr_ros.data.local_maps", "drive": spec},
+            write_pair_folder(folder, {"module": "dpcr_ros.integrations.local_maps", "drive": spec},
                               _rows_of(spec, pool_root))
         folders.append(folder)
     rows = [row for folder in folders for row in _read_folder(folder)]
-    return write_pair_folder(out / "pairs", {"module": "dpcr_ros.data.local_maps", "drives": list(specs)}, rows)
+    return write_pair_folder(out / "pairs", {"module": "dpcr_ros.integrations.local_maps", "drives": list(specs)}, rows)
 
 
 def _rows_of(spec: str, pool_root) -> list:
@@ -248,7 +248,7 @@ def _rows_of(spec: str, pool_root) -> list:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m dpcr_ros.data.local_maps", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m dpcr_ros.integrations.local_maps", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", required=True, help="folder for drives/ (one per drive) and pairs/ (all of them)")
     parser.add_argument("--drives", nargs="+", required=True, help="town:SEED / corridors:SEED / slam:town:SEED / slam:corridors:SEED / "
                                                                  "pool:SOURCE")

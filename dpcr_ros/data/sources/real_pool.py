@@ -1,7 +1,7 @@
 """Real pairs for training and for held-out validation, by recipe, from a pool of real scans with poses (a folder
 with ``manifest.json``: scans, sequences, checked pairs; the layout is in docs/REAL_DATA.md).
 
-    python -m dpcr_ros.data.real_pool --pool ../shared/data/real_pool --kind outdoor --out real_outdoor
+    python -m dpcr_ros.data.sources.real_pool --pool ../shared/data/real_pool --kind outdoor --out real_outdoor
     build_dataset --format shared --data real_outdoor/train --preset outdoor ...     # training merged clouds
     evaluate --preset outdoor --pairs real_outdoor/held_out ...                      # judged on unseen sources
 
@@ -51,8 +51,8 @@ from scipy.spatial import cKDTree
 
 from dpcr_ros import files
 from dpcr_ros.clouds import voxel_downsample
-from dpcr_ros.data.datasets.base import viewpoint_to_dict
-from dpcr_ros.data.datasets.shared import write_pair_folder
+from dpcr_ros.data.registration import RegistrationPair
+from dpcr_ros.data.sources.shared import write_pairs
 from dpcr_ros.errors import DatasetError
 from dpcr_ros.geometry import invert_transform, make_transform, project_to_rotation, random_rotation, transform_points
 from dpcr_ros.svc import Viewpoint
@@ -196,28 +196,6 @@ class View:
 
 
 @dataclass
-class PoolPair:
-    name: str
-    group: str                  # the training split's unit (train.py keeps a group in one split)
-    kind: str                   # posed, posed_cut, one_scan, false_loop_one_scan, false_loop_two_scans
-    source_scan: str
-    target_scan: str
-    source_view: View
-    target_view: View
-    source: np.ndarray          # float32, in the source's (offset) frame
-    target: np.ndarray
-    transform_gt: np.ndarray    # maps source into target
-    overlap: float
-    source_viewpoint: Viewpoint
-    target_viewpoint: Viewpoint
-    quality: str = ""
-
-    @property
-    def false_loop(self) -> bool:
-        return self.kind.startswith("false_loop")
-
-
-@dataclass
 class PoolSequence:
     """One sequence of the pool in the shape of a simulated drive (name, poses, scan): what KISS-SLAM runs on
     (integrations.slam_evaluation.run_drive) and what closures are planted from (planted_revisits)."""
@@ -245,7 +223,7 @@ class PoolSequence:
 def load_sequence(pool_root: str | Path, source: str, kind: str = "outdoor", split: str | None = None) -> PoolSequence:
     """The scans of ``source`` (one sequence, e.g. balm_realworld) in key order, posed in its world frame; with
     ``split`` (train, calibration, held_out), only its scans of that split (split_of_scans, the default recipe)."""
-    scans, _ = load_pool(pool_root, kind)
+    scans, _ = load_pool(pool_root, kind, (source,))  # a sequence's splits depend on its own scans only
     keys = sorted(key for key, scan in scans.items() if scan.source == source)
     if split is not None:
         split_of = split_of_scans(scans, PoolRecipe(kind=kind))
@@ -257,8 +235,9 @@ def load_sequence(pool_root: str | Path, source: str, kind: str = "outdoor", spl
 
 
 # ---------------------------------------------------------------------------------------------------------------
-def load_pool(pool_root: str | Path, kind: str) -> tuple[dict[str, PoolScan], list[dict]]:
-    """The pool's scans of one kind and its declared pairs between them."""
+def load_pool(pool_root: str | Path, kind: str, sources: tuple[str, ...] | None = None
+              ) -> tuple[dict[str, PoolScan], list[dict]]:
+    """The pool's scans of one kind (``sources``: of these sources only) and its declared pairs between them."""
     root = Path(pool_root)
     path = root / "manifest.json"
     if not path.is_file():
@@ -267,7 +246,7 @@ def load_pool(pool_root: str | Path, kind: str) -> tuple[dict[str, PoolScan], li
     scans = {}
     for key, entry in manifest["scans"].items():
         source = entry["path"].split("/")[1]
-        if source not in SOURCES[kind]:
+        if source not in SOURCES[kind] or (sources is not None and source not in sources):
             continue
         sequence = manifest["sequences"].get(entry["sequence"], {})
         if kind == "outdoor":
@@ -315,7 +294,7 @@ class _Builder:
         self.scale = scale
         self.declared = [p for p in declared if p.get("recommended_pose") and p["quality"] in
                          POSITIVE_QUALITY[recipe.kind]]
-        self.pairs: list[PoolPair] = []
+        self.pairs: list[RegistrationPair] = []
         self.shortfalls: dict[str, int] = {}
         self._trees: dict[str, cKDTree] = {}
 
@@ -422,13 +401,14 @@ class _Builder:
             overlap = self._measured_overlap(source_points, target_points, transform_true)
         offset = self._offset() if (one_scan or kind.startswith("false_loop")) else np.eye(4)
         name = f"{self.split}_{kind}_{len(self.pairs):04d}"
-        self.pairs.append(PoolPair(
-            name=f"{self._group(target)}/{name}", group=self._group(target), kind=kind, source_scan=source.key,
-            target_scan=target.key, source_view=source_view, target_view=target_view,
-            source=transform_points(offset, source_points).astype(np.float32), target=target_points.astype(np.float32),
-            transform_gt=transform_true @ invert_transform(offset), overlap=overlap,
-            source_viewpoint=source_view.viewpoint(source, offset), target_viewpoint=target_view.viewpoint(
-                target, np.eye(4)), quality=quality))
+        self.pairs.append(RegistrationPair(
+            name=f"{self._group(target)}/{name}", source=transform_points(offset, source_points).astype(np.float32),
+            target=target_points.astype(np.float32), transform_gt=transform_true @ invert_transform(offset),
+            overlap=overlap, source_viewpoint=source_view.viewpoint(source, offset),
+            target_viewpoint=target_view.viewpoint(target, np.eye(4)), false_loop=kind.startswith("false_loop"),
+            kind=kind, group=self._group(target), quality=quality,
+            details={"source": {"scan": source.key, "view": asdict(source_view)},
+                     "target": {"scan": target.key, "view": asdict(target_view)}}))
 
     # ----------------------------------------------------------------------------------------- kinds of pair
     def posed(self) -> None:
@@ -562,7 +542,8 @@ def split_of_scans(scans: dict[str, PoolScan], recipe: PoolRecipe) -> dict[str, 
     return splits
 
 
-def build_pool_pairs(pool_root: str | Path, recipe: PoolRecipe, progress: bool = True) -> dict[str, list[PoolPair]]:
+def build_pool_pairs(pool_root: str | Path, recipe: PoolRecipe, progress: bool = True
+                     ) -> dict[str, list[RegistrationPair]]:
     """The ``train``, ``calibration`` and ``held_out`` pairs of the recipe (module docstring)."""
     scans, declared = load_pool(pool_root, recipe.kind)
     split_of = split_of_scans(scans, recipe)
@@ -588,21 +569,14 @@ def build_pool_pairs(pool_root: str | Path, recipe: PoolRecipe, progress: bool =
     return splits
 
 
-def write_pool_pairs(pairs: list[PoolPair], out: str | Path, recipe: PoolRecipe, pool_root) -> Path:
+def write_pool_pairs(pairs: list[RegistrationPair], out: str | Path, recipe: PoolRecipe, pool_root) -> Path:
     """A pairs folder in the layout ``evaluate --pairs`` and ``build_dataset --format shared`` read, atomically."""
-    return write_pair_folder(out, {"module": "dpcr_ros.data.real_pool", "pool": files.data_name(pool_root),
-                                   "warning": "clouds derived from third-party scans: do not ship them",
-                                   **json.loads(json.dumps(asdict(recipe)))}, (
-        ({"name": pair.name, "group": pair.group, "kind": pair.kind, "false_loop": pair.false_loop,
-          "quality": pair.quality, "T_src_to_tgt": np.asarray(pair.transform_gt).tolist(),
-          "overlap_gt": {recipe.overlap_key: round(float(pair.overlap), 4)},
-          "source_viewpoint": viewpoint_to_dict(pair.source_viewpoint),
-          "target_viewpoint": viewpoint_to_dict(pair.target_viewpoint)},
-         pair.source, pair.target, {"scan": pair.source_scan, "view": asdict(pair.source_view)},
-         {"scan": pair.target_scan, "view": asdict(pair.target_view)}) for pair in pairs))
+    return write_pairs(out, {"module": "dpcr_ros.data.sources.real_pool", "pool": files.data_name(pool_root),
+                             "warning": "clouds derived from third-party scans: do not ship them",
+                             **json.loads(json.dumps(asdict(recipe)))}, pairs, recipe.overlap_key)
 
 
-def summary(pairs: list[PoolPair]) -> str:
+def summary(pairs: list[RegistrationPair]) -> str:
     """Pairs per kind and overlap band, as a table."""
     kinds = sorted({pair.kind for pair in pairs})
     bands = ((0.0, 0.10), (0.10, 0.25), (0.25, 0.50), (0.50, 1.01))
@@ -616,7 +590,7 @@ def summary(pairs: list[PoolPair]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m dpcr_ros.data.real_pool",
+    parser = argparse.ArgumentParser(prog="python -m dpcr_ros.data.sources.real_pool",
                                      description="Training and held-out real pairs from a real_pool folder.")
     parser.add_argument("--pool", default="../shared/data/real_pool", help="real_pool folder (manifest.json)")
     parser.add_argument("--kind", choices=KINDS, required=True)
