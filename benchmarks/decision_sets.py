@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dpcr_ros import metrics
+from dpcr_ros import files, metrics
 from dpcr_ros.clouds import voxel_downsample
 from dpcr_ros.errors import DegenerateCorrespondencesError
 from dpcr_ros.evaluate.pairs import load_pair_list
@@ -277,10 +277,8 @@ def main(argv: list[str] | None = None) -> int:
         for f in figures.values():
             if isinstance(f, dict):
                 f.pop("pooled", None)
-    for file, content in (("decision_sets.md", text), ("decision_sets.json", json.dumps(results, indent=1))):
-        temporary = args.out / f".{file}.tmp"
-        temporary.write_text(content)
-        os.replace(temporary, args.out / file)
+    files.write_text(args.out / "decision_sets.md", text)
+    files.write_text(args.out / "decision_sets.json", json.dumps(results, indent=1))
     return 0
 
 

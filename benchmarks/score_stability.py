@@ -22,12 +22,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from dpcr_ros import files
 from dpcr_ros.clouds import voxel_downsample
 from dpcr_ros.errors import DegenerateCorrespondencesError
 from dpcr_ros.evaluate.pairs import load_pair_list
@@ -131,11 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     text = markdown(table, header)
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)
-    for file, content in (("score_stability.md", text),
-                          ("score_stability.json", json.dumps({"table": table, "pairs": rows}, indent=1))):
-        temporary = args.out / f".{file}.tmp"
-        temporary.write_text(content)
-        os.replace(temporary, args.out / file)
+    files.write_text(args.out / "score_stability.md", text)
+    files.write_text(args.out / "score_stability.json", json.dumps({"table": table, "pairs": rows}, indent=1))
     return 0
 
 

@@ -2,7 +2,7 @@
 # evidence and the rigid inputs set for RGB-D fragments and frames on a 5 cm voxel (MODEL_CARD.md has the shipped
 # model's exact commands). Build its data with the indoor preset from real scans (docs/REAL_DATA.md) and
 # simulated rooms:
-#   python -m dpcr_ros.data.sources.real_pool --pool POOL --kind indoor --out real_indoor
+#   python -m dpcr_ros.data "pool:POOL?kind=indoor" --out real_indoor
 #   build_dataset --format shared --data real_indoor/train --out ds_real_indoor --boundary-share 0.375 ...
 #   train --config config/train_indoor.yaml --data ds_real_indoor ds_sim_indoor --out run_indoor
 # Every key can be overridden on the command line: train --data DIR --out RUN --set key=value (model.key=value nests).

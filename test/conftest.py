@@ -20,11 +20,15 @@ def shared_data() -> Path:
 def shared_data_root() -> Path:
     """What the shared_data fixture gives, for fixtures of a wider scope."""
     if not (_SHARED_DATA / "manifest.json").is_file():
-        message = f"real scans not found at {_SHARED_DATA} (they live beside the checkout, not in it)"
-        if os.environ.get("DPCR_REQUIRE_SHARED_DATA") == "1":
-            pytest.fail(message + "; DPCR_REQUIRE_SHARED_DATA=1 asks for them")
-        pytest.skip(message)
+        _missing(f"real scans not found at {_SHARED_DATA} (they live beside the checkout, not in it)")
     return _SHARED_DATA
+
+
+def _missing(message: str) -> None:
+    """Skip the test for want of real data beside the checkout, or fail it when DPCR_REQUIRE_SHARED_DATA=1."""
+    if os.environ.get("DPCR_REQUIRE_SHARED_DATA") == "1":
+        pytest.fail(message + "; DPCR_REQUIRE_SHARED_DATA=1 asks for it")
+    pytest.skip(message)
 
 
 @pytest.fixture
@@ -32,10 +36,7 @@ def real_pool(shared_data) -> Path:
     """Path of ../shared/data/real_pool; skips without it, or fails when DPCR_REQUIRE_SHARED_DATA=1."""
     root = shared_data / "real_pool"
     if not (root / "manifest.json").is_file():
-        message = f"no real_pool at {root}"
-        if os.environ.get("DPCR_REQUIRE_SHARED_DATA") == "1":
-            pytest.fail(message + "; DPCR_REQUIRE_SHARED_DATA=1 asks for it")
-        pytest.skip(message)
+        _missing(f"no real_pool at {root}")
     return root
 
 

@@ -10,7 +10,8 @@ from scipy.spatial import cKDTree
 from dpcr_ros.clouds import voxel_downsample
 from dpcr_ros.data.sources.shared import SharedSamples
 from dpcr_ros.data.overlap import overlap_ratio
-from dpcr_ros.data.sources.real_pool import PoolRecipe, build_pool_pairs, split_of_scans, load_pool, write_pool_pairs
+from dpcr_ros.data.sources.real_pool import PoolRecipe, build_pool_pairs, split_of_scans, load_pool
+from dpcr_ros.data.sources.shared import write_pairs
 from dpcr_ros.data.simulator.box_views import outdoor_scan_pair
 
 SMALL = dict(posed_per_stride=0, cuts_per_band=2, one_scan_per_band=1, false_loops_one_scan=2,
@@ -90,7 +91,7 @@ def test_one_scan_pairs_share_no_point_and_are_offset(pool):
 def test_written_pairs_load_with_their_viewpoints_and_false_loop_flags(pool, tmp_path):
     recipe = PoolRecipe(kind="outdoor", **SMALL)
     pairs = build_pool_pairs(pool, recipe, progress=False)["held_out"]
-    write_pool_pairs(pairs, tmp_path / "held_out", recipe, pool)
+    write_pairs(tmp_path / "held_out", {"test": True}, pairs, recipe.overlap_key)
     loaded = SharedSamples(tmp_path / "held_out")
     assert len(loaded) == len(pairs)
     for k, pair in enumerate(pairs):
@@ -119,7 +120,7 @@ def test_the_catalogue_makes_the_recipe_s_pairs_and_a_written_folder_reads_back_
     made = build_pool_pairs(pool, recipe, progress=False)["train"]
     query = "&".join(f"{key}={json.dumps(value)}" for key, value in SMALL.items())
     listed = list(catalogue(f"pool:{pool}?kind=outdoor&split=train&{query}"))
-    write_pool_pairs(made, tmp_path / "train", recipe, pool)
+    write_pairs(tmp_path / "train", {"test": True}, made, recipe.overlap_key)
     read = list(catalogue(tmp_path / "train"))
     assert [p.name for p in listed] == [p.name for p in read] == [p.name for p in made]
     for one, two, three in zip(made, listed, read):

@@ -5,8 +5,9 @@ import pytest
 
 from dpcr_ros.clouds import voxel_downsample
 from dpcr_ros.data.overlap import overlap_ratio
-from dpcr_ros.data.sources.real_validation import (Band, RecipeConfig, band_mask, build_real_validation, load_real_clouds,
-                                           write_real_validation)
+from dpcr_ros.data.sources.real_validation import (Band, RecipeConfig, band_mask, build_real_validation,
+                                                   load_real_clouds)
+from dpcr_ros.data.sources.shared import write_pairs
 from dpcr_ros.geometry import invert_transform, transform_points
 from dpcr_ros.svc import SightViewConstraint
 
@@ -78,10 +79,11 @@ def test_the_written_set_reads_back_through_evaluate_with_viewpoints_and_false_l
     from dpcr_ros.evaluate.pairs import load_pair_list
 
     shared, pairs = small_set
-    write_real_validation(pairs, tmp_path / "real_val", SMALL, shared)
+    write_pairs(tmp_path / "real_val", {"test": True}, pairs, "5cm")
     loaded = load_pair_list(tmp_path / "real_val")
     assert [p.false_loop for p in loaded] == [False, True, True]
     for read, made in zip(loaded, pairs):
         assert read.source_viewpoint == made.source_viewpoint and read.target_viewpoint == made.target_viewpoint
+        assert read.kind == made.kind and read.group == made.group and read.details == made.details
         np.testing.assert_array_equal(read.source, made.source)
         assert read.overlap == pytest.approx(made.overlap, abs=1e-4)

@@ -103,22 +103,30 @@ def pairs(spec: str | os.PathLike, min_overlap: float = 0.0, trust_pickle: bool 
                        f"folder (gt.log) or a benchmark root with 3DMatch scene subfolders")
 
 
+def _pool_recipe(options: dict[str, str]):
+    """The PoolRecipe of a pool spec's options (every field but ``split``, JSON values; ``kind`` as text)."""
+    import json
+
+    from dpcr_ros.data.sources.real_pool import PoolRecipe
+
+    unknown = set(options) - set(PoolRecipe.__dataclass_fields__) - {"split", "trust_pickle"}
+    if unknown:
+        raise DatasetError(f"pool: unknown recipe settings {sorted(unknown)}")
+    try:
+        values = {key: value if key == "kind" else json.loads(value) for key, value in options.items()
+                  if key not in ("split", "trust_pickle")}
+    except json.JSONDecodeError as error:
+        raise DatasetError(f"pool: a recipe setting is not JSON: {error}") from error
+    return PoolRecipe(**{key: tuple(value) if isinstance(value, list) else value for key, value in values.items()})
+
+
 def _recipe(source: str, where: str, options: dict[str, str]) -> list[RegistrationPair]:
     """The pairs of one of the recipes, made in memory."""
     if source == "pool":
-        from dpcr_ros.data.sources.real_pool import PoolRecipe, build_pool_pairs
+        from dpcr_ros.data.sources.real_pool import build_pool_pairs
 
-        import json
-
-        split = options.pop("split", "held_out")
-        unknown = set(options) - set(PoolRecipe.__dataclass_fields__) - {"trust_pickle"}
-        if unknown:
-            raise DatasetError(f"pool: unknown recipe settings {sorted(unknown)}")
-        values = {key: json.loads(value) if key != "kind" else value for key, value in options.items()
-                  if key != "trust_pickle"}
-        recipe = PoolRecipe(**{key: tuple(value) if isinstance(value, list) else value
-                               for key, value in values.items()})
-        made = build_pool_pairs(where, recipe, progress=False)
+        split = options.get("split", "held_out")
+        made = build_pool_pairs(where, _pool_recipe(options), progress=False)
         if split not in made:
             raise DatasetError(f"pool split must be one of {sorted(made)}, got {split!r}")
         return made[split]
@@ -133,3 +141,41 @@ def _recipe(source: str, where: str, options: dict[str, str]) -> list[Registrati
     from dpcr_ros.data.sources.samples import sample_pairs
 
     return list(sample_pairs(where or "indoor"))
+
+
+# the overlap key a written set records its pairs' overlap under (sources.shared.manifest_overlap)
+_OVERLAP_KEYS = {"real-validation": "5cm", "real-lidar-validation": "45cm"}
+
+
+def write_spec(spec: str, out: str | os.PathLike) -> list[tuple[Path, list[RegistrationPair]]]:
+    """Write the pairs of ``spec`` as a pair folder ``out`` (sources.shared.write_pairs), recording the spec; a
+    pool spec without ``split`` writes its three splits into ``out``/SPLIT from one build. Returns (manifest path,
+    pairs) per folder written."""
+    import dataclasses
+
+    from dpcr_ros import files
+    from dpcr_ros.data.sources.shared import write_pairs
+
+    source, where, options = parse_spec(spec)
+    recorded = {"spec": spec if not Path(where).is_absolute() else spec.replace(where, files.data_name(where)),
+                "warning": "clouds derived from third-party scans: do not ship them"}
+    out = Path(out)
+    if source == "pool":
+        from dpcr_ros.data.sources.real_pool import build_pool_pairs
+
+        recipe = _pool_recipe(options)
+        recorded["recipe"] = json_safe(dataclasses.asdict(recipe))
+        made = build_pool_pairs(where, recipe, progress=True)
+        wanted = [options["split"]] if "split" in options else list(made)
+        return [(write_pairs(out if "split" in options else out / split, {**recorded, "split": split}, made[split],
+                             recipe.overlap_key), made[split]) for split in wanted]
+    chosen = list(pairs(spec))
+    key = _OVERLAP_KEYS.get(source, "45cm" if "outdoor" in where else "5cm")
+    return [(write_pairs(out, recorded, chosen, key), chosen)]
+
+
+def json_safe(values):
+    """Tuples as lists, for a manifest."""
+    import json
+
+    return json.loads(json.dumps(values))

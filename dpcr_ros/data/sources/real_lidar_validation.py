@@ -2,7 +2,7 @@
 scans in KITTI format (``kitti_like``), as the whole pair, as low-overlap pairs and as false loops. For reporting,
 not fitting.
 
-    python -m dpcr_ros.data.sources.real_lidar_validation --shared ../shared/data --out real_lidar_val --seed 0
+    python -m dpcr_ros.data real-lidar-validation:../shared/data --out real_lidar_val
     evaluate --checkpoint dpcr_ros/weights/decision_kpcnn_outdoor.pt --preset outdoor --pairs real_lidar_val
 
 **Lower overlap by narrowing the scanner's azimuth, not by plane cuts** (the reason of real_validation.py, for a
@@ -26,18 +26,14 @@ The shared scans' ground truth is a pseudo ground truth from ICP (their README),
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from dpcr_ros import files
 from dpcr_ros.clouds import voxel_downsample
 from dpcr_ros.data.registration import RegistrationPair
-from dpcr_ros.data.sources.shared import write_pairs
 from dpcr_ros.data.overlap import OUTDOOR_OVERLAP_DISTANCE_M, overlap_ratio
 from dpcr_ros.errors import DatasetError
 from dpcr_ros.svc import Viewpoint
@@ -122,35 +118,3 @@ def build_lidar_validation(shared_root: str | Path, recipe: LidarRecipe = LidarR
         draw(lambda v, low=low, high=high: low <= v < high, count, "sector", f"sector_{round(100 * low)}")
     draw(lambda v: v < recipe.max_false_loop_overlap, recipe.false_loops, "false_loop", "false_loop")
     return pairs
-
-
-def write_lidar_validation(pairs: list[RegistrationPair], out: str | Path, recipe: LidarRecipe, shared_root) -> Path:
-    """A pairs folder that ``evaluate --pairs`` reads (the shared-samples layout), written atomically."""
-    return write_pairs(out, {"module": "dpcr_ros.data.sources.real_lidar_validation",
-                             "shared_data": files.data_name(shared_root), **json.loads(json.dumps(asdict(recipe)))},
-                       pairs, "45cm")
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m dpcr_ros.data.sources.real_lidar_validation",
-                                     description="Build the real LiDAR validation set from ../shared/data by recipe.")
-    parser.add_argument("--shared", default="../shared/data", help="the shared real scans (manifest.json)")
-    parser.add_argument("--out", required=True, help="pairs folder to write (outside the package)")
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args(argv)
-    recipe = LidarRecipe(seed=args.seed)
-    try:
-        pairs = build_lidar_validation(args.shared, recipe)
-        path = write_lidar_validation(pairs, args.out, recipe, args.shared)
-    except DatasetError as error:
-        print(f"real_lidar_validation: error: {error}", file=sys.stderr)
-        return 2
-    loops = [p for p in pairs if p.false_loop]
-    overlaps = sorted(round(p.overlap, 3) for p in pairs if not p.false_loop)
-    print(f"{len(pairs)} pairs: {len(pairs) - len(loops)} overlapping (overlaps {overlaps}), {len(loops)} false loops; "
-          f"wrote {path}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,7 +1,7 @@
 """Real pairs for training and for held-out validation, by recipe, from a pool of real scans with poses (a folder
 with ``manifest.json``: scans, sequences, checked pairs; the layout is in docs/REAL_DATA.md).
 
-    python -m dpcr_ros.data.sources.real_pool --pool ../shared/data/real_pool --kind outdoor --out real_outdoor
+    python -m dpcr_ros.data "pool:../shared/data/real_pool?kind=outdoor" --out real_outdoor
     build_dataset --format shared --data real_outdoor/train --preset outdoor ...     # training merged clouds
     evaluate --preset outdoor --pairs real_outdoor/held_out ...                      # judged on unseen sources
 
@@ -40,7 +40,6 @@ camera (a fused fragment: of its reference camera). The viewpoint of a narrowed 
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from dataclasses import asdict, dataclass, field
@@ -49,10 +48,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from dpcr_ros import files
 from dpcr_ros.clouds import voxel_downsample
 from dpcr_ros.data.registration import RegistrationPair
-from dpcr_ros.data.sources.shared import write_pairs
 from dpcr_ros.errors import DatasetError
 from dpcr_ros.geometry import invert_transform, make_transform, project_to_rotation, random_rotation, transform_points
 from dpcr_ros.svc import Viewpoint
@@ -567,57 +564,3 @@ def build_pool_pairs(pool_root: str | Path, recipe: PoolRecipe, progress: bool =
                   file=sys.stderr)
         splits[split] = builder.pairs
     return splits
-
-
-def write_pool_pairs(pairs: list[RegistrationPair], out: str | Path, recipe: PoolRecipe, pool_root) -> Path:
-    """A pairs folder in the layout ``evaluate --pairs`` and ``build_dataset --format shared`` read, atomically."""
-    return write_pairs(out, {"module": "dpcr_ros.data.sources.real_pool", "pool": files.data_name(pool_root),
-                             "warning": "clouds derived from third-party scans: do not ship them",
-                             **json.loads(json.dumps(asdict(recipe)))}, pairs, recipe.overlap_key)
-
-
-def summary(pairs: list[RegistrationPair]) -> str:
-    """Pairs per kind and overlap band, as a table."""
-    kinds = sorted({pair.kind for pair in pairs})
-    bands = ((0.0, 0.10), (0.10, 0.25), (0.25, 0.50), (0.50, 1.01))
-    lines = ["| kind | pairs | " + " | ".join(f"overlap {a:.2f}-{min(b, 1):.2f}" for a, b in bands) + " |",
-             "|---|---|" + "---|" * len(bands)]
-    for kind in kinds:
-        chosen = [pair.overlap for pair in pairs if pair.kind == kind]
-        lines.append(f"| {kind} | {len(chosen)} | " + " | ".join(str(sum(a <= o < b for o in chosen))
-                                                              for a, b in bands) + " |")
-    return "\n".join(lines)
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m dpcr_ros.data.sources.real_pool",
-                                     description="Training and held-out real pairs from a real_pool folder.")
-    parser.add_argument("--pool", default="../shared/data/real_pool", help="real_pool folder (manifest.json)")
-    parser.add_argument("--kind", choices=KINDS, required=True)
-    parser.add_argument("--out", required=True,
-                        help="folder to write train/, calibration/ and held_out/ into (outside the package)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--held-out", nargs="+", help=f"sources kept out of training (default {HELD_OUT})")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a recipe count, e.g. --set cuts_per_band=50")
-    args = parser.parse_args(argv)
-    values = {}
-    for item in args.set:
-        key, _, raw = item.partition("=")
-        if key not in PoolRecipe.__dataclass_fields__:
-            parser.error(f"unknown recipe setting {key!r}")
-        values[key] = json.loads(raw)
-    try:
-        recipe = PoolRecipe(kind=args.kind, seed=args.seed, held_out=tuple(args.held_out or ()), **values)
-        splits = build_pool_pairs(args.pool, recipe)
-        for split, pairs in splits.items():
-            path = write_pool_pairs(pairs, Path(args.out) / split, recipe, args.pool)
-            print(f"{split}: {len(pairs)} pairs, wrote {path}\n{summary(pairs)}")
-    except DatasetError as error:
-        print(f"real_pool: error: {error}", file=sys.stderr)
-        return 2
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -2,7 +2,7 @@
 overlap and false loop closures, each with its exact (narrowed) viewpoints so that SVC can stay on. For reporting,
 not fitting.
 
-    python -m dpcr_ros.data.sources.real_validation --shared ../shared/data --out real_val --seed 0
+    python -m dpcr_ros.data real-validation:../shared/data --out real_val
     evaluate --checkpoint dpcr_ros/weights/decision_kpcnn.pt --pairs real_val [--no-svc]
 
 The clouds are derived from the shared scans and written outside the package (their licences forbid shipping them).
@@ -43,20 +43,16 @@ sensor makes the task trivial, not a false loop a kitchen robot meets.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from dpcr_ros import files
 from dpcr_ros.clouds import load_cloud, voxel_downsample
 from dpcr_ros.data.registration import RegistrationPair
-from dpcr_ros.data.sources.shared import write_pairs
 from dpcr_ros.data.overlap import INDOOR_OVERLAP_DISTANCE_M, overlap_ratio
 from dpcr_ros.errors import DatasetError
 from dpcr_ros.geometry import invert_transform, make_transform, project_to_rotation, random_rotation, transform_points
@@ -330,42 +326,3 @@ def _one_scan_false_loop(rng, config, clouds, searchable, number):
 
 
 # ---------------------------------------------------------------------------------------------------------------
-
-
-def write_real_validation(pairs: list[RegistrationPair], out: str | os.PathLike, config: RecipeConfig,
-                          shared_root: str | os.PathLike) -> Path:
-    """A pairs folder that ``evaluate --pairs`` reads (the shared-samples layout), plus per pair its viewpoints,
-    ``false_loop`` and how it was made; written atomically (sources.shared.write_pairs)."""
-    recipe = {"module": "dpcr_ros.data.sources.real_validation", "shared_data": files.data_name(shared_root),
-              **json.loads(json.dumps(asdict(config)))}
-    return write_pairs(out, recipe, pairs, "5cm")
-
-
-def summary(pairs: list[RegistrationPair], bands=((0.0, 0.10), (0.10, 0.25), (0.25, 1.01))) -> str:
-    overlapping = [pair.overlap for pair in pairs if not pair.false_loop]
-    counts = [sum(low <= o < high for o in overlapping) for low, high in bands]
-    loops = sum(pair.false_loop for pair in pairs)
-    return (f"{len(pairs)} pairs: {len(overlapping)} overlapping (<10 %: {counts[0]}, 10-25 %: {counts[1]}, "
-            f">=25 %: {counts[2]}; overlap {min(overlapping):.3f}-{max(overlapping):.3f}), {loops} false loops")
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m dpcr_ros.data.sources.real_validation",
-                                     description="Build the real validation set from ../shared/data by recipe.")
-    parser.add_argument("--shared", default="../shared/data", help="the shared real scans (manifest.json)")
-    parser.add_argument("--out", required=True, help="pairs folder to write (outside the package)")
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args(argv)
-    config = RecipeConfig(seed=args.seed)
-    try:
-        pairs = build_real_validation(args.shared, config)
-        path = write_real_validation(pairs, args.out, config, args.shared)
-    except DatasetError as error:
-        print(f"real_validation: error: {error}", file=sys.stderr)
-        return 2
-    print(f"{summary(pairs)}; wrote {path}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
