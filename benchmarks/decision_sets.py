@@ -237,7 +237,9 @@ def plot_reliability(figures: dict, path: Path, title: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--preset", choices=("indoor", "outdoor"), default="indoor")
-    parser.add_argument("--sets", nargs="+", required=True, metavar="NAME=PAIRS", help="pair folders by name")
+    parser.add_argument("--sets", nargs="+", required=True, metavar="NAME[@MAX]=PAIRS",
+                        help="pair folders (data.pairs specs) by name; @MAX: at most MAX pairs of that set (every "
+                             "len / MAX-th), else --max-pairs")
     parser.add_argument("--models", nargs="+", required=True, metavar="NAME=CHECKPOINT")
     parser.add_argument("--max-kept", type=int, default=100)
     parser.add_argument("--max-pairs", type=int, default=0, help="at most this many pairs per set (0: all)")
@@ -264,9 +266,11 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     for item in args.sets:
         name, _, folder = item.partition("=")
+        name, _, most = name.partition("@")
+        most = int(most) if most else args.max_pairs
         pairs = load_pair_list(folder)
-        if args.max_pairs:
-            pairs = pairs[:: max(1, len(pairs) // args.max_pairs)][:args.max_pairs]
+        if most:
+            pairs = pairs[:: max(1, len(pairs) // most)][:most]
         cache = None if args.cache is None else args.cache / f"{args.preset}_{name}"
         results[name] = run_set(pairs, models, config, criterion, args.max_kept, args.svc, cache,
                                 not args.no_shared_scores)

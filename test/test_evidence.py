@@ -185,3 +185,44 @@ def write_matched_dataset(root, rng, pairs=12):
     shards.write_manifest(root, {"voxel_m": 0.05, "shards": ["shard_00000.npz"],
                                  "pairs": [{"name": f"p_{i}"} for i in range(pairs)]})
     return root
+
+
+def test_the_cascade_scores_hypotheses_under_its_prune_threshold_without_the_network(pair):
+    from dpcr_ros.scoring import Cascade
+
+    source, target, matches, truth = pair
+    rng = np.random.default_rng(4)
+    hypotheses = np.stack([truth] + [perturb_transform(truth, 60.0, 1.5, rng) for _ in range(7)])
+    cheap = model_with(geometry=False)
+    scorer = DecisionScorer(model_with(), batch_size=4, cascade=Cascade(cheap, prune_below=0.5))
+    cheap_scores = DecisionScorer(cheap).for_pair(source, target, matches).score(hypotheses)
+    full = DecisionScorer(model_with()).for_pair(source, target, matches).score(hypotheses)
+    pair_scorer = scorer.for_pair(source, target, matches)
+    scores = pair_scorer.score(hypotheses)
+    pruned = cheap_scores < 0.5
+    assert pair_scorer.pruned == int(pruned.sum())
+    np.testing.assert_allclose(scores[pruned], cheap_scores[pruned], atol=1e-6)
+    np.testing.assert_allclose(scores[~pruned], full[~pruned], atol=1e-5)
+
+
+def test_calibrate_carries_an_evidence_only_cascade_fitted_on_the_calibration_pairs(pair, tmp_path):
+    from dpcr_ros.calibrate import calibrate
+    from dpcr_ros.checkpoint import save_checkpoint
+    from dpcr_ros.data.registration import RegistrationPair
+    from dpcr_ros.data.sources.shared import write_pairs
+    from dpcr_ros.scoring import load_decision_model
+
+    source, target, _, truth = pair
+    write_pairs(tmp_path / "calibration", {"test": True},
+                [RegistrationPair("right", source, target, truth, 0.6),
+                 RegistrationPair("loop", source, target, truth, 0.0, false_loop=True)], "5cm")  # all wrong
+    save_checkpoint(tmp_path / "model.pt", model_with())
+    save_checkpoint(tmp_path / "cheap.pt", model_with(geometry=False))
+    stored = calibrate(str(tmp_path / "model.pt"), [], str(tmp_path / "calibrated.pt"),
+                       pairs=[str(tmp_path / "calibration")], method="platt", max_kept=20,
+                       cascade=str(tmp_path / "cheap.pt"), max_pruned_correct=0.1)
+    assert 0.0 <= stored["cascade"]["prune_below"] <= 0.5 * stored["accept_threshold"] + 1e-9
+    assert stored["cascade"]["prune_fitted_on"]["correct_pruned"] <= 0.1 + 1e-9
+    scorer = load_decision_model(tmp_path / "calibrated.pt")
+    assert scorer.cascade is not None and scorer.cascade.prune_below == stored["cascade"]["prune_below"]
+    assert not scorer.cascade.model.calibration.is_identity  # calibrated on the same hypotheses

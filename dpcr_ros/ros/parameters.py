@@ -8,6 +8,7 @@ that turn parameter values into library objects (viewpoints, refinement settings
 from __future__ import annotations
 
 import dataclasses
+import time
 import sys
 from typing import Any, Callable
 
@@ -244,13 +245,18 @@ def configure(get: Callable[[str], Any], logger) -> Configuration:
         # its result could never be published without SVC's check: spare the pair its ICP (0.3-4 s)
         config = dataclasses.replace(config, refinement=dataclasses.replace(refinement, enabled=False))
         logger.info("refinement off: it needs SVC (both viewpoints) unless refinement.require_svc is false")
+    began = time.perf_counter()
     loaded = presets.load_scorer(choice("scorer", presets.SCORERS), config, preset, str(get("model_path")) or None,
                                  config.device, float(get("scale")), str(get("fallback_scorer")))
+    load_s = time.perf_counter() - began
     for severity, message in loaded.problems:
         problem(ERROR if severity == "error" else WARN, message)
     if presets.is_decision_model(loaded.scorer):  # warmed up before "ready": the first pair is as fast as the rest
-        logger.info(f"decision model {loaded.scorer.metadata['path']} loaded and warmed up in "
-                    f"{loaded.scorer.warm_up():.2f} s")
+        cascade = loaded.scorer.cascade
+        logger.info(f"decision model {loaded.scorer.metadata['path']} loaded in {load_s:.2f} s and warmed up in "
+                    f"{loaded.scorer.warm_up():.2f} s"
+                    + ("" if cascade is None else f"; its cascade scores without the network every hypothesis "
+                       f"whose evidence-only score is under {cascade.prune_below:.3g}"))
     return Configuration(
         preset=preset, config=config, source_viewpoint=views[0], target_viewpoint=views[1], scorer=loaded.scorer,
         scorer_name=loaded.name, scorer_error=loaded.error, generate=bool(get("hypotheses.generate")),
