@@ -125,7 +125,7 @@ def test_several_dataset_directories_read_as_one_with_distinct_pairs_and_scenes(
     assert set(dataset.pair_ids[:20]) == set(range(10)) and set(dataset.pair_ids[20:]) == set(range(10, 20))
     assert dataset[25].pair_id == dataset.pair_ids[25] and np.array_equal(dataset[25].points, parts[1][5].points)
     assert [entry["group"] for entry in dataset.manifest["pairs"]][9:11] == ["0/scene_4", "1/scene_0"]
-    assert [m["path"] for m in dataset.manifest["datasets"]] == [str(root.resolve()) for root in roots]
+    assert [m["path"] for m in dataset.manifest["datasets"]] == [root.name for root in roots]  # no machine path
     train, validation = split_indices(dataset, 0.2, seed=1)
     scene = lambda i: (i >= 20, dataset[i].pair_id % 10 // 2)  # noqa: E731  (directory, scene)
     assert not {scene(i) for i in train} & {scene(i) for i in validation}
@@ -140,7 +140,7 @@ def test_several_dataset_directories_read_as_one_with_distinct_pairs_and_scenes(
                  "--set", "calibration_samples=6", "--set", f"model={json.dumps(TINY_MODEL)}"])
     assert code == 0
     training_data = read_checkpoint(tmp_path / "run" / "last.pt")["training_data"]
-    assert training_data["dataset"] == [str(root.resolve()) for root in roots]
+    assert training_data["dataset"] == [root.name for root in roots]  # no machine path
     assert training_data["train_samples"] + training_data["validation_samples"] == 40
 
 
@@ -182,7 +182,7 @@ def test_fine_tuning_starts_from_the_given_checkpoint_and_records_it(tmp_path, r
         if "running_" not in key and "num_batches" not in key:  # batch-norm statistics still follow the data
             assert torch.equal(value, tuned["state_dict"][key]), key
     origin = tuned["training_data"]["init_from"]
-    assert origin["checkpoint"] == str((tmp_path / "first" / "last.pt").resolve())
+    assert origin["checkpoint"] == "last.pt"  # named, never by a machine's absolute path
     assert origin["validation_metrics"] == first["validation_metrics"]
     assert 2 * tuned["extra"]["iteration"] == first["extra"]["iteration"]  # 1 epoch against 2: a fresh schedule
 
