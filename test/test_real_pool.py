@@ -106,7 +106,7 @@ def test_written_pairs_load_with_their_viewpoints_and_false_loop_flags(pool, tmp
 def test_the_shared_pool_holds_out_a_source_of_each_kind(real_pool):
     root = real_pool
     for kind, held in (("indoor", "nvblox_3dmatch"), ("outdoor", "scancontext_kitti00")):
-        scans, _ = load_pool(root, kind)
+        scans, _ = load_pool(root, kind, (held,))  # a source's split depends on its own scans only
         split_of = split_of_scans(scans, PoolRecipe(kind=kind))
         assert {split_of[k] for k, scan in scans.items() if scan.source == held} == {"held_out"}
         assert {split_of[k] for k, scan in scans.items() if scan.source != held} <= {"train", "calibration"}
