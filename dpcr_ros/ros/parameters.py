@@ -37,9 +37,9 @@ PARAMETERS: dict[str, tuple[Any, str, Any, bool]] = {
     "preset": ("indoor", "Base configuration of features / SC2 / SVC: 'indoor' (RGB-D, 5 cm voxel) or 'outdoor' "
                "(LiDAR, 30 cm voxel)", None, True),
     "scorer": ("decision", "Hypothesis scorer: decision (the KPConv decision model) | inlier_count | icp_fitness | "
-               "chamfer | lio_sam_fitness | kiss_slam_overlap. inlier_count counts inliers among FPFH "
-               "correspondences; with given hypotheses the node computes them for it (FPFH time in "
-               "latency_features_s / latency_matching_s). lio_sam_fitness and kiss_slam_overlap are LIO-SAM's and "
+               "chamfer | lio_sam_fitness | kiss_slam_overlap. inlier_count, and a decision model that takes the "
+               "front end's evidence, use the pair's FPFH correspondences; with given hypotheses the node computes "
+               "them (FPFH time in latency_features_s / latency_matching_s). lio_sam_fitness and kiss_slam_overlap are LIO-SAM's and "
                "KISS-SLAM's own loop checks (ICP from the hypothesis, then the mean squared nearest-neighbour "
                "distance / the voxel overlap), 0.4-0.7 s a hypothesis on a LiDAR pair", None, True),
     "model_path": ("", "Decision model checkpoint (.pt); empty = the model shipped with the package for the preset "
