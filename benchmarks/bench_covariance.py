@@ -47,21 +47,19 @@ def _pairs(shared: Path | None, count: int):
 
 
 def main(argv: list[str] | None = None) -> int:
-    import dataclasses
 
+    from dpcr_ros import presets
     from dpcr_ros.covariance import verdict_covariance
     from dpcr_ros.geometry import transform_errors
     from dpcr_ros.scoring import load_decision_model
-    from dpcr_ros.pipeline import Verifier, VerifierConfig
+    from dpcr_ros.pipeline import Verifier
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--shared", type=Path, default=ROOT.parent / "shared" / "data")
     parser.add_argument("--hypotheses", type=int, default=20, help="perturbed hypotheses per real pair")
     parser.add_argument("--no-refine", action="store_true")
     args = parser.parse_args(argv)
-    config = VerifierConfig.indoor()
-    config = dataclasses.replace(config, refinement=dataclasses.replace(config.refinement,
-                                                                        enabled=not args.no_refine))
+    config = presets.verifier_config("indoor", refinement={"enabled": not args.no_refine})
     verifier = Verifier(config, load_decision_model())
     voxel = config.features.voxel_m
     print("| pair | score | accepted | refined | sigma_t cm | sigma_r deg | TE cm | RE deg | TE / sigma_t |")

@@ -65,9 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     from tqdm import tqdm
 
-    base = dataclasses.replace(VerifierConfig.outdoor() if args.preset == "outdoor" else VerifierConfig.indoor(),
-                               max_kept=args.max_kept,
-                               refinement=dataclasses.replace(VerifierConfig().refinement, enabled=False))
+    base = presets.verifier_config(args.preset, max_kept=args.max_kept, use_svc=False, refinement={"enabled": False})
     old, new = load_decision_model(args.old), load_decision_model(args.new)
     rows = configurations(old, new, base)
     pairs = load_pair_list(args.pairs)

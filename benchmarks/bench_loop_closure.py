@@ -30,6 +30,7 @@ import time
 import numpy as np
 import torch
 
+from dpcr_ros import presets
 from dpcr_ros.clouds import voxel_downsample
 from dpcr_ros.geometry import perturb_transform
 from dpcr_ros.checkpoint import default_model_path
@@ -85,8 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     from dpcr_ros.evaluate.pairs import load_pair_list
 
     pairs = load_pair_list(args.pairs) if args.pairs else simulated_pairs(args.simulated, args.seed)
-    config = dataclasses.replace(VerifierConfig.outdoor(), refinement=dataclasses.replace(
-        VerifierConfig.outdoor().refinement, enabled=False))
+    config = presets.verifier_config("outdoor", refinement={"enabled": False})
     checkpoint = args.checkpoint or str(default_model_path("outdoor"))
     scorer = load_decision_model(checkpoint)
     scorer.warm_up()

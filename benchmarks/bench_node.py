@@ -282,12 +282,12 @@ def pairs_bag(folder: Path, preset: str, max_pairs: int, out: Path | None) -> Pa
     import tempfile
 
     from dpcr_ros.evaluate.pairs import load_pair_list
-    from dpcr_ros.pipeline import VerifierConfig
+    from dpcr_ros import presets
     from dpcr_ros.ros import bag_tools
 
     pairs = load_pair_list(folder)
     pairs = pairs[:: max(1, len(pairs) // max_pairs)][:max_pairs]
-    voxel = (VerifierConfig.outdoor() if preset == "outdoor" else VerifierConfig.indoor()).features.voxel_m
+    voxel = presets.verifier_config(preset).features.voxel_m
     out = out or Path(tempfile.mkdtemp(prefix="bench_node_")) / folder.name
     return bag_tools.write_sample_bag(out, pairs, voxel_m=voxel, max_hypotheses=100, preset=preset, overwrite=True)
 

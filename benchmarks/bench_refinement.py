@@ -40,6 +40,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from dpcr_ros import presets  # noqa: E402
 from dpcr_ros.clouds import voxel_downsample  # noqa: E402
 from dpcr_ros.data.overlap import overlap_ratio  # noqa: E402
 from dpcr_ros.geometry import invert_transform, perturb_transform, transform_errors  # noqa: E402
@@ -265,7 +266,7 @@ def main() -> int:
     refinement = {"default": RefinementConfig.indoor(),
                   "wide": RefinementConfig.for_voxel(0.05, max_correspondence_distances_m=(0.5, 0.2, 0.075)),
                   "point_to_point": RefinementConfig.for_voxel(0.05, point_to_plane=False)}[args.schedule]
-    config = dataclasses.replace(VerifierConfig.indoor(), refinement=dataclasses.replace(
+    config = dataclasses.replace(presets.verifier_config("indoor"), refinement=dataclasses.replace(
         refinement, enabled=True, score_margin=float("inf"), require_svc=False))  # policies applied afterwards
     pairs = listed_pairs(args.sim, args.max_overlap) if args.sim is not None else real_pairs()
     if args.max_false_loops >= 0:

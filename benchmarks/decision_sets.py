@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dpcr_ros import files, metrics
+from dpcr_ros import files, metrics, presets
 from dpcr_ros.clouds import voxel_downsample
 from dpcr_ros.errors import DegenerateCorrespondencesError
 from dpcr_ros.evaluate.pairs import load_pair_list
@@ -124,7 +124,7 @@ def run_set(pairs: list, models: dict, config: VerifierConfig, criterion, max_ke
                 rows[name]["unscored"][0] += getattr(pair_scorer, "duplicates", 0) + getattr(raw, "pruned", 0)
                 rows[name]["unscored"][1] += len(kept)
             seconds = time.perf_counter() - began
-            threshold = float(scorer.metadata.get("accept_threshold") or VerifierConfig().accept_threshold)
+            threshold = presets.own_accept_threshold(scorer)
             chosen = choose(scores, np.arange(len(kept)), threshold) if len(kept) else None
             near = False
             if chosen is not None and not pair.false_loop and not labels[chosen]:
@@ -162,8 +162,7 @@ def run_set(pairs: list, models: dict, config: VerifierConfig, criterion, max_ke
             accepted = np.array([s["accepted"] for s in row["selected"]])
             entry["ece"] = metrics.expected_calibration_error(scores, labels)
             entry["reliability"] = {k: v.tolist() for k, v in metrics.reliability_bins(scores, labels).items()}
-            entry["accept_threshold"] = float(models[name].metadata.get("accept_threshold") or
-                                              VerifierConfig().accept_threshold)
+            entry["accept_threshold"] = presets.own_accept_threshold(models[name])
             entry["correct_accepted_high"] = [int((high & correct & accepted).sum()), int((high & correct).sum())]
             low = overlapping & ~high
             entry["correct_accepted_low"] = [int((low & correct & accepted).sum()), int((low & correct).sum())]
@@ -253,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    config = VerifierConfig.outdoor() if args.preset == "outdoor" else VerifierConfig.indoor()
+    config = presets.verifier_config(args.preset)
     criterion = metrics.RegistrationCriterion.kitti() if args.preset == "outdoor" else metrics.RegistrationCriterion()
     models = {}
     for item in args.models:

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dpcr_ros import files
+from dpcr_ros import files, presets
 from dpcr_ros.clouds import voxel_downsample
 from dpcr_ros.errors import DegenerateCorrespondencesError
 from dpcr_ros.evaluate.pairs import load_pair_list
@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     from tqdm import tqdm
 
     torch.set_num_threads(args.threads)
-    config = VerifierConfig.outdoor() if args.preset == "outdoor" else VerifierConfig.indoor()
+    config = presets.verifier_config(args.preset)
     jitter = (args.jitter_deg if args.jitter_deg is not None else JITTER[args.preset][0],
               args.jitter_m if args.jitter_m is not None else JITTER[args.preset][1])
     models = {name: load_decision_model(path) for name, _, path in (item.partition("=") for item in args.models)}

@@ -68,12 +68,13 @@ def pair_margins(model, pairs: list, preset: str, max_kept: int = 100, use_svc: 
     from dpcr_ros.calibration import TemperatureCalibration
     from dpcr_ros.evaluate.pairs import _Capturing
     from dpcr_ros.scoring import DecisionScorer
-    from dpcr_ros.pipeline import Verifier, VerifierConfig
+    from dpcr_ros.pipeline import Verifier
 
-    base = VerifierConfig.outdoor() if preset == "outdoor" else VerifierConfig.indoor()
-    config = dataclasses.replace(base, max_kept=max_kept, use_svc=use_svc, device=device, score_threshold=np.inf,
-                                 refinement=dataclasses.replace(base.refinement, enabled=False),
-                                 duplicate_re_deg=0.0, duplicate_te_m=0.0)
+    from dpcr_ros import presets
+
+    config = dataclasses.replace(presets.verifier_config(preset, max_kept=max_kept, device=device, use_svc=use_svc,
+                                                         refinement={"enabled": False}),
+                                 score_threshold=np.inf, duplicate_re_deg=0.0, duplicate_te_m=0.0)
     criterion = metrics.RegistrationCriterion.kitti() if preset == "outdoor" else metrics.RegistrationCriterion()
     capture = _Capturing(DecisionScorer(_uncalibrated(model), device))
     verifier = Verifier(config, capture)

@@ -44,8 +44,8 @@ class VerifierConfig:
 
     Why the stop is tied to the accept threshold: the paper stops at the first score above 0.5-0.6 and returns it.
     With an accept threshold above that, a stop below it returns a hypothesis that is then rejected, although a
-    later one might have passed (on real LiDAR pairs: 3 of 8 accepted with a 0.6 stop against a 0.722 accept, 6 of
-    8 with the stop at the accept). Stopping at the accept threshold makes every early stop an accept, and a walk
+    later one might have passed (test_pipeline.py's test of the early stop shows it on data). Stopping at the
+    accept threshold makes every early stop an accept, and a walk
     that finds no score above it returns the best scored hypothesis, which is then rejected only if no kept
     hypothesis reached the threshold. The price is scoring further on pairs whose best score is between the two.
     """

@@ -157,16 +157,16 @@ class DecisionGate:
 
     def __init__(self, scorer, verifier_config=None, icp_voxel_m: float = 0.5, accept_threshold: float | None = None,
                  accept_on: str = "selection_and_published", weight: str = "kiss_slam"):
-        from dpcr_ros.pipeline import Verifier, VerifierConfig
+        from dpcr_ros import presets
+        from dpcr_ros.pipeline import Verifier
         from dpcr_ros.scorers.stack_gates import KissSlamOverlapScorer
 
         self.icp = KissSlamOverlapScorer(voxel_m=icp_voxel_m)
-        config = verifier_config or VerifierConfig.outdoor()
-        stored = getattr(scorer, "metadata", {}).get("accept_threshold")
+        config = verifier_config or presets.verifier_config("outdoor")
         if accept_threshold is not None:
             config = dataclasses.replace(config, accept_threshold=float(accept_threshold))
-        elif verifier_config is None and stored is not None:
-            config = dataclasses.replace(config, accept_threshold=float(stored))
+        elif verifier_config is None and getattr(scorer, "metadata", {}).get("accept_threshold") is not None:
+            config = dataclasses.replace(config, accept_threshold=presets.own_accept_threshold(scorer))
         if accept_on not in ACCEPT_RULES:
             raise DpcrError(f"unknown accept rule {accept_on!r} (use one of {ACCEPT_RULES})")
         if weight not in CLOSURE_WEIGHTS:
