@@ -1,16 +1,12 @@
 """Scoring many hypotheses of one pair with the decision model: the scorer Algorithm 1 calls (selection.Scorer).
 
-Default path (MergedPairScorer): per hypothesis the merged cloud {T P, Q} is prepared exactly as training prepares a
-stored sample (point budget and fit features included), the target's pyramid once per pair, a batch's neighbours
-searched at once.
-
-Reuse path (DecisionPairScorer): per pair, each cloud is scaled, grid-subsampled at every level in its OWN frame and
-its own neighbour lists (conv and pooling) and neighbour indices are computed once. Per hypothesis only the moved
-source points and the cross-cloud neighbours are computed (source queries against the target's index in the target
-frame, target queries against the source's index in the source frame), and each query's own and cross lists are
-merged into its nearest ``cap``. This equals building the merged cloud's inputs from scratch with
-:func:`dpcr_ros.kpconv.kpcnn.prepare_merged` (the reference path, test_model.py checks it) because the model defines
-the merged cloud's levels as the union of its parts' own subsamplings (see kpcnn.py).
+MergedPairScorer: per hypothesis the merged cloud {T P, Q} is prepared exactly as training prepares a stored sample
+(point budget, fit features, the evidence and the rigid inputs included), what the hypothesis does not change once
+per pair (the target's grid and pyramid, the fit features' trees, the matches, the source's own grid with the rigid
+inputs), a batch's neighbours searched at once. A second path that kept each cloud's own neighbour lists per pair and
+merged them with cross-cloud lists per hypothesis was removed: it measured 1.44x slower on 2 cores (the per
+hypothesis merge in numpy cost more than one batched radius search in open3d saved) and it could not build the
+point budget's, the fit features' or the evidence's inputs.
 """
 
 from __future__ import annotations
@@ -77,77 +73,13 @@ class _BatchedPairScorer:
         return scores
 
 
-class DecisionPairScorer(_BatchedPairScorer):
-    """Scores hypotheses of one (source, target) pair; per-pair work done once at construction."""
-
-    def __init__(self, model: DecisionModel, source: np.ndarray, target: np.ndarray, batch_size: int = 16,
-                 device: str | torch.device = "cpu"):
-        self.model, self.batch_size, self.device = model, max(1, int(batch_size)), device
-        config = model.config.network
-        scale = model.config.scale
-        self.config, self.scale = config, scale
-        self.source_levels = cloud_pyramid(validate_cloud(source, "source") * scale, config)
-        self.target_levels = cloud_pyramid(validate_cloud(target, "target") * scale, config)
-        self.source_indices = [ops.NeighbourIndex(points, config.radius_m(level))
-                               for level, points in enumerate(self.source_levels)]
-        self.target_indices = [ops.NeighbourIndex(points, config.radius_m(level))
-                               for level, points in enumerate(self.target_levels)]
-        # per level, per cloud: own conv lists and own pooling lists (queries of the next level), as
-        # (distances, indices in the merged cloud's numbering, valid counts); target rows come after source rows
-        self.source_own, self.target_own = [], []
-        for level in range(config.num_levels):
-            cap = config.neighbour_caps[level]
-            for levels, indices, own, offset in ((self.source_levels, self.source_indices, self.source_own, 0),
-                                                 (self.target_levels, self.target_indices, self.target_own,
-                                                  len(self.source_levels[level]))):
-                lists = [indices[level].query(levels[query], cap)
-                         for query in (level, level + 1) if query < config.num_levels]
-                own.append([(d, _shift(i, offset), (i != ops.MISSING).sum(axis=1)) for d, i in lists])
-        # time spent per stage of score(), seconds (benchmarks read it)
-        self.timings = {"neighbours_s": 0.0, "network_s": 0.0}
-
-    def _merged_lists(self, level: int, moved_source: np.ndarray, target_in_source: np.ndarray, source_own,
-                      target_own) -> np.ndarray:
-        """Neighbour lists of merged query points (moved source rows, then target rows; ``*_own`` their own-cloud
-        lists) into level ``level``'s merged points: own lists + cross lists searched for this hypothesis."""
-        cap = self.config.neighbour_caps[level]
-        offset = len(self.source_levels[level])  # target rows come after source rows in the union
-        rows, distances, indices = ops.knn_within_near(self.target_indices[level], moved_source, cap)
-        source_rows = ops.merge_neighbour_lists(*source_own, rows, distances, _shift(indices, offset), cap)
-        rows, distances, indices = ops.knn_within_near(self.source_indices[level], target_in_source, cap)
-        target_rows = ops.merge_neighbour_lists(*target_own, rows, distances, indices, cap)
-        return ops.trim_missing_columns(np.concatenate([source_rows, target_rows]))
-
-    def prepare(self, transform: np.ndarray) -> PreparedCloud:
-        """Network inputs of the merged cloud {T P, Q} (scaled), reusing the per-pair structures."""
-        rotation, translation = transform[:3, :3], transform[:3, 3] * self.scale
-        moved = [points @ rotation.T + translation for points in self.source_levels]
-        # target points expressed in the source frame: R^T (q - t), for searching the source's own trees
-        target_in_source = [(points - translation) @ rotation for points in self.target_levels]
-        neighbours, pools = [], []
-        for level in range(self.config.num_levels):
-            source_lists, target_lists = self.source_own[level], self.target_own[level]
-            neighbours.append(self._merged_lists(level, moved[level], target_in_source[level], source_lists[0],
-                                                 target_lists[0]))
-            if level + 1 < self.config.num_levels:
-                pools.append(self._merged_lists(level, moved[level + 1], target_in_source[level + 1],
-                                                source_lists[1], target_lists[1]))
-        points = [np.concatenate([m, t]).astype(np.float32) for m, t in zip(moved, self.target_levels)]
-        tags = np.concatenate([np.ones(len(moved[0]), np.uint8), np.zeros(len(self.target_levels[0]), np.uint8)])
-        return PreparedCloud(points, neighbours, pools, tags)
-
-    def prepare_batch(self, transforms: np.ndarray) -> KPCNNBatch:
-        return collate([self.prepare(transform) for transform in transforms])
-
-
 class MergedPairScorer(_BatchedPairScorer):
     """Scores the hypotheses of one pair exactly as train.py prepares its samples: per hypothesis, the merged cloud
     {T P, Q} in the target frame (float32, as a dataset shard stores it), scaled, each part subsampled on its own grid
     in the target frame (kpcnn.prepare_tagged). This is the default: it matches training.
 
     What does not depend on the hypothesis is done once per pair: the target's pyramid (the target never moves).
-    The neighbours of a whole batch are searched at once (kpcnn.collate_merged), which measured faster on a 2-core CPU
-    than DecisionPairScorer's reuse (benchmarks/bench_scoring.py), whose source grid lies in the source frame.
+    The neighbours of a whole batch are searched at once (kpcnn.collate_merged).
     With a point budget (the model's ``budget``) each hypothesis's merged cloud is limited by it, as in training;
     the target's pyramid then depends on the hypothesis, its first level does not. With fit features (the model's
     ``fit``) each point's distance to the other part is searched per hypothesis in trees built once per pair (the
@@ -323,17 +255,15 @@ class Cascade:
 
 
 class DecisionScorer:
-    """The decision model as a selection.Scorer: ``for_pair(source, target)`` -> MergedPairScorer (default, the
-    training path) or, with ``reuse_per_pair``, DecisionPairScorer (not for a model with a point budget or fit
-    features, whose merged clouds it cannot build: that model always scores through MergedPairScorer)."""
+    """The decision model as a selection.Scorer: ``for_pair(source, target)`` -> MergedPairScorer (the training
+    path), with the model's cascade when it has one."""
 
     name = "decision_kpcnn"
 
     def __init__(self, model: DecisionModel, device: str | torch.device = "cpu", batch_size: int = 16,
-                 metadata: dict | None = None, reuse_per_pair: bool = False, cascade: Cascade | None = None):
+                 metadata: dict | None = None, cascade: Cascade | None = None):
         self.model = model.to(device).eval()
         self.device, self.batch_size = device, batch_size
-        self.reuse_per_pair = reuse_per_pair
         self.metadata = dict(metadata or {})
         self.cascade = cascade
         if cascade is not None:
@@ -345,13 +275,10 @@ class DecisionScorer:
         (else it finds its own); a geometry-only model looks only at the merged cloud."""
         return self.model.config.evidence.active
 
-    def for_pair(self, source: np.ndarray, target: np.ndarray, correspondences=None) -> DecisionPairScorer:
+    def for_pair(self, source: np.ndarray, target: np.ndarray, correspondences=None) -> MergedPairScorer:
         """Per-pair precomputation; ``correspondences`` (features.Correspondences into these clouds) feed a model
         with the evidence (None: its own FPFH matches), and are not used by a geometry-only model."""
         config = self.model.config
-        if (self.reuse_per_pair and not config.budget.active and not config.fit.active and not config.evidence.active
-                and not config.rigid_inputs):
-            return DecisionPairScorer(self.model, source, target, self.batch_size, self.device)
         return MergedPairScorer(self.model, source, target, self.batch_size, self.device,
                                 correspondences if config.evidence.active else None, self.cascade)
 

@@ -70,21 +70,6 @@ def test_neighbour_index_returns_nearest_first_within_radius_with_missing_paddin
     assert np.all(empty_indices == ops.MISSING) and np.all(np.isinf(empty_distances))
 
 
-def test_merging_own_and_cross_lists_equals_searching_the_union(rng):
-    a = rng.uniform(0.0, 1.0, size=(300, 3))
-    b = rng.uniform(0.0, 1.0, size=(300, 3)) + np.array([0.6, 0.0, 0.0])  # overlaps a only in part
-    queries = a[:80]
-    union = np.concatenate([a, b])
-    for cap in (12, 40):  # lists that overflow the cap, and lists that fit under it
-        _, direct = ops.NeighbourIndex(union, 0.2).query(queries, cap)
-        own_d, own_i = ops.NeighbourIndex(a, 0.2).query(queries, cap)
-        rows, cross_d, cross_i = ops.knn_within_near(ops.NeighbourIndex(b, 0.2), queries, cap)
-        assert 0 < len(rows) < len(queries)
-        merged = ops.merge_neighbour_lists(own_d, own_i, (own_i != ops.MISSING).sum(1), rows, cross_d,
-                                           np.where(cross_i == ops.MISSING, ops.MISSING, cross_i + 300), cap)
-        assert np.array_equal(np.sort(direct, axis=1), np.sort(merged, axis=1))
-
-
 def test_kpconv_computes_its_definition(rng):
     """out(x) = sum_h sum_k max(0, 1 - ||y_h - x - k_k|| / sigma) f(y_h) W_k over the neighbours y_h of x, written
     out term by term here, against the chunked, augmented-matmul implementation."""

@@ -1,4 +1,4 @@
-"""The decision model: fast per-pair scoring equals the direct path, checkpoints round-trip and fail clearly."""
+"""The decision model: pair scoring prepares merged clouds as training does, checkpoints round-trip and fail clearly."""
 
 import numpy as np
 import pytest
@@ -8,7 +8,7 @@ import dpcr_ros
 from dpcr_ros.clouds import voxel_downsample
 from dpcr_ros.errors import CheckpointError, InvalidTransformError
 from dpcr_ros.geometry import make_transform, perturb_transform
-from dpcr_ros.kpconv.kpcnn import KPCNNConfig, cloud_pyramid, collate, prepare_merged
+from dpcr_ros.kpconv.kpcnn import KPCNNConfig, collate
 from dpcr_ros.checkpoint import default_model_path, load_checkpoint, save_checkpoint
 from dpcr_ros.model import DecisionModel, DecisionModelConfig
 from dpcr_ros.scoring import DecisionScorer, load_decision_model
@@ -42,27 +42,6 @@ def room_views(rng: np.random.Generator, points: int = 1500):
 def tiny_model(scale: float = 1.0) -> DecisionModel:
     torch.manual_seed(0)
     return DecisionModel(DecisionModelConfig(network=TINY, scale=scale)).eval()
-
-
-def direct_score(model: DecisionModel, source, target, transform) -> float:
-    """The reference path: per hypothesis, build the merged cloud's inputs from scratch."""
-    config, scale = model.config.network, model.config.scale
-    moved = [level @ transform[:3, :3].T + transform[:3, 3] * scale for level in cloud_pyramid(source * scale, config)]
-    prepared = prepare_merged([moved, cloud_pyramid(target * scale, config)], [1, 0], config)
-    return model.scores(collate([prepared])).item()
-
-
-def test_fast_pair_scoring_equals_building_every_merged_cloud_from_scratch(rng):
-    source, target, transform = room_views(rng)
-    model = tiny_model(scale=0.8)
-    hypotheses = np.stack([transform] + [perturb_transform(transform, angle, shift, rng)
-                                         for angle, shift in ((3, 0.05), (20, 0.3), (60, 1.0), (170, 2.0))])
-    fast = DecisionScorer(model, batch_size=2, reuse_per_pair=True).for_pair(source, target).score(hypotheses)
-    direct = np.array([direct_score(model, source, target, h) for h in hypotheses])
-    assert fast.shape == (5,)
-    assert np.all((fast >= 0) & (fast <= 1))
-    assert np.allclose(fast, direct, atol=1e-5)
-    assert np.ptp(fast) > 0  # the hypotheses do change the input
 
 
 def test_default_pair_scoring_prepares_merged_clouds_as_training_does(rng):

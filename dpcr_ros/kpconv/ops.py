@@ -86,50 +86,6 @@ class NeighbourIndex:
         return indices, squared.numpy().astype(np.float64).reshape(len(queries), cap)
 
 
-def knn_within_near(index: NeighbourIndex, queries: np.ndarray, cap: int
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Like ``index.query``, but only for the queries that have at least one support within the radius: returns
-    (those query rows, their distances (R, cap), their indices (R, cap)). A cheap nearest-point test finds the rows
-    first; most queries of a merged cloud have no point of the OTHER cloud near them, so this is the fast way to
-    search cross-cloud neighbours."""
-    queries = np.asarray(queries, dtype=np.float64)
-    if len(queries) == 0 or index.n == 0:
-        return np.zeros(0, np.int64), np.zeros((0, cap)), np.zeros((0, cap), np.int64)
-    _, nearest = index.query(queries, 1)
-    rows = np.flatnonzero(nearest[:, 0] != MISSING)
-    distances, indices = index.query(queries[rows], cap)
-    return rows, distances, indices
-
-
-def merge_neighbour_lists(own_distances: np.ndarray, own_indices: np.ndarray, own_counts: np.ndarray,
-                          rows: np.ndarray, cross_distances: np.ndarray, cross_indices: np.ndarray,
-                          cap: int) -> np.ndarray:
-    """Neighbour lists of a merged cloud from each query's own-cloud list and cross-cloud list: the ``cap`` nearest
-    points of their union (as a set; order inside a list does not matter to the network).
-
-    ``own_*`` cover every query (nearest-first, MISSING-padded, ``own_counts`` valid entries each); ``cross_*`` cover
-    only the query ``rows`` that have cross neighbours. Lists that fit under the cap are simply appended; only
-    overflowing ones are cut to the nearest ``cap`` (argpartition on distance). This is what lets own-cloud
-    neighbours be computed once per pair: the nearest ``cap`` of a union are the nearest ``cap`` of (nearest ``cap``
-    of one part) + (nearest ``cap`` of the other).
-    """
-    merged = own_indices.copy()
-    if len(rows) == 0:
-        return merged
-    cross_counts = (cross_indices != MISSING).sum(axis=1)
-    fits = own_counts[rows] + cross_counts <= cap
-    local, slot = np.nonzero(cross_indices[fits] != MISSING)
-    fitting_rows = rows[fits]
-    merged[fitting_rows[local], own_counts[fitting_rows][local] + slot] = cross_indices[fits][local, slot]
-    if not fits.all():
-        over = rows[~fits]
-        distances = np.concatenate([own_distances[over], cross_distances[~fits]], axis=1)
-        indices = np.concatenate([own_indices[over], cross_indices[~fits]], axis=1)
-        nearest = np.argpartition(distances, cap - 1, axis=1)[:, :cap]
-        merged[over] = np.take_along_axis(indices, nearest, axis=1)
-    return merged
-
-
 def trim_missing_columns(indices: np.ndarray) -> np.ndarray:
     """Drop trailing columns that are MISSING for every query (they would only cost time in the network)."""
     if indices.size == 0:
