@@ -1,4 +1,4 @@
-"""The LiDAR loop-closure budget (issue 11): seconds per candidate pair for the outdoor decision model, 100
+"""The LiDAR loop-closure budget: seconds per candidate pair for the outdoor decision model, 100
 hypotheses in, against the LiDAR SLAM stacks' own checks in the same run.
 
 Per pair, SC2's hypotheses (outdoor front end, computed before timing: the front end is not the verifier's cost)

@@ -1,10 +1,10 @@
 """What refinement (dpcr_ros.refinement) does to the verdict: selections turned correct or broken, RE / TE, scores
 and accepts before / after, seconds per pair.
 
-    OMP_NUM_THREADS=1 nice -n 10 python benchmarks/bench_refinement.py --out /work/runs/refine/real.json
-    OMP_NUM_THREADS=1 nice -n 10 python benchmarks/bench_refinement.py --sim /work/runs/refine/sim \\
-        --out /work/runs/refine/sim.json
-    python benchmarks/bench_refinement.py --report /work/runs/refine/real.json   # tables again, no recomputation
+    OMP_NUM_THREADS=1 nice -n 10 python benchmarks/bench_refinement.py --out runs/refine/real.json
+    OMP_NUM_THREADS=1 nice -n 10 python benchmarks/bench_refinement.py --sim runs/refine/sim \\
+        --out runs/refine/sim.json
+    python benchmarks/bench_refinement.py --report runs/refine/real.json   # tables again, no recomputation
 
 Pairs. Real (default): the redkitchen Kinect frames 00 / 10 / 49 and fused fragments 0 / 1 of ../shared/data, all
 combinations with a known relative pose, each whole and with its overlap reduced by NARROWING THE VIEW: only a band

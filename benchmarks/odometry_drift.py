@@ -1,4 +1,4 @@
-"""Why KISS-ICP drifts in height on the simulated drives (issue 19): its drift over the first scans of a town drive,
+"""Why KISS-ICP drifts in height on the simulated drives: its drift over the first scans of a town drive,
 and the pull that consecutive scans exert on each other by themselves.
 
 1. KISS-ICP odometry (kiss_slam_config("outdoor")) over the first ``--scans`` scans: the final position error

@@ -7,7 +7,8 @@
 
 A shipped checkpoint holds no path of the machine it was made on (every string that is an absolute path becomes
 its last component), no optimiser state (``extra``), and says what it is (``model_version``), how many optimiser
-steps trained it (``training_steps``), what it learnt from (``data_sources``: each real source's repository,
+steps trained it (``training_steps``; ``training_steps_with_starts`` adds those of the checkpoints it was
+fine-tuned from), what it learnt from (``data_sources``: each real source's repository,
 commit, licence as stated and the splits it fed, and each simulated set's recipe) and under which terms its
 weights may be used (``weights_terms``). A test keeps MODEL_CARD.md's table equal to :func:`card_table`.
 """
@@ -66,21 +67,32 @@ def pool_sources(pool_root: str | Path, kind: str) -> list[dict]:
 def ship(source: str | Path, out: str | Path, version: str, data_sources: list[dict]) -> dict:
     """Write ``source`` as a shipped checkpoint ``out`` (module docstring); returns the new payload's summary."""
     payload = read_checkpoint(source)
-    steps = int(payload.get("extra", {}).get("iteration", payload.get("training_steps", 0)) or 0)
+    steps = int(payload.get("extra", {}).get("iteration") or payload.get("validation_metrics", {}).get("iteration")
+                or payload.get("training_steps", 0))
     shipped = _without_machine_paths({key: value for key, value in payload.items()
                                       if key not in ("state_dict", "extra")})
     if "cascade" in payload:
         shipped["cascade"]["state_dict"] = payload["cascade"]["state_dict"]
     shipped.update({"state_dict": payload["state_dict"], "model_version": version, "training_steps": steps,
+                    "training_steps_with_starts": steps + _start_steps(payload.get("training_data", {})),
                     "data_sources": data_sources, "weights_terms": WEIGHTS_TERMS})
     write_payload(out, shipped)
     return {key: shipped[key] for key in ("model_version", "training_steps", "data_sources")}
 
 
+def _start_steps(training_data: dict) -> int:
+    """The optimiser steps of the checkpoints a fine-tune started from, along its chain of ``init_from``."""
+    start = training_data.get("init_from")
+    if not isinstance(start, dict):
+        return 0
+    return int(start.get("validation_metrics", {}).get("iteration", 0) or 0) + _start_steps(start.get("training_data",
+                                                                                                     {}))
+
+
 def card_table() -> str:
     """The model card's table of the shipped models, read from the checkpoints."""
-    lines = ["| file | preset | version | trained on | training steps | accept threshold | fitted on |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| file | preset | version | trained on | optimiser steps (with its starts') | accept threshold | "
+             "fitted on |", "|---|---|---|---|---|---|---|"]
     for preset, name in SHIPPED_MODELS.items():
         payload = read_checkpoint(default_model_path(preset))
         real = [row["source"] for row in payload.get("data_sources", []) if "train" in row.get("splits", [])
@@ -91,7 +103,7 @@ def card_table() -> str:
         fitted = payload.get("accept_threshold_fitted_on", {}).get("sources", [])
         fitted_names = ", ".join(name for source in fitted for name in source.get("pairs", source.get("data", [])))
         lines.append(f"| `{name}` | `{preset}` | {payload.get('model_version', 'not recorded')} | {trained} | "
-                     f"{payload.get('training_steps', 0):,} | "
+                     f"{payload.get('training_steps', 0):,} ({payload.get('training_steps_with_starts', 0):,}) | "
                      f"{'none' if threshold is None else f'{threshold:.3f}'} | {fitted_names or '-'} |")
     return "\n".join(lines)
 
