@@ -9,15 +9,11 @@ cells)::
 
 The paper's network is ``KPCNNConfig.paper()``: 5 cm, widths 64 -> 1024, head 1024 (about 6 M parameters).
 
-Inputs, and the one design choice that makes per-pair reuse exact: a merged cloud is made of *parts* (the moved source
-and the target), and every part is grid-subsampled ON ITS OWN at every level; a level of the merged cloud is the
-union of its parts' points at that level. Neighbour lists are searched over the union. Training (train.py) and
-scoring (scoring.py) both build inputs this way, so there is no train / test mismatch; and because a rigid motion of
-the source does not change the source's own subsampling or its own neighbour lists, scoring.py computes those once per
-pair (in the source frame) and searches only the cross-cloud neighbours per hypothesis. Training sees the source
-subsampled on a grid aligned with the target frame (randomly rotated by the augmentation), scoring on a grid aligned
-with the source frame: the grid's pose relative to the surface is arbitrary in both, so the inputs have the same
-distribution.
+Inputs: a merged cloud is made of *parts* (the moved source and the target), and every part is grid-subsampled ON
+ITS OWN at every level; a level of the merged cloud is the union of its parts' points at that level. Neighbour lists
+are searched over the union. Training (train.py) and scoring (scoring.py) both build inputs this way, so there is no
+train / test mismatch. With ``rigid_inputs`` the source is subsampled on a grid in its own frame (a rigid motion of
+the hypothesis then moves the same points), otherwise on a grid aligned with the target frame.
 """
 
 from __future__ import annotations
