@@ -253,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     config = presets.verifier_config(args.preset)
-    criterion = metrics.RegistrationCriterion.kitti() if args.preset == "outdoor" else metrics.RegistrationCriterion()
+    criterion = presets.criterion(args.preset)
     models = {}
     for item in args.models:
         name, _, path = item.partition("=")

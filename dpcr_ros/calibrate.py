@@ -64,7 +64,6 @@ def pair_margins(model, pairs: list, preset: str, max_kept: int = 100, use_svc: 
 
     from tqdm import tqdm
 
-    from dpcr_ros import metrics
     from dpcr_ros.calibration import TemperatureCalibration
     from dpcr_ros.evaluate.pairs import _Capturing
     from dpcr_ros.scoring import DecisionScorer
@@ -75,7 +74,7 @@ def pair_margins(model, pairs: list, preset: str, max_kept: int = 100, use_svc: 
     config = dataclasses.replace(presets.verifier_config(preset, max_kept=max_kept, device=device, use_svc=use_svc,
                                                          refinement={"enabled": False}),
                                  score_threshold=np.inf, duplicate_re_deg=0.0, duplicate_te_m=0.0)
-    criterion = metrics.RegistrationCriterion.kitti() if preset == "outdoor" else metrics.RegistrationCriterion()
+    criterion = presets.criterion(preset)
     capture = _Capturing(DecisionScorer(_uncalibrated(model), device))
     verifier = Verifier(config, capture)
     second = None if cascade is None else DecisionScorer(_uncalibrated(cascade), device)

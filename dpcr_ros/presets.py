@@ -53,6 +53,13 @@ def verifier_config(preset: str = "indoor", voxel_m: float = 0.0, max_kept: int 
     return dataclasses.replace(config, **changes)
 
 
+def criterion(preset: str = "indoor"):
+    """The preset's registration criterion: KITTI's 5 deg / 60 cm outdoors, 3DMatch's 15 deg / 30 cm indoors."""
+    from dpcr_ros import metrics
+
+    return metrics.RegistrationCriterion.kitti() if preset == "outdoor" else metrics.RegistrationCriterion()
+
+
 def make_scorer(name: str, config, preset: str = "indoor", model_path=None, device: str = "cpu",
                 scale: float = 0.0):
     """The scorer called ``name`` (SCORERS) for pairs verified with ``config``: a baseline with its distances set

@@ -70,7 +70,7 @@ def evaluate_pairs(decision: DecisionScorer, pairs: list, max_kept: int, use_svc
         ("inlier_count", "icp_fitness", "chamfer")
     scorers = [decision] + [presets.make_scorer(name, config, preset) for name in baselines]
     gates = [scorer for scorer in scorers if getattr(scorer, "accept_threshold", None) is not None]
-    criterion = metrics.RegistrationCriterion.kitti() if preset == "outdoor" else metrics.RegistrationCriterion()
+    criterion = presets.criterion(preset)
     gate_names = {f"{gate.name} gate": gate for gate in gates}
     # a calibrated model is also reported as it was before calibration, from the same scores (no second scoring)
     calibrated = not decision.model.calibration.is_identity

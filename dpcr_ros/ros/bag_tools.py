@@ -102,7 +102,7 @@ def write_sample_bag(path: str | os.PathLike, pairs: Sequence, storage: str = "m
     from dpcr_ros.ros.pointcloud2 import cloud_to_msg
     from std_msgs.msg import String
 
-    from dpcr_ros.metrics import RegistrationCriterion
+    from dpcr_ros import presets
 
     if preset not in SAMPLE_KINDS:
         raise ValueError(f"preset must be one of {SAMPLE_KINDS}, got {preset!r}")
@@ -117,7 +117,7 @@ def write_sample_bag(path: str | os.PathLike, pairs: Sequence, storage: str = "m
     staging.mkdir(parents=True)
     temporary = staging / path.name
     typestore = _typestore()
-    criterion = RegistrationCriterion.kitti() if preset == "outdoor" else RegistrationCriterion()
+    criterion = presets.criterion(preset)
     info = {"pairs": [], "voxel_m": voxel_m, "source_frame": source_frame, "target_frame": target_frame,
             "preset": preset, "criterion": {"max_re_deg": criterion.max_re_deg, "max_te_m": criterion.max_te_m}}
     with Writer(temporary, version=9, storage_plugin=_storage_plugin(storage)) as writer:
