@@ -9,8 +9,9 @@ Configurations (rows): ``today`` (the old model, every hypothesis scored by its 
 (no lever), with duplicate sharing (selection.SharedScores, radius a tenth of the criterion), with its cascade
 (scoring.Cascade), with both (the node's default), and the default at other thread counts and batch sizes. Per
 row: median and 95th percentile of the seconds per pair, each as a ratio to ``today``'s in the same run,
-hypotheses scored by the network per pair, and the pairs whose decision (selected hypothesis and accept) differs
-from the plain new model's. The hypotheses are SC2's first ``--max-kept`` of each pair, from decision_sets.py's
+hypotheses scored by the network per pair, and the pairs whose decision (accepted or not, and the selection right
+or wrong by the preset's criterion) differs from the plain new model's (a near-duplicate of the same pose selected
+instead is the same decision). The hypotheses are SC2's first ``--max-kept`` of each pair, from decision_sets.py's
 cache when given (else made here). Prints markdown; writes ``bench_levers.json`` with ``--out``.
 """
 
@@ -68,6 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     base = presets.verifier_config(args.preset, max_kept=args.max_kept, use_svc=False, refinement={"enabled": False})
     old, new = load_decision_model(args.old), load_decision_model(args.new)
     rows = configurations(old, new, base)
+    criterion = presets.criterion(args.preset)
     pairs = load_pair_list(args.pairs)
     pairs = pairs[:: max(1, len(pairs) // args.max_pairs)][:args.max_pairs]
     inputs = []
@@ -90,7 +92,10 @@ def main(argv: list[str] | None = None) -> int:
             seconds[name].append(time.perf_counter() - began)
             counts = verdict.counts
             scored[name].append(counts["scored"] - counts["duplicates"] - counts["pruned"])
-            decisions[name].append((verdict.selection.index, bool(verdict.accepted)))
+            index = verdict.selection.index
+            correct = (index is not None and not pair.false_loop
+                       and bool(criterion.labels(hypotheses[[index]], pair.transform_gt)[0]))
+            decisions[name].append((bool(verdict.accepted), correct))
     reference = "new, no lever"
     today = np.array(seconds[rows[0][0]])
     lines = [f"{len(inputs)} pairs of {args.pairs} (preset {args.preset}), SC2's first {args.max_kept} hypotheses "
@@ -98,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
              f"evidence needs, Algorithm 1 with its early stop), 2 threads and batches of 16 unless the row "
              f"says; ratios to today's in the same run.", "",
              "| configuration | median s | p95 s | median ratio | p95 ratio | scored by the network per pair | "
-             "decisions unlike the plain new model's |", "|---|---|---|---|---|---|---|"]
+             "decisions unlike the plain new model's (accept, selection right) |", "|---|---|---|---|---|---|---|"]
     report = {"pairs": len(inputs), "rows": []}
     for name, *_ in rows:
         values = np.array(seconds[name])

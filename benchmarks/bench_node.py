@@ -35,12 +35,10 @@ NAMESPACE = "dpcr_bench"
 
 def _library_runner(bag_pairs, parameters):
     """A function pair index -> seconds of the library alone, with the configuration the node builds."""
-    import dataclasses
-    import math
-
     import rclpy
     from rclpy.parameter import Parameter
 
+    from dpcr_ros import presets
     from dpcr_ros.pipeline import Verifier
     from dpcr_ros.ros.conversions import hypotheses_from_pose_array
     from dpcr_ros.ros.pointcloud2 import cloud_from_msg
@@ -53,9 +51,9 @@ def _library_runner(bag_pairs, parameters):
                         parameter_overrides=[Parameter(k, value=v) for k, v in parameters.items()])
     if node._scorer is None:  # noqa: SLF001 - the benchmark compares like with like
         raise SystemExit(f"bench_node: {node._scorer_error}")  # noqa: SLF001
-    baseline = node._scorer_name != "decision"  # noqa: SLF001
-    config = dataclasses.replace(node._config, score_threshold=math.inf if baseline  # noqa: SLF001
-                                 else parameters.get("score_threshold", node._config.score_threshold))  # noqa: SLF001
+    # the thresholds as the node applies them per pair (its accept threshold, the early stop at it)
+    config = presets.with_thresholds(node._config, node._scorer, node._accept_threshold(),  # noqa: SLF001
+                                     float(node._param("score_threshold")))  # noqa: SLF001
     verifier = Verifier(config, node._scorer)  # noqa: SLF001
     viewpoints = (node._source_viewpoint, node._target_viewpoint)  # noqa: SLF001
     node.destroy_node()
