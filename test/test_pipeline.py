@@ -143,8 +143,10 @@ def test_on_data_an_early_stop_is_an_accept_and_a_rejection_means_no_kept_score_
     off = RefinementConfig(enabled=False)
     every = Verifier(_config(score_threshold=np.inf, use_svc=False, max_kept=16, refinement=off), scorer).verify(
         pair.source, pair.target, hypotheses).selection
-    assert np.nanmin(every.scores) < 0.5 < np.nanmax(every.scores)  # the walk has something to decide
-    for accept in (0.5, 0.8, 0.958):
+    low, high = np.nanmin(every.scores), np.nanmax(every.scores)
+    assert high - low > 0.2  # the walk has something to decide
+    # thresholds inside the scores' range (a kept score reaches them) and one above them all
+    for accept in (0.5 * (low + high), 0.25 * low + 0.75 * high, high + 0.01):
         config = _config(score_threshold=0.0, accept_threshold=accept, use_svc=False, max_kept=16, refinement=off)
         verdict = Verifier(config, scorer).verify(pair.source, pair.target, hypotheses)
         assert verdict.accepted == bool(np.nanmax(every.scores) >= accept)

@@ -100,10 +100,11 @@ def test_the_gate_takes_the_checkpoints_local_map_threshold_for_the_drive_kind(d
     assert corridors.verifier.scorer is not decision_gate.verifier.scorer
     with pytest.raises(DpcrError, match="unknown drive kind 'parking'"):
         DecisionGate.shipped(drive_kind="parking")
-    # the outdoor model's checkpoint keeps its own: none indoors (infinite: that kind's fitted threshold kept no
-    # right closure there, so a gate with it refuses every corridor closure)
-    outdoor_model = read_checkpoint(default_model_path("outdoor"))["local_map_accept_threshold"]
-    assert outdoor_model["indoor"] == float("inf")
+    # the outdoor preset's model (single scans) stores no local-map threshold: a gate on it takes its own accept
+    # threshold
+    outdoor_model = read_checkpoint(default_model_path("outdoor"))
+    assert "local_map_accept_threshold" not in outdoor_model
+    assert local_map_threshold(SimpleNamespace(metadata=outdoor_model), "indoor") is None
     with pytest.raises(DpcrError, match="no local-map threshold for 'parking'"):
         local_map_threshold(decision_gate.verifier.scorer, "parking")
     # an older checkpoint's single threshold serves every kind; none at all leaves the single-scan one
