@@ -200,7 +200,8 @@ def test_warning_throttle_logs_once_per_period_and_counts_the_rest():
 
 
 def test_a_flood_of_refused_pairs_is_a_few_log_lines_with_counts_and_every_one_is_counted(context, pair):
-    remote = _Remote(context, "flood", {**CHAMFER, "stale_stamp_limit": 1.0, "log.throttle_period": 5.0,
+    period = 2.0  # the log throttle's period (s)
+    remote = _Remote(context, "flood", {**CHAMFER, "stale_stamp_limit": 1.0, "log.throttle_period": period,
                                         "diagnostics_period": 0.2, "sync.queue_size": 50})
     flood = 40
     try:
@@ -221,15 +222,15 @@ def test_a_flood_of_refused_pairs_is_a_few_log_lines_with_counts_and_every_one_i
         counted = lambda: any(values(s).get("refused_stale_stamp") == str(flood)  # noqa: E731
                               for s in remote.probe.periodic_statuses())
         assert spin_until(remote.executor, counted, 10.0), values(remote.probe.periodic_statuses()[-1])
-        spin_until(remote.executor, lambda: False, 6.0)
+        spin_until(remote.executor, lambda: False, period + 1.0)
         status = values(remote.probe.periodic_statuses()[-1])
     finally:
         output = remote.close()
     assert all(values(s)["refusal_kind"] == "stale_stamp" for s in remote.probe.verification_statuses())
-    # a line that names what it held back ends "[N more like this in the last 5 s, not logged]"
+    # a line that names what it held back ends "[N more like this in the last 2 s, not logged]"
     logged = re.findall(r"refused: stale stamp.*?(?:\[(\d+) more like this[^\]]*\])?$", output, flags=re.M)
     summarised = [int(n) for n in re.findall(r"(\d+) more stale stamp warnings in the last", output)]
-    assert 1 <= len(logged) <= 2 + flood_s / 5.0, output[-3000:]  # one line per throttle period at most
+    assert 1 <= len(logged) <= 2 + flood_s / period, output[-3000:]  # one line per throttle period at most
     # every refusal is either a log line or counted in one
     assert len(logged) + sum(int(n) for n in logged if n) + sum(summarised) == flood, output[-3000:]
     unpaired = sum(int(v) for key, v in status.items() if key.startswith("sync_dropped_"))
