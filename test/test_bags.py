@@ -106,7 +106,8 @@ def test_replay_runs_the_clock_at_the_bags_start_through_its_delay(tmp_path, pai
         listener.create_subscription(PointCloud2, "/source_cloud", lambda m: events.append(
             ("source", stamp_to_ns(m.header.stamp), time.monotonic())), 10)
         player_node = rclpy.create_node("player", context=context)
-        player = bag_tools.BagPlayer(player_node, input_bag, rate=0.0, wait_for_subscribers_s=10.0, delay_s=0.5)
+        # only /source_cloud has a listener, so the wait for subscribers runs out (3 s) before the bag plays
+        player = bag_tools.BagPlayer(player_node, input_bag, rate=0.0, wait_for_subscribers_s=3.0, delay_s=0.5)
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(listener)
         spinner = threading.Thread(target=executor.spin, daemon=True)
