@@ -84,6 +84,8 @@ def main(argv: list[str] | None = None) -> int:
     scored = {name: [] for name, *_ in rows}
     decisions = {name: [] for name, *_ in rows}
     for pair, hypotheses in tqdm(inputs, desc="pairs", unit="pair"):
+        labels = (np.zeros(len(hypotheses), bool) if pair.false_loop
+                  else criterion.labels(hypotheses, pair.transform_gt))  # once per pair, for every row
         for name, scorer, config, threads, batch in rows:  # alternating rows pair by pair: load hits all alike
             torch.set_num_threads(threads)
             scorer.batch_size = batch
@@ -93,9 +95,7 @@ def main(argv: list[str] | None = None) -> int:
             counts = verdict.counts
             scored[name].append(counts["scored"] - counts["duplicates"] - counts["pruned"])
             index = verdict.selection.index
-            correct = (index is not None and not pair.false_loop
-                       and bool(criterion.labels(hypotheses[[index]], pair.transform_gt)[0]))
-            decisions[name].append((bool(verdict.accepted), correct))
+            decisions[name].append((bool(verdict.accepted), index is not None and bool(labels[index])))
     reference = "new, no lever"
     today = np.array(seconds[rows[0][0]])
     lines = [f"{len(inputs)} pairs of {args.pairs} (preset {args.preset}), SC2's first {args.max_kept} hypotheses "

@@ -35,6 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "test"))
 
+from dpcr_ros import presets  # noqa: E402
 from dpcr_ros.clouds import voxel_downsample  # noqa: E402
 from dpcr_ros.geometry import perturb_transform  # noqa: E402
 from dpcr_ros.metrics import RegistrationCriterion  # noqa: E402
@@ -167,7 +168,7 @@ def main() -> None:
         entry = {"gt": pair.transform_gt[None], "small": small, "gross": gross}
         if not args.no_sc2:
             hypotheses = sc2_hypotheses(pair, args.cache)
-            criterion = RegistrationCriterion() if pair.kind == "indoor" else RegistrationCriterion.kitti()
+            criterion = presets.criterion(pair.kind)
             entry["sc2"] = hypotheses
             entry["sc2_correct"] = criterion.labels(hypotheses, pair.transform_gt)
             entry["sc2_precise"] = PRECISE[pair.kind].labels(hypotheses, pair.transform_gt)
@@ -180,7 +181,7 @@ def main() -> None:
         default = SVCConfig.indoor() if kind == "indoor" else SVCConfig.outdoor()
         margins = args.margins_indoor if kind == "indoor" else args.margins_outdoor
         per_ranges = args.per_range_indoor if kind == "indoor" else args.per_range_outdoor
-        criterion = RegistrationCriterion() if kind == "indoor" else RegistrationCriterion.kitti()
+        criterion = presets.criterion(kind)
         print(f"\n## {kind}: rejection rates of SVC (mirror on, {default.pinhole_bin_px} px pinhole bins, "
               f"{Viewpoint.spherical().azimuth_resolution_deg:g} deg spherical bins, neighbourhood "
               f"{default.neighbourhood_bins}); correct: {criterion.describe()}; precise: "

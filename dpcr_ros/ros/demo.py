@@ -26,14 +26,13 @@ from pathlib import Path
 
 import numpy as np
 
+from dpcr_ros import presets
 from dpcr_ros.geometry import transform_errors
 from dpcr_ros.metrics import RegistrationCriterion
 from dpcr_ros.ros.conversions import hypotheses_from_pose_array
 
 NAMESPACE = "dpcr_demo"
 PRESETS = ("indoor", "outdoor")
-# The correctness criterion per preset (docs/METHOD.md section 1): 3DMatch's indoors, KITTI's outdoors.
-CRITERIA = {"indoor": RegistrationCriterion(), "outdoor": RegistrationCriterion.kitti()}
 
 
 def default_sample_bag(preset: str = "indoor") -> Path | None:
@@ -59,7 +58,7 @@ def _criterion(info: dict | None, preset: str) -> RegistrationCriterion:
     stored = (info or {}).get("criterion")
     if stored:
         return RegistrationCriterion(float(stored["max_re_deg"]), float(stored["max_te_m"]))
-    return CRITERIA[preset]
+    return presets.criterion(preset)
 
 
 def _node_parameters(args, info: dict | None, pair_count: int) -> dict:
