@@ -34,7 +34,7 @@ from dpcr_ros.evaluate.pairs import load_pair_list
 from dpcr_ros.features import find_correspondences
 from dpcr_ros.geometry import make_transform, perturb_transform
 from dpcr_ros.pipeline import VerifierConfig
-from dpcr_ros.scoring import load_decision_model
+from dpcr_ros.scoring import ScoringViews, load_decision_model
 
 JITTER = {"outdoor": (0.5, 0.05), "indoor": (0.5, 0.02)}
 WITHIN = 0.05
@@ -98,7 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--preset", choices=("indoor", "outdoor"), default="outdoor")
     parser.add_argument("--pairs", nargs="+", required=True, help="pair folders (evaluate --pairs layout)")
-    parser.add_argument("--models", nargs="+", required=True, metavar="NAME=CHECKPOINT")
+    parser.add_argument("--models", nargs="+", required=True, metavar="NAME=CHECKPOINT[@VIEWS]",
+                        help="checkpoints; @VIEWS scores every pose in that many views (scoring.ScoringViews)")
     parser.add_argument("--max-pairs", type=int, default=30, help="at most this many overlapping pairs per folder")
     parser.add_argument("--copies", type=int, default=24)
     parser.add_argument("--shifts", type=int, default=8)
@@ -114,7 +115,11 @@ def main(argv: list[str] | None = None) -> int:
     config = presets.verifier_config(args.preset)
     jitter = (args.jitter_deg if args.jitter_deg is not None else JITTER[args.preset][0],
               args.jitter_m if args.jitter_m is not None else JITTER[args.preset][1])
-    models = {name: load_decision_model(path) for name, _, path in (item.partition("=") for item in args.models)}
+    models = {}
+    for name, _, spec in (item.partition("=") for item in args.models):
+        path, _, views = spec.partition("@")
+        models[name] = load_decision_model(path)
+        models[name].views = ScoringViews(int(views)) if views else None
     rng = np.random.default_rng(args.seed)
     rows = []
     for folder in args.pairs:

@@ -21,9 +21,10 @@ import torch
 
 from dpcr_ros.checkpoint import default_model_path, load_checkpoint, model_from_payload
 from dpcr_ros.clouds import validate_cloud
-from dpcr_ros.errors import InvalidTransformError
+from dpcr_ros.errors import DpcrError, InvalidTransformError
 from dpcr_ros.kpconv import ops
 from dpcr_ros.evidence import Evidence, residuals_of
+from dpcr_ros.features import Correspondences
 from dpcr_ros.kpconv.kpcnn import (KPCNNBatch, PreparedCloud, budgeted_parts, budgeted_pyramids, cloud_pyramid,
                                    collate, collate_merged)
 from dpcr_ros.model import DecisionModel
@@ -60,17 +61,21 @@ class _BatchedPairScorer:
 
     def score(self, hypotheses: np.ndarray) -> np.ndarray:
         """Score = softmax(v)_t in [0, 1] of each hypothesis ((k, 4, 4), mapping source into target)."""
+        return np.asarray(self.model.calibration.scores(self.margins(hypotheses)), np.float64)
+
+    def margins(self, hypotheses: np.ndarray) -> np.ndarray:
+        """The network's logit margins (uncalibrated) of each hypothesis, in batches."""
         hypotheses = _validate_hypotheses(hypotheses)
-        scores = np.zeros(len(hypotheses))
+        margins = np.zeros(len(hypotheses))
         for start in range(0, len(hypotheses), self.batch_size):
             began = time.perf_counter()
             transforms = hypotheses[start:start + self.batch_size]
             batch = self.prepare_batch(transforms).to(self.device)
             searched = time.perf_counter()
-            scores[start:start + len(transforms)] = self.model.scores(batch).cpu().numpy()
+            margins[start:start + len(transforms)] = self.model.margins(batch).cpu().numpy()
             self.timings["neighbours_s"] += searched - began
             self.timings["network_s"] += time.perf_counter() - searched
-        return scores
+        return margins
 
 
 class MergedPairScorer(_BatchedPairScorer):
@@ -90,10 +95,13 @@ class MergedPairScorer(_BatchedPairScorer):
     drawn once per pair."""
 
     def __init__(self, model: DecisionModel, source: np.ndarray, target: np.ndarray, batch_size: int = 16,
-                 device: str | torch.device = "cpu", correspondences=None, cascade: "Cascade | None" = None):
+                 device: str | torch.device = "cpu", correspondences=None, cascade: "Cascade | None" = None,
+                 views: "ScoringViews | None" = None):
         from scipy.spatial import cKDTree
 
         self.model, self.batch_size, self.device = model, max(1, int(batch_size)), device
+        self.views, self._views = views, None
+        self.confirmed = 0  # hypotheses scored in every view
         config = model.config
         self.source = validate_cloud(source, "source")
         self.target = validate_cloud(target, "target")
@@ -190,19 +198,25 @@ class MergedPairScorer(_BatchedPairScorer):
     def score(self, hypotheses: np.ndarray) -> np.ndarray:
         """Score = softmax(v)_t in [0, 1] of each hypothesis ((k, 4, 4), mapping source into target). With a
         cascade, a hypothesis whose evidence-only score is under its ``prune_below`` keeps that score (a calibrated
-        probability too, far under any accept threshold) and the network scores only the others."""
-        if self.cascade is None:
-            return super().score(hypotheses)
+        probability too, far under any accept threshold) and the network scores only the others. With ``views``
+        (ScoringViews), a hypothesis whose first score reaches ``views.confirm_from`` is scored again in the other
+        views and gets the calibrated mean of its margins."""
         hypotheses = _validate_hypotheses(hypotheses)
         scores = np.zeros(len(hypotheses))
+        margins = np.zeros(len(hypotheses))
+        networked = np.ones(len(hypotheses), bool)  # False: scored by the cascade alone
         for start in range(0, len(hypotheses), self.batch_size):
-            began = time.perf_counter()
             transforms = hypotheses[start:start + self.batch_size]
+            if self.cascade is None:
+                margins[start:start + len(transforms)] = self.margins(transforms)
+                continue
+            began = time.perf_counter()
             scalars, marks = self._evidence(transforms)
             cheap = self.cascade.model.scores(collate([PreparedCloud([], [], [], np.zeros(0, np.uint8), evidence=row)
                                                        for row in scalars]).to(self.device)).cpu().numpy()
             scores[start:start + len(transforms)] = cheap
             survivors = np.flatnonzero(cheap >= self.cascade.prune_below)
+            networked[start:start + len(transforms)] = cheap >= self.cascade.prune_below
             self.pruned += len(transforms) - len(survivors)
             evidenced = time.perf_counter()
             self.timings["evidence_s"] += evidenced - began
@@ -210,10 +224,38 @@ class MergedPairScorer(_BatchedPairScorer):
                 batch = self.prepare_batch(transforms[survivors], (scalars[survivors],
                                                                    [marks[k] for k in survivors])).to(self.device)
                 searched = time.perf_counter()
-                scores[start + survivors] = self.model.scores(batch).cpu().numpy()
+                margins[start + survivors] = self.model.margins(batch).cpu().numpy()
                 self.timings["neighbours_s"] += searched - evidenced
                 self.timings["network_s"] += time.perf_counter() - searched
+        calibration = self.model.calibration
+        scores[networked] = np.asarray(calibration.scores(margins[networked]), np.float64)
+        if self.views is not None and self.views.count > 1:
+            confirm = np.flatnonzero(networked & (scores >= self.views.confirm_from))
+            if len(confirm):
+                scores[confirm] = np.asarray(calibration.scores(self._view_margins(hypotheses[confirm],
+                                                                                   margins[confirm])), np.float64)
+                self.confirmed += len(confirm)
         return scores
+
+    def _view_margins(self, hypotheses: np.ndarray, first: np.ndarray) -> np.ndarray:
+        """The mean margin of ``hypotheses`` over every view: ``first``, the margins of view 0 (as given), and the
+        margins of the same merged clouds turned by each further view's frame (ScoringViews.frames)."""
+        if self._views is None:
+            target_turned = []
+            for frame in self.views.frames(self.model.config.network.cell_m(0) / self.model.config.scale)[1:]:
+                target = self.target @ frame[:3, :3].T + frame[:3, 3]
+                matches = None
+                if self.evidence is not None:
+                    matches = Correspondences(self.matched[0], self.matched[1] @ frame[:3, :3].T + frame[:3, 3],
+                                              self.matches[0], self.matches[1])
+                view = MergedPairScorer(self.model, self.source, target, self.batch_size, self.device, matches)
+                view.timings = self.timings  # one account of the pair's time
+                target_turned.append((frame, view))
+            self._views = target_turned
+        total = np.array(first, np.float64)
+        for frame, view in self._views:
+            total += view.margins(frame[None] @ hypotheses)
+        return total / self.views.count
 
     def prepare_batch(self, transforms: np.ndarray, evidence: tuple | None = None) -> KPCNNBatch:
         """The network's batch of the merged clouds of ``transforms``; ``evidence``: their (scalars, marks) when
@@ -233,6 +275,39 @@ class MergedPairScorer(_BatchedPairScorer):
                                   evidence=evidence)
         return collate_merged([self._parts(transform) for transform in transforms], [1, 0],
                               self.model.config.network, evidence=evidence)
+
+
+@dataclass(frozen=True)
+class ScoringViews:
+    """Test-time views of a merged cloud: ``count`` copies of it turned about the target's vertical axis (evenly
+    spaced turns) and shifted within one first-level cell, the same augmentation training draws (train.augment's
+    turn about z), each laid on the network's grids afresh. A score on one grid moves when a point crosses a cell
+    border (a sub-cell shift or a small jitter of the pose), and the views' mean margin moves less. Only hypotheses
+    whose first score reaches ``confirm_from`` are scored in the other views (they are the ones an accept can
+    turn on), so a pair pays for the views of a few hypotheses, not of all. ``count`` 1: one view, today's."""
+
+    count: int = 1
+    confirm_from: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if int(self.count) < 1:
+            raise DpcrError(f"scoring views: count must be >= 1, got {self.count}")
+        if not 0.0 <= float(self.confirm_from) <= 1.0:
+            raise DpcrError(f"scoring views: confirm_from must be a probability, got {self.confirm_from}")
+
+    def frames(self, cell_m: float) -> list[np.ndarray]:
+        """The views' frames (4 x 4, in the target's frame, metres): the identity, then turns of 2 pi v / count
+        about z with a shift within ``cell_m``, fixed by ``seed`` (a score repeats)."""
+        draw = np.random.default_rng(self.seed)
+        frames = [np.eye(4)]
+        for view in range(1, int(self.count)):
+            angle = 2.0 * np.pi * view / self.count
+            frame = np.eye(4)
+            frame[:2, :2] = [[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]]
+            frame[:3, 3] = draw.uniform(0.0, cell_m, size=3)
+            frames.append(frame)
+        return frames
 
 
 def own_matches(source: np.ndarray, target: np.ndarray, evidence: Evidence):
@@ -261,8 +336,9 @@ class DecisionScorer:
     name = "decision_kpcnn"
 
     def __init__(self, model: DecisionModel, device: str | torch.device = "cpu", batch_size: int = 16,
-                 metadata: dict | None = None, cascade: Cascade | None = None):
+                 metadata: dict | None = None, cascade: Cascade | None = None, views: ScoringViews | None = None):
         self.model = model.to(device).eval()
+        self.views = views
         self.device, self.batch_size = device, batch_size
         self.metadata = dict(metadata or {})
         self.cascade = cascade
@@ -280,7 +356,8 @@ class DecisionScorer:
         with the evidence (None: its own FPFH matches), and are not used by a geometry-only model."""
         config = self.model.config
         return MergedPairScorer(self.model, source, target, self.batch_size, self.device,
-                                correspondences if config.evidence.active else None, self.cascade)
+                                correspondences if config.evidence.active else None, self.cascade,
+                                self.views if config.geometry else None)
 
     def warm_up(self) -> float:
         """Score one batch of a small synthetic pair (a floor and a wall, 4 m across) once, so that the first real

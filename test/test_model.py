@@ -61,6 +61,31 @@ def test_default_pair_scoring_prepares_merged_clouds_as_training_does(rng):
         assert score == pytest.approx(model.scores(collate([prepared])).item(), abs=1e-6)
 
 
+def test_scoring_views_average_the_margins_of_the_pair_turned_and_regridded_above_confirm_from(rng):
+    from dpcr_ros.scoring import ScoringViews
+
+    source, target, transform = room_views(rng)
+    model = tiny_model(scale=0.8)
+    hypotheses = np.stack([transform] + [perturb_transform(transform, angle, shift, rng)
+                                         for angle, shift in ((30, 0.5), (3, 0.05), (170, 2.0), (60, 1.0))])
+    single = DecisionScorer(model).for_pair(source, target).score(hypotheses)
+    views = ScoringViews(count=3, confirm_from=float(np.median(single)))
+    scorer = DecisionScorer(model, views=views).for_pair(source, target)
+    viewed = scorer.score(hypotheses)
+    below = single < views.confirm_from
+    assert scorer.confirmed == int((~below).sum()) == 3
+    np.testing.assert_allclose(viewed[below], single[below])  # under confirm_from: one view, as before
+    # above it: the mean margin of the pair as given and turned by each further view's frame, scored afresh
+    margins = [model.calibration.margins(single[~below])]
+    for frame in views.frames(model.config.network.cell_m(0) / model.config.scale)[1:]:
+        turned = DecisionScorer(model).for_pair(source, target @ frame[:3, :3].T + frame[:3, 3])
+        margins.append(model.calibration.margins(turned.score(frame[None] @ hypotheses[~below])))
+    np.testing.assert_allclose(viewed[~below], model.calibration.scores(np.mean(margins, axis=0)), atol=1e-6)
+    assert not np.allclose(margins[0], margins[1], atol=1e-4)  # a view is another grid: its margins differ
+    with pytest.raises(Exception, match="count must be >= 1"):
+        ScoringViews(count=0)
+
+
 def test_the_decision_scorer_is_a_selection_scorer():
     assert isinstance(DecisionScorer(tiny_model()), Scorer)
 
