@@ -14,6 +14,14 @@ all drives and per drive kind.
     python benchmarks/slam_gate_calibration.py --out slam_calibration [--model CHECKPOINT] \
         [--write CHECKPOINT_OUT]
 
+``--calibrate platt`` first fits, per drive kind, a Platt map of the model's margin (of the kept rule's score) to
+the closures' truth, so that the gate's confidence reads as the probability that a closure of that kind is right
+(the model's own calibration was fitted on single scans or ground-truth-built maps); the thresholds are then in
+those units, and ``--write`` stores the maps too (``local_map_calibration``, read by kiss_slam.DecisionGate.
+from_scorer). ``--held-out DIR ...``: folders of benchmarks/slam_loop_closure.py runs (drives apart from these)
+whose dpcr proposals give the calibration's reliability on closures it was not fitted on (a table and
+``reliability.png`` per kind).
+
 ``--write`` stores the thresholds of the kept rule (selection_and_published), one per drive kind (infinite, so that
 the gate refuses every closure, for a kind where the threshold accepts none of the right closures), in a copy of the
 model checkpoint as ``local_map_accept_threshold`` with what they were fitted on
@@ -70,6 +78,82 @@ def score_drive(spec: str, model_path: str | None = None, min_inliers: int = MIN
     return rows
 
 
+def kept_margins(rows: list[dict], model_calibration) -> np.ndarray:
+    """The model's margins of the kept rule's score (selection_and_published) of closure rows."""
+    scores = np.array([min(r["selection"], r["published"]) for r in rows], np.float64)
+    return model_calibration.margins(scores)
+
+
+def fit_kind_calibrations(rows: list[dict], model_calibration) -> dict:
+    """Per drive kind, a Platt map of the kept rule's margin to the closures' truth (calibration.fit_platt)."""
+    from dpcr_ros.calibration import fit_platt
+
+    fitted = {}
+    for kind in sorted({r["kind"] for r in rows}):
+        mine = [r for r in rows if r["kind"] == kind]
+        fitted[kind] = fit_platt(kept_margins(mine, model_calibration), np.array([r["right"] for r in mine]))
+    return fitted
+
+
+def recalibrated(rows: list[dict], model_calibration, calibrations: dict) -> list[dict]:
+    """The rows with selection / published in the gate's units (each kind's map of the model's margin)."""
+    moved = []
+    for r in rows:
+        calibration = calibrations[r["kind"]]
+        moved.append({**r, **{key: float(calibration.scores(model_calibration.margins(r[key])))
+                              for key in ("selection", "published")}})
+    return moved
+
+
+def reliability(rows: list[dict], model_calibration, calibrations: dict, out: Path, bins: int = 5) -> str:
+    """Per kind, the gate's confidence against how often closures at that confidence were right (equal-count
+    bins), as a table and reliability.png."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    kinds = sorted({r["kind"] for r in rows})
+    lines = ["| kind | bin | closures | mean confidence | right |", "|---|---|---|---|---|"]
+    figure, axes = plt.subplots(1, len(kinds), figsize=(5 * len(kinds), 4.5), squeeze=False)
+    for axis, kind in zip(axes[0], kinds):
+        mine = [r for r in rows if r["kind"] == kind]
+        confidence = calibrations[kind].scores(kept_margins(mine, model_calibration)) if kind in calibrations \
+            else np.array([min(r["selection"], r["published"]) for r in mine])
+        right = np.array([r["right"] for r in mine], float)
+        order = np.argsort(confidence)
+        points = []
+        for k, chunk in enumerate(np.array_split(order, min(bins, len(order)))):
+            if len(chunk):
+                points.append((confidence[chunk].mean(), right[chunk].mean()))
+                lines.append(f"| {kind} | {k + 1} | {len(chunk)} | {points[-1][0]:.3f} | {points[-1][1]:.2f} |")
+        ece = sum(len(c) * abs(confidence[c].mean() - right[c].mean())
+                  for c in np.array_split(order, min(bins, len(order))) if len(c)) / max(1, len(order))
+        lines.append(f"| {kind} | ECE | {len(order)} | | {ece:.3f} |")
+        axis.plot([0, 1], [0, 1], color="grey", linestyle="--", linewidth=1)
+        axis.plot(*zip(*points), marker="o")
+        axis.set_title(f"{kind} drives: {len(order)} closures, ECE {ece:.3f}")
+        axis.set_xlabel("gate confidence")
+        axis.set_ylabel("share right")
+    figure.tight_layout()
+    _write_atomic(out / "reliability.png", lambda name: figure.savefig(name, dpi=100, format="png"))
+    return "\n".join(lines)
+
+
+def held_out_rows(folders: list[str]) -> list[dict]:
+    """Checked proposals of slam_loop_closure.py's saved dpcr runs (any guard), as closure rows."""
+    rows = []
+    for folder in folders:
+        for path in sorted(Path(folder).glob("*_dpcr*.json")):
+            drive = path.name.split("_dpcr")[0]
+            kind = "indoor" if drive.startswith("corridors") else "outdoor"
+            for p in json.loads(path.read_text())["proposals"]:
+                if p["checked"] and "selection" in p.get("details", {}):
+                    rows.append({"drive": drive, "kind": kind, "right": p["correct"],
+                                 "selection": p["details"]["selection"], "published": p["details"]["published"]})
+    return rows
+
+
 def fit(rows: list[dict]) -> dict:
     """Per accept rule: the highest false closure's score, the threshold (it plus MARGIN) and the right closures
     it accepts."""
@@ -104,29 +188,50 @@ def summarise(rows: list[dict], drives: list, min_inliers: int) -> dict:
     return summary
 
 
-def write_thresholds(model_path: str, out_path: str, summary: dict) -> None:
-    """A copy of the checkpoint at ``model_path`` with the kept rule's threshold per drive kind."""
+def write_thresholds(model_path: str, out_path: str, summary: dict, calibrations: dict | None = None) -> None:
+    """A copy of the checkpoint at ``model_path`` with the kept rule's threshold per drive kind (and each kind's
+    calibration, when fitted: the thresholds are then in its units)."""
     from dpcr_ros.checkpoint import read_checkpoint, write_payload
 
     kept = "selection_and_published"  # DecisionGate's default accept rule
     payload = read_checkpoint(model_path)
+    # the kinds fitted here replace their entries; a kind not among these drives keeps what the checkpoint holds
+    fitted_kinds = summary["per_kind"]
+    stored = payload.get("local_map_calibration") or {}
+    stored = {kind: values for kind, values in stored.items() if kind not in fitted_kinds}
+    stored.update({kind: c.to_dict() for kind, c in (calibrations or {}).items()})
+    payload.pop("local_map_calibration", None)
+    if stored:
+        payload["local_map_calibration"] = stored
     # a kind whose threshold keeps none of the held-out drives' right closures gets none: the gate refuses every
     # closure there (a threshold just above the false closures seen would still let an unseen one through)
-    payload["local_map_accept_threshold"] = {
-        kind: fitted[kept]["threshold"] if fitted[kept]["right_accepted"] else float("inf")
-        for kind, fitted in summary["per_kind"].items()}
-    payload["local_map_accept_threshold_fitted_on"] = {
-        "drives": summary["drives"], "min_inliers": summary["min_inliers"], "accept_rule": kept,
-        "per_kind": {kind: {"right": fitted["right"], "false": fitted["false"],
+    thresholds = payload.get("local_map_accept_threshold")
+    thresholds = dict(thresholds) if isinstance(thresholds, dict) else {}
+    thresholds.update({kind: fitted[kept]["threshold"] if fitted[kept]["right_accepted"] else float("inf")
+                       for kind, fitted in fitted_kinds.items()})
+    payload["local_map_accept_threshold"] = thresholds
+    before = payload.get("local_map_accept_threshold_fitted_on") or {}
+    per_kind = {kind: values for kind, values in (before.get("per_kind") or {}).items() if kind not in fitted_kinds}
+    per_kind.update({kind: {"drives": [d for d in summary["drives"] if _kind_of_spec(d) == kind],
+                            "right": fitted["right"], "false": fitted["false"],
                             "highest_false": fitted[kept]["highest_false"], "threshold": fitted[kept]["threshold"],
-                            "right_accepted": fitted[kept]["right_accepted"]}
-                     for kind, fitted in summary["per_kind"].items()},
-        "rule": f"per drive kind, the highest false closure's score plus {MARGIN}: every closure KISS-SLAM "
-                "checked on the drives and their planted closures, right or false by the gate's transform "
-                "(benchmarks/slam_gate_calibration.py); infinite (every closure refused) for a kind where that "
-                "threshold accepts none of the right closures"}
+                            "right_accepted": fitted[kept]["right_accepted"],
+                            "calibration": calibrations[kind].to_dict() if calibrations else None}
+                     for kind, fitted in fitted_kinds.items()})
+    payload["local_map_accept_threshold_fitted_on"] = {
+        "drives": sorted(set(before.get("drives", [])) | set(summary["drives"])),
+        "min_inliers": summary["min_inliers"], "accept_rule": kept, "per_kind": per_kind,
+        "rule": f"per drive kind, the highest false closure's score plus {MARGIN} (in the units of the kind's "
+                "local_map_calibration when it has one): every closure KISS-SLAM checked on the drives and their "
+                "planted closures, right or false by the gate's transform (benchmarks/slam_gate_calibration.py); "
+                "infinite (every closure refused) for a kind where that threshold accepts none of the right "
+                "closures"}
     write_payload(out_path, payload)
     print(f"wrote {out_path} with local_map_accept_threshold {payload['local_map_accept_threshold']}")
+
+
+def _kind_of_spec(spec: str) -> str:
+    return "indoor" if spec.startswith("corridors") else "outdoor"
 
 
 def main(argv=None) -> int:
@@ -139,6 +244,10 @@ def main(argv=None) -> int:
     parser.add_argument("--min-inliers", type=int, default=MIN_INLIERS,
                         help="BEV inliers from which a proposal is checked (KISS-SLAM's default: 5)")
     parser.add_argument("--write", default=None, help="write a copy of the checkpoint with the fitted threshold")
+    parser.add_argument("--calibrate", choices=("none", "platt"), default="none",
+                        help="fit each kind's map of the model's margin first (module docstring)")
+    parser.add_argument("--held-out", nargs="*", default=[],
+                        help="folders of slam_loop_closure.py runs on other drives: the reliability there")
     args = parser.parse_args(argv)
     from dpcr_ros.integrations.kiss_slam import gate_model_path
 
@@ -153,10 +262,24 @@ def main(argv=None) -> int:
             scored = score_drive(spec, model_path, args.min_inliers)
             _write_atomic(path, lambda name: Path(name).write_text(json.dumps(scored, indent=1)))
         rows.extend(json.loads(path.read_text()))
+    calibrations = {}
+    if args.calibrate == "platt":
+        from dpcr_ros.scoring import load_decision_model
+
+        model_calibration = load_decision_model(model_path).model.calibration
+        calibrations = fit_kind_calibrations(rows, model_calibration)
+        print("per kind, the gate's calibration of the model's margin:",
+              {kind: c.to_dict() for kind, c in calibrations.items()})
+        rows = recalibrated(rows, model_calibration, calibrations)
     summary = summarise(rows, args.drives, args.min_inliers)
     _write_atomic(out / "summary.json", lambda name: Path(name).write_text(json.dumps(summary, indent=1)))
+    if args.held_out:
+        from dpcr_ros.scoring import load_decision_model
+
+        print(reliability(held_out_rows(args.held_out), load_decision_model(model_path).model.calibration,
+                          calibrations, out))
     if args.write:
-        write_thresholds(model_path, args.write, summary)
+        write_thresholds(model_path, args.write, summary, calibrations)
     return 0
 
 

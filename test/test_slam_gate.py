@@ -9,7 +9,8 @@ import pytest
 
 from dpcr_ros.data.simulator.drives import town_drive
 from dpcr_ros.errors import DpcrError
-from dpcr_ros.integrations.kiss_slam import DecisionGate, StockGate, kiss_slam_config, local_map_threshold
+from dpcr_ros.integrations.kiss_slam import (DecisionGate, DriftGuard, GatedKissSLAM, NoClosureGate, StockGate,
+                                            kiss_slam_config, local_map_threshold)
 from dpcr_ros.integrations.slam_evaluation import look_alike_scans, planted_closures, run_drive
 
 # the drives: a small block (50 m x 30 m streets, VLP-16; about 480 scans, a minute of KISS-SLAM per gate) of the
@@ -46,16 +47,26 @@ def decision_gate():
     return DecisionGate.shipped()  # the gate's own model, trained on local maps
 
 
-def test_kiss_slam_runs_with_the_stock_and_the_decision_gate_and_gives_finite_errors(drive, scans, config,
-                                                                                      decision_gate):
-    for gate in (StockGate(config), decision_gate):
-        run = run_drive(drive, gate, config, scans)
+def test_kiss_slam_runs_with_the_stock_and_the_guarded_decision_gate_and_gives_finite_errors(drive, scans, config,
+                                                                                              decision_gate):
+    for gate, guard in ((StockGate(config), None), (decision_gate, DriftGuard())):
+        run = run_drive(drive, gate, config, scans, guard=guard)
         figures = run.figures(drive.poses)
         assert len(run.poses) == len(drive)
         assert np.isfinite(figures["ate_m"]) and np.isfinite(figures["rpe_m"])
         assert figures["ate_m"] < 0.02 * drive.length_m  # odometry tracks the drive (no lost track)
         assert figures["checked"] >= 1  # the detector proposed closures that the gate had to decide
         assert all(np.isfinite(p["seconds"]) for p in run.proposals)
+        # every checked proposal carries the correction it asks of the graph; a right one's is drift, inside the
+        # default guard's budget (fitted on other drives); with the guard, an accept is within it
+        for proposal in (p for p in run.proposals if p["checked"]):
+            drift = proposal["details"]["drift"]
+            assert np.isfinite(drift["correction_m"]) and drift["path_m"] >= 0
+            if proposal["correct"]:
+                assert drift["within"], drift
+            if guard is not None and proposal["accepted"]:
+                assert drift["within"]
+        assert run.gate == ("stock" if guard is None else "dpcr+guard")
 
 
 def test_the_decision_gate_refuses_every_planted_twin_street_and_accepts_most_real_revisits(decision_gate):
@@ -185,3 +196,70 @@ def test_an_accepted_closure_enters_the_graph_weighted_by_confidence_or_as_kiss_
         np.testing.assert_allclose(check.information, expected * np.eye(6))
     with pytest.raises(DpcrError, match="unknown closure weight"):
         DecisionGate.from_scorer(decision_gate.verifier.scorer, "outdoor", weight="huge")
+
+
+def _straight_graph(maps: int = 5, length_m: float = 100.0) -> GatedKissSLAM:
+    """A KISS-SLAM whose graph holds ``maps`` local maps of a straight drive along x, each ``length_m`` long."""
+    from kiss_slam.local_map_graph import LocalMap
+
+    from dpcr_ros.geometry import make_transform
+
+    slam = GatedKissSLAM(kiss_slam_config("outdoor"), NoClosureGate())
+    for k in range(maps):
+        node = LocalMap(k, make_transform(np.eye(3), [k * length_m, 0.0, 0.0]))
+        node.local_trajectory = [make_transform(np.eye(3), [x, 0.0, 0.0]) for x in np.linspace(0.0, length_m, 11)]
+        slam.local_map_graph.graph[k] = node
+    return slam
+
+
+def test_the_drift_guard_measures_the_correction_over_the_graph_path_and_refuses_what_drift_cannot_explain():
+    from dpcr_ros.geometry import invert_transform, make_transform, perturb_transform
+
+    slam = _straight_graph()
+    assert slam.graph_path_m(0, 4) == pytest.approx(400.0)
+    slam.closures.append((1, 3))  # an accepted closure: drift starts again from there
+    assert slam.graph_path_m(0, 4) == pytest.approx(200.0)
+    assert slam.graph_path_m(4, 0) == pytest.approx(200.0)
+    guard = DriftGuard()
+    graph = slam.local_map_graph
+    predicted = invert_transform(graph[4].keypose) @ graph[0].keypose
+    rng = np.random.default_rng(0)
+    # a right closure: the graph's pose corrected by a drift-sized error
+    judged = guard.judge(slam, 0, 4, perturb_transform(predicted, 1.0, 2.0, rng))
+    assert judged["path_m"] == pytest.approx(200.0)
+    assert judged["correction_m"] == pytest.approx(2.0, abs=1e-6) and judged["within"]
+    # a look-alike 40 m away: more than 200 m of odometry can drift
+    far = make_transform(np.eye(3), [40.0, 0.0, 0.0]) @ predicted
+    judged = guard.judge(slam, 0, 4, far)
+    assert judged["correction_m"] == pytest.approx(40.0) and not judged["within"]
+    assert judged["budget_m"] == pytest.approx(guard.translation_m + guard.translation_per_m * 200.0)
+    # 40 m off after 1.9 km with no closure is within the budget: the guard bounds drift, it does not see places
+    long = _straight_graph(maps=20)
+    far = make_transform(np.eye(3), [40.0, 0.0, 0.0]) @ invert_transform(long.local_map_graph[19].keypose)
+    judged = guard.judge(long, 0, 19, far)
+    assert judged["correction_m"] == pytest.approx(40.0) and judged["within"] == (40.0 <= guard.budget(1900.0)[0])
+
+
+def test_a_kinds_local_map_calibration_maps_the_models_margin_and_keeps_the_gates_decisions(decision_gate):
+    import copy
+
+    from dpcr_ros.calibration import PlattCalibration
+
+    scorer = copy.copy(decision_gate.verifier.scorer)
+    calibration = PlattCalibration(slope=0.5, intercept=1.0)
+    scorer.metadata = {**scorer.metadata, "local_map_calibration": {"outdoor": calibration.to_dict()},
+                       "local_map_accept_threshold": {"outdoor": 0.6, "indoor": 0.3}}
+    outdoor = DecisionGate.from_scorer(scorer, "outdoor")
+    indoor = DecisionGate.from_scorer(scorer, "indoor")
+    assert outdoor.calibration == calibration and indoor.calibration is None  # a kind without one: the score
+    model = scorer.model.calibration
+    # the verifier accepts in the model's units at the score whose gate confidence is the stored threshold
+    accept = outdoor.verifier.config.accept_threshold
+    assert outdoor.confidence(accept) == pytest.approx(0.6)
+    assert accept == pytest.approx(model.scores(calibration.margins(0.6)))
+    assert indoor.verifier.config.accept_threshold == pytest.approx(0.3)
+    scores = np.linspace(0.01, 0.99, 25)
+    confidences = np.array([outdoor.confidence(s) for s in scores])
+    assert np.all(np.diff(confidences) > 0)  # monotone: the same order, the same decisions at the mapped threshold
+    np.testing.assert_allclose([outdoor.model_score(c) for c in confidences], scores, rtol=1e-9)
+    assert ((confidences >= 0.6) == (scores >= accept)).all()

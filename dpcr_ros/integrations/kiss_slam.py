@@ -14,7 +14,12 @@ with an identity information matrix.
   identity information matrix (``weight="kiss_slam"``: KISS-SLAM weighs every factor, odometry too, with I, so
   the verdict's metric covariance, covariance.py, would not be on the graph's scale), or with p I
   (``weight="confidence"``, p = the calibrated confidence, covariance I / p as covariance.py divides it);
-* ``NoClosureGate``: every proposal refused (odometry only, for comparison).
+* ``NoClosureGate``: every proposal refused (odometry only, for comparison);
+* ``IcpGate``: every proposal accepted with KISS-SLAM's ICP from MapClosures' guess (the drift guard's own
+  measurement: the guard alone).
+
+``DriftGuard`` is a second check that needs no learning: a closure whose correction to the pose graph is larger
+than the odometry's drift along the graph between the two maps can explain is refused, whichever gate accepted it.
 
 Everything else (odometry, local maps, the detector, the pose-graph optimiser, the final per-scan optimisation)
 is KISS-SLAM's.
@@ -46,6 +51,9 @@ ACCEPT_RULES = ("selection_and_published", "published")
 # odometry factors and its stock check's closures have); "confidence", information p I (p the calibrated
 # confidence: a closure accepted at p = 0.03 barely pulls the graph; docs/MODEL_HISTORY.md, local-map v1)
 CLOSURE_WEIGHTS = ("kiss_slam", "confidence")
+# the transform an accepted decision closure hands the pose graph: "verdict", the verifier's published one;
+# "better", the better (by KISS-SLAM's voxel overlap of the two maps) of that one and KISS-SLAM's ICP from it
+HANDOFFS = ("verdict", "better")
 # the simulated drives' runs (benchmarks/slam_*.py, data.local_maps' slam: drives): KISS-SLAM closes a local map
 # after 100 m of path; the simulated town drives are about 1.2 km, which gives only 2-3 closure proposals per
 # drive at 100 m, so local maps are 50 m there (25 m in a building); proposals are checked from 3 BEV inliers
@@ -156,23 +164,32 @@ class DecisionGate:
     name = "dpcr"
 
     def __init__(self, scorer, verifier_config=None, icp_voxel_m: float = 0.5, accept_threshold: float | None = None,
-                 accept_on: str = "selection_and_published", weight: str = "kiss_slam"):
+                 accept_on: str = "selection_and_published", weight: str = "kiss_slam", handoff: str = "verdict",
+                 calibration=None):
         from dpcr_ros import presets
         from dpcr_ros.pipeline import Verifier
         from dpcr_ros.scorers.stack_gates import KissSlamOverlapScorer
 
         self.icp = KissSlamOverlapScorer(voxel_m=icp_voxel_m)
+        # the gate's confidence: the model's margin through ``calibration`` (a calibration of the drive kind's
+        # closures, local_map_calibration), else the model's own score; accept_threshold is in the gate's units
+        self.calibration = calibration
+        self._model_calibration = getattr(getattr(scorer, "model", None), "calibration", None)
+        if calibration is not None and self._model_calibration is None:
+            raise DpcrError("a gate calibration needs a decision model scorer (its margins)")
         config = verifier_config or presets.verifier_config("outdoor")
         if accept_threshold is not None:
-            config = dataclasses.replace(config, accept_threshold=float(accept_threshold))
+            config = dataclasses.replace(config, accept_threshold=self.model_score(float(accept_threshold)))
         elif verifier_config is None and getattr(scorer, "metadata", {}).get("accept_threshold") is not None:
             config = dataclasses.replace(config, accept_threshold=presets.own_accept_threshold(scorer))
         if accept_on not in ACCEPT_RULES:
             raise DpcrError(f"unknown accept rule {accept_on!r} (use one of {ACCEPT_RULES})")
         if weight not in CLOSURE_WEIGHTS:
             raise DpcrError(f"unknown closure weight {weight!r} (use one of {CLOSURE_WEIGHTS})")
+        if handoff not in HANDOFFS:
+            raise DpcrError(f"unknown handoff {handoff!r} (use one of {HANDOFFS})")
         self.accept_on = accept_on
-        self.weight = weight
+        self.weight, self.handoff = weight, handoff
         config = dataclasses.replace(config, refinement=dataclasses.replace(
             config.refinement, require_svc=False, lifts_accept=accept_on == "published"))
         self.verifier = Verifier(config, scorer)
@@ -180,25 +197,29 @@ class DecisionGate:
     @classmethod
     def from_scorer(cls, scorer, drive_kind: str = "outdoor", icp_voxel_m: float = 0.5,
                     accept_threshold: float | None = None,
-                    accept_on: str = "selection_and_published", weight: str = "kiss_slam") -> "DecisionGate":
-        """The gate with a decision scorer (scoring.load_decision_model), accepting at ``accept_threshold``
-        (default: local_map_threshold(scorer, drive_kind), the checkpoint's threshold on KISS-SLAM's local maps)."""
+                    accept_on: str = "selection_and_published", weight: str = "kiss_slam",
+                    handoff: str = "verdict") -> "DecisionGate":
+        """The gate with a decision scorer (scoring.load_decision_model), with the checkpoint's calibration for
+        ``drive_kind``'s local maps (local_map_calibration; none stored: the model's own score), accepting at
+        ``accept_threshold`` (default: local_map_threshold(scorer, drive_kind), the checkpoint's threshold on
+        KISS-SLAM's local maps)."""
         if accept_threshold is None:
             accept_threshold = local_map_threshold(scorer, drive_kind)
         return cls(scorer, icp_voxel_m=icp_voxel_m, accept_threshold=accept_threshold, accept_on=accept_on,
-                   weight=weight)
+                   weight=weight, handoff=handoff, calibration=local_map_calibration(scorer, drive_kind))
 
     @classmethod
     def shipped(cls, preset: str | None = None, icp_voxel_m: float = 0.5, accept_threshold: float | None = None,
                 accept_on: str = "selection_and_published", drive_kind: str = "outdoor",
-                weight: str = "kiss_slam") -> "DecisionGate":
+                weight: str = "kiss_slam", handoff: str = "verdict") -> "DecisionGate":
         """The gate with a shipped decision model (from_scorer): by default the gate's own for ``drive_kind``'s local
         maps (kiss_slam_config's kind: outdoor, indoor; GATE_MODELS), trained on local maps, at the checkpoint's
         threshold for them; ``preset``: another shipped model (checkpoint.SHIPPED_MODELS)."""
         from dpcr_ros.scoring import load_decision_model
 
         path = gate_model_path(drive_kind) if preset is None else default_model_path(preset)
-        return cls.from_scorer(load_decision_model(path), drive_kind, icp_voxel_m, accept_threshold, accept_on, weight)
+        return cls.from_scorer(load_decision_model(path), drive_kind, icp_voxel_m, accept_threshold, accept_on, weight,
+                               handoff)
 
     def check(self, reference, query, initial_guess: np.ndarray, query_trajectory) -> ClosureCheck:
         started = time.perf_counter()
@@ -207,19 +228,52 @@ class DecisionGate:
         frame = meeting_frame(reference_points, query_points, initial_guess, query_trajectory)
         to_frame = invert_transform(frame)
         query_in_frame = query_points @ to_frame[:3, :3].T + to_frame[:3, 3]
-        aligned = self.icp.for_pair(reference_points, query_points).refined(initial_guess)
+        icp = self.icp.for_pair(reference_points, query_points)
+        aligned = icp.refined(initial_guess)
         hypotheses = np.stack([to_frame @ aligned, to_frame @ initial_guess])
         verdict = self.verifier.verify(reference_points, query_in_frame, hypotheses)
         transform = initial_guess if verdict.transform is None else frame @ verdict.transform
+        handed = "verdict"
+        if self.handoff == "better" and verdict.accepted:
+            # KISS-SLAM's own ICP from the verdict's pose, kept where it makes the maps overlap more
+            refined = icp.refined(transform)
+            if icp.overlap(refined) > icp.overlap(transform):
+                transform, handed = refined, "icp"
         # the score the accept compares, so accepted == (score >= accept_threshold): "selection_and_published",
         # the selection's and the published one's (Verifier.verify: refinement never wins an accept); "published",
         # the published one's alone (RefinementConfig.lifts_accept)
         score = verdict.score if self.accept_on == "published" else min(verdict.score, verdict.selection.score)
-        confidence = float(np.clip(np.nan_to_num(score, nan=0.0), 0.0, 1.0))
+        confidence = float(np.clip(np.nan_to_num(self.confidence(score), nan=0.0), 0.0, 1.0))
         information = confidence * np.eye(6) if self.weight == "confidence" else np.eye(6)
         return ClosureCheck(bool(verdict.accepted), np.asarray(transform, float), information,
                             confidence, time.perf_counter() - started,
-                            {"selection": float(verdict.selection.score), "published": float(verdict.score)})
+                            {"selection": float(verdict.selection.score), "published": float(verdict.score),
+                             "handed": handed})
+
+
+    def confidence(self, score: float) -> float:
+        """The gate's confidence of a model score (the kind's calibration of its margin; none: the score)."""
+        if self.calibration is None or not np.isfinite(score):
+            return float(score)
+        return float(self.calibration.scores(self._model_calibration.margins(score)))
+
+    def model_score(self, confidence: float) -> float:
+        """The model score at which the gate's confidence is ``confidence`` (the inverse of ``confidence``): the
+        verifier accepts in the model's units, and both maps are monotone, so its decisions are the gate's."""
+        if self.calibration is None or not np.isfinite(confidence):
+            return float(confidence)
+        return float(self._model_calibration.scores(self.calibration.margins(confidence)))
+
+
+def local_map_calibration(scorer, drive_kind: str = "outdoor"):
+    """The checkpoint's calibration of the model's margin on KISS-SLAM's local maps of ``drive_kind``
+    (``local_map_calibration``, per kind, written by benchmarks/slam_gate_calibration.py --write), or None."""
+    from dpcr_ros.calibration import calibration_from_dict
+
+    stored = (getattr(scorer, "metadata", {}) or {}).get("local_map_calibration")
+    if not stored or drive_kind not in stored:
+        return None
+    return calibration_from_dict(stored[drive_kind])
 
 
 def gate_model_path(drive_kind: str = "outdoor"):
@@ -266,13 +320,68 @@ def _positions(cloud) -> np.ndarray:
     return np.asarray(cloud, np.float64)
 
 
+class IcpGate:
+    """Accepts every proposal, with KISS-SLAM's ICP (validate_closure's, without its overlap test) from
+    MapClosures' guess: with a DriftGuard, the guard alone decides."""
+
+    name = "icp"
+
+    def __init__(self, icp_voxel_m: float = 0.5):
+        from dpcr_ros.scorers.stack_gates import KissSlamOverlapScorer
+
+        self.icp = KissSlamOverlapScorer(voxel_m=icp_voxel_m)
+
+    def check(self, reference, query, initial_guess: np.ndarray, query_trajectory) -> ClosureCheck:
+        started = time.perf_counter()
+        transform = self.icp.for_pair(_positions(reference), _positions(query)).refined(initial_guess)
+        return ClosureCheck(True, np.asarray(transform, float), np.eye(6), 1.0, time.perf_counter() - started)
+
+
+@dataclass(frozen=True)
+class DriftGuard:
+    """Refuses a closure that odometry's drift cannot explain. The pose graph already holds where the two local
+    maps are; a closure corrects that by ``inv(predicted) @ closure`` (predicted = the graph's reference -> query
+    transform). Odometry drifts with the path it integrates, so the correction a right closure makes is bounded by
+    the path between the two maps in the graph (odometry edges weigh their map's path length, accepted closures
+    nothing: drift is reset where a closure was accepted): at most ``translation_m + translation_per_m * path``
+    metres and ``rotation_deg + rotation_deg_per_m * path`` degrees. A look-alike laid onto its original asks for a
+    correction of the distance between them (37-159 m on the benchmark drives), far beyond any plausible drift.
+    The rates were fitted on the 29 right closures KISS-SLAM's stock gate checked on six calibration drives (town
+    and corridors, seeds 10-12; benchmarks/slam_loop_closure.py --fit-guard; docs/MODEL_HISTORY.md, "The drift
+    guard"), none of them a benchmark drive."""
+
+    translation_m: float = 3.0
+    translation_per_m: float = 0.008  # fitted: 3 m + 0.0052 m/m takes every right closure, times 1.5
+    rotation_deg: float = 5.0
+    rotation_deg_per_m: float = 0.0045  # fitted: 5 deg + 0.0028 deg/m, times 1.5
+
+    def budget(self, path_m: float) -> tuple[float, float]:
+        """(metres, degrees) a right closure may correct after ``path_m`` of odometry."""
+        return (self.translation_m + self.translation_per_m * path_m,
+                self.rotation_deg + self.rotation_deg_per_m * path_m)
+
+    def judge(self, slam: "GatedKissSLAM", reference_id: int, query_id: int, transform: np.ndarray) -> dict:
+        """The correction ``transform`` (reference -> query) asks of ``slam``'s graph, the path it is measured
+        over, the budget, and whether it is ``within`` it."""
+        from dpcr_ros.geometry import transform_errors
+
+        graph = slam.local_map_graph
+        predicted = invert_transform(graph[query_id].keypose) @ graph[reference_id].keypose
+        rotation_deg, translation_m = (float(v) for v in transform_errors(np.asarray(transform, float), predicted))
+        path_m = slam.graph_path_m(reference_id, query_id)
+        budget_m, budget_deg = self.budget(path_m)
+        return {"correction_m": translation_m, "correction_deg": rotation_deg, "path_m": path_m,
+                "budget_m": budget_m, "budget_deg": budget_deg,
+                "within": bool(translation_m <= budget_m and rotation_deg <= budget_deg)}
+
+
 class GatedKissSLAM(KissSLAM):
     """KISS-SLAM whose loop-closure decision is ``gate.check`` (StockGate reproduces the stock system), recording
     every proposal (``proposals``) and the first scan of every local map (``first_scans``, for ground truth)."""
 
-    def __init__(self, config: KissSLAMConfig, gate):
+    def __init__(self, config: KissSLAMConfig, gate, guard: DriftGuard | None = None):
         super().__init__(config)
-        self.gate = gate
+        self.gate, self.guard = gate, guard
         self.proposals: list[ClosureProposal] = []
         self.first_scans = {0: 0}  # local map id -> index of the scan whose pose is the map's frame
         self._scans_seen = 0
@@ -299,11 +408,46 @@ class GatedKissSLAM(KissSLAM):
             return
         check = self.gate.check(self.local_map_graph[reference_id].pcd, self.local_map_graph[query_id].pcd, guess,
                                 self.local_map_graph[query_id].local_trajectory)
+        # the correction the closure asks of the graph, recorded for every gate (what a guard is fitted on)
+        judged = (self.guard or DriftGuard()).judge(self, reference_id, int(query_id), check.transform)
+        check = dataclasses.replace(check, details={**check.details, "drift": judged})
+        if self.guard is not None:
+            check = dataclasses.replace(check, accepted=check.accepted and judged["within"])
         self.proposals.append(ClosureProposal(reference_id, int(query_id), inliers, guess, check))
         if check.accepted:
             self.closures.append((reference_id, query_id))
             self.optimizer.add_factor(reference_id, query_id, check.transform, check.information)
             self.optimize_pose_graph()
+
+    def graph_path_m(self, first_id: int, second_id: int) -> float:
+        """The shortest path (m) between two local maps in the pose graph: an odometry edge between consecutive
+        maps weighs the path the earlier one's scans travelled, an accepted closure nothing (DriftGuard)."""
+        import heapq
+
+        lengths = {}
+        for node in self.local_map_graph.local_maps():
+            positions = np.asarray([pose[:3, 3] for pose in node.local_trajectory]).reshape(-1, 3)
+            lengths[int(node.id)] = float(np.linalg.norm(np.diff(positions, axis=0), axis=1).sum())
+        edges: dict[int, list[tuple[int, float]]] = {node: [] for node in lengths}
+        for node in lengths:
+            if node + 1 in lengths:
+                edges[node].append((node + 1, lengths[node]))
+                edges[node + 1].append((node, lengths[node]))
+        for a, b in self.closures:
+            edges.setdefault(int(a), []).append((int(b), 0.0))
+            edges.setdefault(int(b), []).append((int(a), 0.0))
+        best, frontier = {int(first_id): 0.0}, [(0.0, int(first_id))]
+        while frontier:
+            distance, node = heapq.heappop(frontier)
+            if node == int(second_id):
+                return distance
+            if distance > best.get(node, np.inf):
+                continue
+            for other, weight in edges.get(node, []):
+                if distance + weight < best.get(other, np.inf):
+                    best[other] = distance + weight
+                    heapq.heappush(frontier, (distance + weight, other))
+        return float("inf")
 
     def finish(self) -> np.ndarray:
         """Close the last local map and run KISS-SLAM's final per-scan optimisation (as its SlamPipeline does);

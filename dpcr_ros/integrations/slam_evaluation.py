@@ -51,14 +51,15 @@ class DriveRun:
                 "odometry_s": self.odometry_s}
 
 
-def run_drive(drive, gate, config, scans=None, progress: bool = False) -> DriveRun:
-    """KISS-SLAM (``config``, a KissSLAMConfig) over every scan of ``drive`` with ``gate`` deciding the closures.
+def run_drive(drive, gate, config, scans=None, progress: bool = False, guard=None) -> DriveRun:
+    """KISS-SLAM (``config``, a KissSLAMConfig) over every scan of ``drive`` with ``gate`` deciding the closures
+    (and ``guard``, a kiss_slam.DriftGuard, refusing those odometry cannot explain; None: no guard).
     ``scans``: the drive's scans already made (a list, reused across gates), else they are made here."""
     import time
 
     from tqdm import tqdm
 
-    slam = GatedKissSLAM(config, gate)
+    slam = GatedKissSLAM(config, gate, guard)
     started = time.perf_counter()
     indices = range(len(drive))
     for index in tqdm(indices, desc=f"{drive.name} / {gate.name}", unit="scan", disable=not progress):
@@ -68,7 +69,8 @@ def run_drive(drive, gate, config, scans=None, progress: bool = False) -> DriveR
     elapsed = time.perf_counter() - started
     proposals = [judge_proposal(proposal, slam, drive.poses) for proposal in slam.proposals]
     check_seconds = sum(p["seconds"] for p in proposals if p["checked"])
-    return DriveRun(drive.name, gate.name, poses, proposals, odometry_s=elapsed - check_seconds)
+    name = gate.name if guard is None else f"{gate.name}+guard"
+    return DriveRun(drive.name, name, poses, proposals, odometry_s=elapsed - check_seconds)
 
 
 def judge_proposal(proposal, slam: GatedKissSLAM, ground_truth: np.ndarray) -> dict:
