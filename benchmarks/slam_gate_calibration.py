@@ -26,7 +26,9 @@ whose dpcr proposals give the calibration's reliability on closures it was not f
 the gate refuses every closure, for a kind where the threshold accepts none of the right closures), in a copy of the
 model checkpoint as ``local_map_accept_threshold`` with what they were fitted on
 (``local_map_accept_threshold_fitted_on``): the thresholds DecisionGate.shipped / from_scorer use
-(kiss_slam.local_map_threshold). Each drive is saved under --out as it finishes, keyed by the model's bytes
+(kiss_slam.local_map_threshold); and ``local_map_accept_threshold_guarded``, the same rule over the closures a
+kiss_slam.DriftGuard lets through (every proposal records its correction of the graph; the planted closures all
+stay), which a gate behind the guard uses (``DecisionGate.shipped(guarded=True)``). Each drive is saved under --out as it finishes, keyed by the model's bytes
 and the code version (common.cache_key), and skipped when run again.
 """
 
@@ -47,6 +49,7 @@ from slam_loop_closure import _write_atomic, make_drive
 # seeds apart from the SLAM benchmark's (slam_loop_closure.DEFAULT_DRIVES: 0-4) and from the tests'
 HELD_OUT_DRIVES = tuple(f"town:{seed}" for seed in range(10, 17)) + tuple(f"corridors:{seed}" for seed in range(10, 15))
 MARGIN = 0.02  # above the highest false closure's score
+CALIBRATED_FLOOR = 0.5  # with a kind's calibration, no threshold under this (a probability of being right)
 
 
 def score_drive(spec: str, model_path: str | None = None, min_inliers: int = MIN_INLIERS) -> list[dict]:
@@ -154,21 +157,22 @@ def held_out_rows(folders: list[str]) -> list[dict]:
     return rows
 
 
-def fit(rows: list[dict]) -> dict:
-    """Per accept rule: the highest false closure's score, the threshold (it plus MARGIN) and the right closures
-    it accepts."""
+def fit(rows: list[dict], floor: float = 0.0) -> dict:
+    """Per accept rule: the highest false closure's score, the threshold (it plus MARGIN, at least ``floor``) and
+    the right closures it accepts."""
     summary = {"right": sum(r["right"] for r in rows), "false": sum(not r["right"] for r in rows)}
     for rule in ACCEPT_RULES:
         right = np.array([r[rule] for r in rows if r["right"]])
         false = np.array([r[rule] for r in rows if not r["right"]])
-        threshold = float(false.max() + MARGIN) if len(false) else float("nan")
+        threshold = max(float(false.max() + MARGIN), floor) if len(false) else float("nan")
         summary[rule] = {"highest_false": float(false.max()) if len(false) else None, "threshold": threshold,
                          "right_accepted": int((right >= threshold).sum())}
     return summary
 
 
-def summarise(rows: list[dict], drives: list, min_inliers: int) -> dict:
-    """Prints the closures' scores as a table and returns the fit (fit) over all drives and per drive kind."""
+def summarise(rows: list[dict], drives: list, min_inliers: int, floor: float = 0.0) -> dict:
+    """Prints the closures' scores as a table and returns the fit (fit, thresholds at least ``floor``) over all
+    drives and per drive kind."""
     for r in rows:  # the score each accept rule compares (kiss_slam.ACCEPT_RULES)
         r["selection_and_published"] = min(r["selection"], r["published"])
     print("| drive | source | closure | inliers | right | selection | published | stock gate |\n"
@@ -179,8 +183,8 @@ def summarise(rows: list[dict], drives: list, min_inliers: int) -> dict:
             stock += " (right)" if r.get("stock_right") else " (false)"
         print(f"| {r['drive']} | {r['source']} | {r['name']} | {r['inliers'] or ''} | {'yes' if r['right'] else 'no'}"
               f" | {r['selection']:.3f} | {r['published']:.3f} | {stock} |")
-    summary = {"drives": list(drives), "min_inliers": min_inliers, **fit(rows),
-               "per_kind": {kind: fit([r for r in rows if r["kind"] == kind])
+    summary = {"drives": list(drives), "min_inliers": min_inliers, "floor": floor, **fit(rows, floor),
+               "per_kind": {kind: fit([r for r in rows if r["kind"] == kind], floor)
                             for kind in sorted({r["kind"] for r in rows})},
                "planted_false_stock_accepted": sum(bool(r.get("stock_accepted")) and not r.get("stock_right")
                                                    for r in rows if r["source"] == "planted")}
@@ -210,22 +214,28 @@ def write_thresholds(model_path: str, out_path: str, summary: dict, calibrations
     thresholds.update({kind: fitted[kept]["threshold"] if fitted[kept]["right_accepted"] else float("inf")
                        for kind, fitted in fitted_kinds.items()})
     payload["local_map_accept_threshold"] = thresholds
+    guarded = payload.get("local_map_accept_threshold_guarded")
+    guarded = dict(guarded) if isinstance(guarded, dict) else {}
+    guarded.update({kind: fitted[kept]["threshold"] if fitted[kept]["right_accepted"] else float("inf")
+                    for kind, fitted in summary["guarded"].items() if kind in fitted_kinds})
+    payload["local_map_accept_threshold_guarded"] = guarded
     before = payload.get("local_map_accept_threshold_fitted_on") or {}
     per_kind = {kind: values for kind, values in (before.get("per_kind") or {}).items() if kind not in fitted_kinds}
     per_kind.update({kind: {"drives": [d for d in summary["drives"] if _kind_of_spec(d) == kind],
                             "right": fitted["right"], "false": fitted["false"],
                             "highest_false": fitted[kept]["highest_false"], "threshold": fitted[kept]["threshold"],
                             "right_accepted": fitted[kept]["right_accepted"],
+                            "guarded": summary["guarded"].get(kind, {}).get(kept),
                             "calibration": calibrations[kind].to_dict() if calibrations else None}
                      for kind, fitted in fitted_kinds.items()})
     payload["local_map_accept_threshold_fitted_on"] = {
         "drives": sorted(set(before.get("drives", [])) | set(summary["drives"])),
         "min_inliers": summary["min_inliers"], "accept_rule": kept, "per_kind": per_kind,
         "rule": f"per drive kind, the highest false closure's score plus {MARGIN} (in the units of the kind's "
-                "local_map_calibration when it has one): every closure KISS-SLAM checked on the drives and their "
-                "planted closures, right or false by the gate's transform (benchmarks/slam_gate_calibration.py); "
-                "infinite (every closure refused) for a kind where that threshold accepts none of the right "
-                "closures"}
+                f"local_map_calibration when it has one, and then at least {summary['floor']}): every closure "
+                "KISS-SLAM checked on the drives and their planted closures, right or false by the gate's "
+                "transform (benchmarks/slam_gate_calibration.py); infinite (every closure refused) for a kind "
+                "where that threshold accepts none of the right closures"}
     write_payload(out_path, payload)
     print(f"wrote {out_path} with local_map_accept_threshold {payload['local_map_accept_threshold']}")
 
@@ -271,7 +281,20 @@ def main(argv=None) -> int:
         print("per kind, the gate's calibration of the model's margin:",
               {kind: c.to_dict() for kind, c in calibrations.items()})
         rows = recalibrated(rows, model_calibration, calibrations)
-    summary = summarise(rows, args.drives, args.min_inliers)
+    # calibrated, a confidence reads as the probability that the closure is right: accept from 0.5 (more likely
+    # right than not), and above every false closure seen
+    floor = CALIBRATED_FLOOR if calibrations else 0.0
+    summary = summarise(rows, args.drives, args.min_inliers, floor)
+    # behind the drift guard the model decides only the closures the guard lets through: the proposals whose
+    # correction of the graph odometry's drift can explain (kiss_slam.DriftGuard, recorded with every proposal; the
+    # planted closures have no graph, and all stay)
+    guarded = [r for r in rows if (r.get("drift") or {}).get("within", True)]
+    summary["guarded"] = {kind: fit([r for r in guarded if r["kind"] == kind], floor)
+                          for kind in sorted({r["kind"] for r in guarded})}
+    refused = [r for r in rows if r not in guarded]
+    summary["guarded_refused"] = {"right": sum(r["right"] for r in refused), "false": sum(not r["right"] for r in refused)}
+    print("behind the drift guard:", json.dumps(summary["guarded"], indent=1), "refused by it:",
+          summary["guarded_refused"])
     _write_atomic(out / "summary.json", lambda name: Path(name).write_text(json.dumps(summary, indent=1)))
     if args.held_out:
         from dpcr_ros.scoring import load_decision_model

@@ -93,7 +93,7 @@ def models_by_kind(values: list[str] | None) -> dict:
 
 
 def make_gate(name: str, config, model_path: str | None, kind: str, weight: str = "kiss_slam",
-              handoff: str = "verdict"):
+              handoff: str = "verdict", guarded: bool = False):
     from dpcr_ros.integrations.kiss_slam import DecisionGate, IcpGate, NoClosureGate, StockGate
 
     if name == "icp":
@@ -107,9 +107,11 @@ def make_gate(name: str, config, model_path: str | None, kind: str, weight: str 
         from dpcr_ros.scoring import load_decision_model
 
         return DecisionGate.from_scorer(load_decision_model(model_path), kind, icp_voxel_m,  # its stored threshold
-                                        weight=weight, handoff=handoff)
-    # the gate's own model for the drive's kind (kiss_slam.GATE_MODELS), at its threshold for that kind
-    return DecisionGate.shipped(icp_voxel_m=icp_voxel_m, drive_kind=kind, weight=weight, handoff=handoff)
+                                        weight=weight, handoff=handoff, guarded=guarded)
+    # the gate's own model for the drive's kind (kiss_slam.GATE_MODELS), at its threshold for that kind (behind the
+    # drift guard: its threshold for the closures the guard lets through)
+    return DecisionGate.shipped(icp_voxel_m=icp_voxel_m, drive_kind=kind, weight=weight, handoff=handoff,
+                                guarded=guarded)
 
 
 def _write_atomic(path: Path, write) -> None:
@@ -146,9 +148,7 @@ def run_or_load(out: Path, drive, kind: str, gate_name: str, model_path, scans, 
                 weight: str = "kiss_slam", handoff: str = "verdict") -> dict:
     """The saved run of (drive, gate) under ``out``, or a new run saved there."""
     from dpcr_ros.integrations.kiss_slam import kiss_slam_config
-    from dpcr_ros.integrations.slam_evaluation import run_drive
-
-    from dpcr_ros.integrations.slam_evaluation import DriveRun
+    from dpcr_ros.integrations.slam_evaluation import DriveRun, run_drive
 
     stem = run_stem(out, drive.name, gate_name, model_path, kind, min_inliers, weight, handoff)
     if stem.with_suffix(".json").exists() and stem.with_suffix(".npy").exists():
@@ -161,8 +161,8 @@ def run_or_load(out: Path, drive, kind: str, gate_name: str, model_path, scans, 
     config = kiss_slam_config(kind, LOCAL_MAP_M[kind], inliers_threshold=min_inliers)
     base = gate_name.removesuffix("+guard")
     guard = DriftGuard() if gate_name.endswith("+guard") else None
-    run = run_drive(drive, make_gate(base, config, model_path, kind, weight, handoff), config, scans, progress=True,
-                    guard=guard)
+    gate = make_gate(base, config, model_path, kind, weight, handoff, guarded=guard is not None)
+    run = run_drive(drive, gate, config, scans, progress=True, guard=guard)
     figures = run.figures(drive.poses)
     record = {"figures": figures, "proposals": run.proposals}
     _write_atomic(stem.with_suffix(".npy"), lambda name: np.save(open(name, "wb"), run.poses))

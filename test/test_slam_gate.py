@@ -121,6 +121,12 @@ def test_the_gate_takes_the_checkpoints_local_map_threshold_for_the_drive_kind(d
     # an older checkpoint's single threshold serves every kind; none at all leaves the single-scan one
     assert local_map_threshold(SimpleNamespace(metadata={"local_map_accept_threshold": 0.64}), "indoor") == 0.64
     assert local_map_threshold(SimpleNamespace(metadata={}), "outdoor") is None
+    # behind the drift guard, a kind's guarded threshold where the checkpoint has one, else the unguarded one
+    both = SimpleNamespace(metadata={"local_map_accept_threshold": {"outdoor": 0.7, "indoor": 0.4},
+                                     "local_map_accept_threshold_guarded": {"outdoor": 0.5}})
+    assert local_map_threshold(both, "outdoor", guarded=True) == 0.5
+    assert local_map_threshold(both, "outdoor") == 0.7
+    assert local_map_threshold(both, "indoor", guarded=True) == 0.4
 
 
 def test_local_map_pairs_are_the_gates_clouds_with_their_ground_truth(tmp_path):

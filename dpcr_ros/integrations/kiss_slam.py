@@ -198,28 +198,29 @@ class DecisionGate:
     def from_scorer(cls, scorer, drive_kind: str = "outdoor", icp_voxel_m: float = 0.5,
                     accept_threshold: float | None = None,
                     accept_on: str = "selection_and_published", weight: str = "kiss_slam",
-                    handoff: str = "verdict") -> "DecisionGate":
+                    handoff: str = "verdict", guarded: bool = False) -> "DecisionGate":
         """The gate with a decision scorer (scoring.load_decision_model), with the checkpoint's calibration for
         ``drive_kind``'s local maps (local_map_calibration; none stored: the model's own score), accepting at
         ``accept_threshold`` (default: local_map_threshold(scorer, drive_kind), the checkpoint's threshold on
-        KISS-SLAM's local maps)."""
+        KISS-SLAM's local maps; ``guarded``: its threshold for a gate behind a DriftGuard)."""
         if accept_threshold is None:
-            accept_threshold = local_map_threshold(scorer, drive_kind)
+            accept_threshold = local_map_threshold(scorer, drive_kind, guarded)
         return cls(scorer, icp_voxel_m=icp_voxel_m, accept_threshold=accept_threshold, accept_on=accept_on,
                    weight=weight, handoff=handoff, calibration=local_map_calibration(scorer, drive_kind))
 
     @classmethod
     def shipped(cls, preset: str | None = None, icp_voxel_m: float = 0.5, accept_threshold: float | None = None,
                 accept_on: str = "selection_and_published", drive_kind: str = "outdoor",
-                weight: str = "kiss_slam", handoff: str = "verdict") -> "DecisionGate":
+                weight: str = "kiss_slam", handoff: str = "verdict", guarded: bool = False) -> "DecisionGate":
         """The gate with a shipped decision model (from_scorer): by default the gate's own for ``drive_kind``'s local
         maps (kiss_slam_config's kind: outdoor, indoor; GATE_MODELS), trained on local maps, at the checkpoint's
-        threshold for them; ``preset``: another shipped model (checkpoint.SHIPPED_MODELS)."""
+        threshold for them (``guarded``: for a gate behind a DriftGuard); ``preset``: another shipped model
+        (checkpoint.SHIPPED_MODELS)."""
         from dpcr_ros.scoring import load_decision_model
 
         path = gate_model_path(drive_kind) if preset is None else default_model_path(preset)
         return cls.from_scorer(load_decision_model(path), drive_kind, icp_voxel_m, accept_threshold, accept_on, weight,
-                               handoff)
+                               handoff, guarded)
 
     def check(self, reference, query, initial_guess: np.ndarray, query_trajectory) -> ClosureCheck:
         started = time.perf_counter()
@@ -283,12 +284,18 @@ def gate_model_path(drive_kind: str = "outdoor"):
     return default_model_path(GATE_MODELS[drive_kind])
 
 
-def local_map_threshold(scorer, drive_kind: str = "outdoor") -> float | None:
+def local_map_threshold(scorer, drive_kind: str = "outdoor", guarded: bool = False) -> float | None:
     """The checkpoint's accept threshold for KISS-SLAM's local maps of ``drive_kind``: its
     ``local_map_accept_threshold`` (a threshold per drive kind, written by benchmarks/slam_gate_calibration.py
     --write from held-out drives; an older checkpoint's single number serves every kind), else None (the gate then
-    takes the checkpoint's accept threshold, which was set on single scans, where right closures score higher)."""
-    stored = getattr(scorer, "metadata", {}).get("local_map_accept_threshold")
+    takes the checkpoint's accept threshold, which was set on single scans, where right closures score higher).
+    ``guarded``: the threshold for a gate behind a DriftGuard (``local_map_accept_threshold_guarded``, fitted on
+    the closures the guard lets through; the unguarded one where the checkpoint has none for the kind)."""
+    metadata = getattr(scorer, "metadata", {}) or {}
+    guarded_stored = metadata.get("local_map_accept_threshold_guarded") if guarded else None
+    if isinstance(guarded_stored, dict) and drive_kind in guarded_stored:
+        return float(guarded_stored[drive_kind])
+    stored = metadata.get("local_map_accept_threshold")
     if isinstance(stored, dict):
         if drive_kind not in stored:
             raise DpcrError(f"the checkpoint has no local-map threshold for {drive_kind!r} drives "
