@@ -179,7 +179,10 @@ def planted_rows(drive, kind: str, model_path, scans) -> list[dict]:
     config = kiss_slam_config(kind, LOCAL_MAP_M[kind])
     if scans is None:  # only the look-alikes' scans are needed
         scans = look_alike_scans(drive)
-    gates = {name: make_gate(name, config, model_path, kind) for name in ("stock", "dpcr")}
+    # the decision gate at its own threshold and at its threshold behind the drift guard (a planted closure has no
+    # graph for the guard to judge, so only the threshold differs)
+    gates = {"stock": make_gate("stock", config, model_path, kind), "dpcr": make_gate("dpcr", config, model_path, kind),
+             "dpcr+guard": make_gate("dpcr", config, model_path, kind, guarded=True)}
     rows = []
     voxel_m = config.loop_closer.detector.density_map_resolution
     for closure in planted_closures(drive, scans, voxel_m, twin_onto_every_pass=True):

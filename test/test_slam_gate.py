@@ -100,14 +100,15 @@ def test_the_gate_takes_the_checkpoints_local_map_threshold_for_the_drive_kind(d
 
     stored = read_checkpoint(default_model_path("local_map"))["local_map_accept_threshold"]
     assert set(stored) == {"outdoor", "indoor"}
-    assert decision_gate.verifier.config.accept_threshold == pytest.approx(stored["outdoor"])
+    # thresholds are in the gate's units (its kind's calibration of the model's margin, where it has one)
+    assert decision_gate.confidence(decision_gate.verifier.config.accept_threshold) == pytest.approx(stored["outdoor"])
     assert stored["outdoor"] < 1.0
     indoor = DecisionGate.from_scorer(decision_gate.verifier.scorer, "indoor")
-    assert indoor.verifier.config.accept_threshold == pytest.approx(stored["indoor"])
+    assert indoor.confidence(indoor.verifier.config.accept_threshold) == pytest.approx(stored["indoor"])
     # corridor maps get the indoor gate model (kiss_slam.GATE_MODELS), at its own checkpoint's indoor threshold
     indoor_stored = read_checkpoint(default_model_path("local_map_indoor"))["local_map_accept_threshold"]
     corridors = DecisionGate.shipped(drive_kind="indoor")
-    assert corridors.verifier.config.accept_threshold == pytest.approx(indoor_stored["indoor"])
+    assert corridors.confidence(corridors.verifier.config.accept_threshold) == pytest.approx(indoor_stored["indoor"])
     assert corridors.verifier.scorer is not decision_gate.verifier.scorer
     with pytest.raises(DpcrError, match="unknown drive kind 'parking'"):
         DecisionGate.shipped(drive_kind="parking")
