@@ -93,7 +93,7 @@ def models_by_kind(values: list[str] | None) -> dict:
 
 
 def make_gate(name: str, config, model_path: str | None, kind: str, weight: str = "kiss_slam",
-              handoff: str = "verdict", guarded: bool = False):
+              handoff: str = "better", guarded: bool = False):
     from dpcr_ros.integrations.kiss_slam import DecisionGate, IcpGate, NoClosureGate, StockGate
 
     if name == "icp":
@@ -127,7 +127,7 @@ def _write_atomic(path: Path, write) -> None:
 
 
 def run_stem(out: Path, drive_name: str, gate_name: str, model_path, kind: str, min_inliers: int,
-             weight: str = "kiss_slam", handoff: str = "verdict") -> Path:
+             weight: str = "kiss_slam", handoff: str = "better") -> Path:
     """Where a (drive, gate) run is saved: named by a key of everything it depends on (the gate, the model's bytes,
     the local-map length, the decision gate's closure weight and handoff, the guard, the code version), so that a changed gate or model is
     run again, not reprinted."""
@@ -145,7 +145,7 @@ def run_stem(out: Path, drive_name: str, gate_name: str, model_path, kind: str, 
 
 
 def run_or_load(out: Path, drive, kind: str, gate_name: str, model_path, scans, min_inliers: int,
-                weight: str = "kiss_slam", handoff: str = "verdict") -> dict:
+                weight: str = "kiss_slam", handoff: str = "better") -> dict:
     """The saved run of (drive, gate) under ``out``, or a new run saved there."""
     from dpcr_ros.integrations.kiss_slam import kiss_slam_config
     from dpcr_ros.integrations.slam_evaluation import DriveRun, run_drive

@@ -270,3 +270,8 @@ def test_a_kinds_local_map_calibration_maps_the_models_margin_and_keeps_the_gate
     assert np.all(np.diff(confidences) > 0)  # monotone: the same order, the same decisions at the mapped threshold
     np.testing.assert_allclose([outdoor.model_score(c) for c in confidences], scores, rtol=1e-9)
     assert ((confidences >= 0.6) == (scores >= accept)).all()
+    # a gate at its threshold behind the guard is refused a KISS-SLAM without one
+    guarded = DecisionGate.from_scorer(scorer, "outdoor", guarded=True)
+    with pytest.raises(DpcrError, match="give GatedKissSLAM a guard"):
+        GatedKissSLAM(kiss_slam_config("outdoor"), guarded)
+    assert GatedKissSLAM(kiss_slam_config("outdoor"), guarded, DriftGuard()).guard == DriftGuard()

@@ -51,9 +51,11 @@ ACCEPT_RULES = ("selection_and_published", "published")
 # odometry factors and its stock check's closures have); "confidence", information p I (p the calibrated
 # confidence: a closure accepted at p = 0.03 barely pulls the graph; docs/MODEL_HISTORY.md, local-map v1)
 CLOSURE_WEIGHTS = ("kiss_slam", "confidence")
-# the transform an accepted decision closure hands the pose graph: "verdict", the verifier's published one;
-# "better", the better (by KISS-SLAM's voxel overlap of the two maps) of that one and KISS-SLAM's ICP from it
-HANDOFFS = ("verdict", "better")
+# the transform an accepted decision closure hands the pose graph: "better" (the default), the better (by KISS-SLAM's
+# voxel overlap of the two maps) of the verifier's published one and KISS-SLAM's ICP from it; "verdict", the
+# published one as it is. On five town drives "better" gave 0.001-0.031 m lower ATE than "verdict" on each
+# (benchmarks/slam_loop_closure.py --handoff; docs/MODEL_HISTORY.md, "The drift guard")
+HANDOFFS = ("better", "verdict")
 # the simulated drives' runs (benchmarks/slam_*.py, data.local_maps' slam: drives): KISS-SLAM closes a local map
 # after 100 m of path; the simulated town drives are about 1.2 km, which gives only 2-3 closure proposals per
 # drive at 100 m, so local maps are 50 m there (25 m in a building); proposals are checked from 3 BEV inliers
@@ -162,9 +164,10 @@ class DecisionGate:
     from the one viewpoint SVC assumes."""
 
     name = "dpcr"
+    guarded = False  # accepting at a threshold fitted behind a DriftGuard (from_scorer): GatedKissSLAM needs the guard
 
     def __init__(self, scorer, verifier_config=None, icp_voxel_m: float = 0.5, accept_threshold: float | None = None,
-                 accept_on: str = "selection_and_published", weight: str = "kiss_slam", handoff: str = "verdict",
+                 accept_on: str = "selection_and_published", weight: str = "kiss_slam", handoff: str = "better",
                  calibration=None):
         from dpcr_ros import presets
         from dpcr_ros.pipeline import Verifier
@@ -198,20 +201,22 @@ class DecisionGate:
     def from_scorer(cls, scorer, drive_kind: str = "outdoor", icp_voxel_m: float = 0.5,
                     accept_threshold: float | None = None,
                     accept_on: str = "selection_and_published", weight: str = "kiss_slam",
-                    handoff: str = "verdict", guarded: bool = False) -> "DecisionGate":
+                    handoff: str = "better", guarded: bool = False) -> "DecisionGate":
         """The gate with a decision scorer (scoring.load_decision_model), with the checkpoint's calibration for
         ``drive_kind``'s local maps (local_map_calibration; none stored: the model's own score), accepting at
         ``accept_threshold`` (default: local_map_threshold(scorer, drive_kind), the checkpoint's threshold on
         KISS-SLAM's local maps; ``guarded``: its threshold for a gate behind a DriftGuard)."""
         if accept_threshold is None:
             accept_threshold = local_map_threshold(scorer, drive_kind, guarded)
-        return cls(scorer, icp_voxel_m=icp_voxel_m, accept_threshold=accept_threshold, accept_on=accept_on,
+        gate = cls(scorer, icp_voxel_m=icp_voxel_m, accept_threshold=accept_threshold, accept_on=accept_on,
                    weight=weight, handoff=handoff, calibration=local_map_calibration(scorer, drive_kind))
+        gate.guarded = bool(guarded)
+        return gate
 
     @classmethod
     def shipped(cls, preset: str | None = None, icp_voxel_m: float = 0.5, accept_threshold: float | None = None,
                 accept_on: str = "selection_and_published", drive_kind: str = "outdoor",
-                weight: str = "kiss_slam", handoff: str = "verdict", guarded: bool = False) -> "DecisionGate":
+                weight: str = "kiss_slam", handoff: str = "better", guarded: bool = False) -> "DecisionGate":
         """The gate with a shipped decision model (from_scorer): by default the gate's own for ``drive_kind``'s local
         maps (kiss_slam_config's kind: outdoor, indoor; GATE_MODELS), trained on local maps, at the checkpoint's
         threshold for them (``guarded``: for a gate behind a DriftGuard); ``preset``: another shipped model
@@ -387,6 +392,9 @@ class GatedKissSLAM(KissSLAM):
     every proposal (``proposals``) and the first scan of every local map (``first_scans``, for ground truth)."""
 
     def __init__(self, config: KissSLAMConfig, gate, guard: DriftGuard | None = None):
+        if getattr(gate, "guarded", False) and guard is None:
+            raise DpcrError("the gate accepts at its threshold for closures behind a drift guard "
+                            "(DecisionGate.shipped(guarded=True)): give GatedKissSLAM a guard=DriftGuard()")
         super().__init__(config)
         self.gate, self.guard = gate, guard
         self.proposals: list[ClosureProposal] = []
