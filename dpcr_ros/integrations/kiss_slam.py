@@ -53,7 +53,7 @@ ACCEPT_RULES = ("selection_and_published", "published")
 CLOSURE_WEIGHTS = ("kiss_slam", "confidence")
 # the transform an accepted decision closure hands the pose graph: "better" (the default), the better (by KISS-SLAM's
 # voxel overlap of the two maps) of the verifier's published one and KISS-SLAM's ICP from it; "verdict", the
-# published one as it is. On five town drives "better" gave 0.001-0.031 m lower ATE than "verdict" on each
+# published one as it is. On five town drives "better" gave 0.0002-0.031 m lower ATE than "verdict" on each
 # (benchmarks/slam_loop_closure.py --handoff; docs/MODEL_HISTORY.md, "The drift guard")
 HANDOFFS = ("better", "verdict")
 # the simulated drives' runs (benchmarks/slam_*.py, data.local_maps' slam: drives): KISS-SLAM closes a local map
