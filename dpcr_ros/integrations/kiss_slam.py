@@ -164,11 +164,10 @@ class DecisionGate:
     from the one viewpoint SVC assumes."""
 
     name = "dpcr"
-    guarded = False  # accepting at a threshold fitted behind a DriftGuard (from_scorer): GatedKissSLAM needs the guard
 
     def __init__(self, scorer, verifier_config=None, icp_voxel_m: float = 0.5, accept_threshold: float | None = None,
                  accept_on: str = "selection_and_published", weight: str = "kiss_slam", handoff: str = "better",
-                 calibration=None):
+                 calibration=None, guarded: bool = False):
         from dpcr_ros import presets
         from dpcr_ros.pipeline import Verifier
         from dpcr_ros.scorers.stack_gates import KissSlamOverlapScorer
@@ -177,6 +176,7 @@ class DecisionGate:
         # the gate's confidence: the model's margin through ``calibration`` (a calibration of the drive kind's
         # closures, local_map_calibration), else the model's own score; accept_threshold is in the gate's units
         self.calibration = calibration
+        self.guarded = bool(guarded)  # accepting at a threshold fitted behind a DriftGuard: GatedKissSLAM needs one
         self._model_calibration = getattr(getattr(scorer, "model", None), "calibration", None)
         if calibration is not None and self._model_calibration is None:
             raise DpcrError("a gate calibration needs a decision model scorer (its margins)")
@@ -208,10 +208,9 @@ class DecisionGate:
         KISS-SLAM's local maps; ``guarded``: its threshold for a gate behind a DriftGuard)."""
         if accept_threshold is None:
             accept_threshold = local_map_threshold(scorer, drive_kind, guarded)
-        gate = cls(scorer, icp_voxel_m=icp_voxel_m, accept_threshold=accept_threshold, accept_on=accept_on,
-                   weight=weight, handoff=handoff, calibration=local_map_calibration(scorer, drive_kind))
-        gate.guarded = bool(guarded)
-        return gate
+        return cls(scorer, icp_voxel_m=icp_voxel_m, accept_threshold=accept_threshold, accept_on=accept_on,
+                   weight=weight, handoff=handoff, calibration=local_map_calibration(scorer, drive_kind),
+                   guarded=guarded)
 
     @classmethod
     def shipped(cls, preset: str | None = None, icp_voxel_m: float = 0.5, accept_threshold: float | None = None,
