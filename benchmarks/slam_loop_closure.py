@@ -10,8 +10,9 @@ into the pose graph); writes the tables, the figures as JSON and a plot of the t
     python benchmarks/slam_loop_closure.py --out slam_guard --gates stock dpcr dpcr+guard icp+guard --no-planted
     python benchmarks/slam_loop_closure.py --out slam_new --model outdoor=NEW_STREET.pt indoor=NEW_CORRIDOR.pt
 
-Further gates: ``icp`` accepts every proposal with KISS-SLAM's ICP; ``GATE+guard`` puts kiss_slam.DriftGuard after
-a gate (a closure whose correction odometry's drift cannot explain is refused), so ``icp+guard`` is the guard
+Further gates: ``icp`` accepts every proposal with KISS-SLAM's ICP; ``consensus`` is KISS-SLAM's own check with the
+decision model's veto after it (kiss_slam.ConsensusGate; ``--consensus-handoff``); ``GATE+guard`` puts
+kiss_slam.DriftGuard after a gate (a closure whose correction odometry's drift cannot explain is refused), so ``icp+guard`` is the guard
 alone. Every checked proposal records the correction it asks of the graph, and the last table compares right and
 false proposals' corrections with the guard's budget (``--fit-guard`` prints rates fitted on the drives run).
 ``--handoff better`` hands the graph the better (by voxel overlap) of the verdict's transform and KISS-SLAM's ICP
@@ -51,7 +52,7 @@ from dpcr_ros.integrations.kiss_slam import LOCAL_MAP_M, MIN_INLIERS  # the same
 GATES = ("stock", "dpcr", "none")
 # further gates: "icp" (every proposal accepted with KISS-SLAM's ICP), and any gate with "+guard" (a DriftGuard after
 # it: closures odometry's drift cannot explain are refused), e.g. --gates stock dpcr dpcr+guard icp+guard
-MORE_GATES = ("icp",)
+MORE_GATES = ("icp", "consensus")
 # five drives of each kind, apart from the gate calibration's held-out seeds (slam_gate_calibration: 10-16)
 DEFAULT_DRIVES = tuple(f"town:{seed}" for seed in range(5)) + tuple(f"corridors:{seed}" for seed in range(5))
 
@@ -93,9 +94,12 @@ def models_by_kind(values: list[str] | None) -> dict:
 
 
 def make_gate(name: str, config, model_path: str | None, kind: str, weight: str = "kiss_slam",
-              handoff: str = "better", guarded: bool = False):
-    from dpcr_ros.integrations.kiss_slam import DecisionGate, IcpGate, NoClosureGate, StockGate
+              handoff: str = "better", guarded: bool = False, consensus_handoff: str = "stock"):
+    from dpcr_ros.integrations.kiss_slam import ConsensusGate, DecisionGate, IcpGate, NoClosureGate, StockGate
 
+    if name == "consensus":
+        return ConsensusGate(StockGate(config), make_gate("dpcr", config, model_path, kind, weight, handoff, guarded),
+                             handoff=consensus_handoff)
     if name == "icp":
         return IcpGate(config.loop_closer.detector.density_map_resolution)
     if name == "stock":
@@ -127,17 +131,19 @@ def _write_atomic(path: Path, write) -> None:
 
 
 def run_stem(out: Path, drive_name: str, gate_name: str, model_path, kind: str, min_inliers: int,
-             weight: str = "kiss_slam", handoff: str = "better") -> Path:
+             weight: str = "kiss_slam", handoff: str = "better", consensus_handoff: str = "stock") -> Path:
     """Where a (drive, gate) run is saved: named by a key of everything it depends on (the gate, the model's bytes,
     the local-map length, the decision gate's closure weight and handoff, the guard, the code version), so that a changed gate or model is
     run again, not reprinted."""
     from dpcr_ros.integrations.kiss_slam import DriftGuard, gate_model_path
 
     base = gate_name.removesuffix("+guard")
-    model = (model_path or gate_model_path(kind)) if base == "dpcr" else None
+    model = (model_path or gate_model_path(kind)) if base in ("dpcr", "consensus") else None
     configuration = [drive_name, gate_name, LOCAL_MAP_M[kind], min_inliers]
-    if base == "dpcr":
+    if base in ("dpcr", "consensus"):
         configuration += [weight, handoff]
+    if base == "consensus":
+        configuration.append(consensus_handoff)
     if gate_name.endswith("+guard"):
         configuration.append(dataclasses.asdict(DriftGuard()))
     key = cache_key(configuration, model)
@@ -145,12 +151,12 @@ def run_stem(out: Path, drive_name: str, gate_name: str, model_path, kind: str, 
 
 
 def run_or_load(out: Path, drive, kind: str, gate_name: str, model_path, scans, min_inliers: int,
-                weight: str = "kiss_slam", handoff: str = "better") -> dict:
+                weight: str = "kiss_slam", handoff: str = "better", consensus_handoff: str = "stock") -> dict:
     """The saved run of (drive, gate) under ``out``, or a new run saved there."""
     from dpcr_ros.integrations.kiss_slam import kiss_slam_config
     from dpcr_ros.integrations.slam_evaluation import DriveRun, run_drive
 
-    stem = run_stem(out, drive.name, gate_name, model_path, kind, min_inliers, weight, handoff)
+    stem = run_stem(out, drive.name, gate_name, model_path, kind, min_inliers, weight, handoff, consensus_handoff)
     if stem.with_suffix(".json").exists() and stem.with_suffix(".npy").exists():
         stored = json.loads(stem.with_suffix(".json").read_text())
         run = DriveRun(drive.name, gate_name, np.load(stem.with_suffix(".npy")), stored["proposals"],
@@ -161,7 +167,8 @@ def run_or_load(out: Path, drive, kind: str, gate_name: str, model_path, scans, 
     config = kiss_slam_config(kind, LOCAL_MAP_M[kind], inliers_threshold=min_inliers)
     base = gate_name.removesuffix("+guard")
     guard = DriftGuard() if gate_name.endswith("+guard") else None
-    gate = make_gate(base, config, model_path, kind, weight, handoff, guarded=guard is not None)
+    gate = make_gate(base, config, model_path, kind, weight, handoff, guarded=guard is not None,
+                     consensus_handoff=consensus_handoff)
     run = run_drive(drive, gate, config, scans, progress=True, guard=guard)
     figures = run.figures(drive.poses)
     record = {"figures": figures, "proposals": run.proposals}
@@ -182,7 +189,8 @@ def planted_rows(drive, kind: str, model_path, scans) -> list[dict]:
     # the decision gate at its own threshold and at its threshold behind the drift guard (a planted closure has no
     # graph for the guard to judge, so only the threshold differs)
     gates = {"stock": make_gate("stock", config, model_path, kind), "dpcr": make_gate("dpcr", config, model_path, kind),
-             "dpcr+guard": make_gate("dpcr", config, model_path, kind, guarded=True)}
+             "dpcr+guard": make_gate("dpcr", config, model_path, kind, guarded=True),
+             "consensus": make_gate("consensus", config, model_path, kind)}
     rows = []
     voxel_m = config.loop_closer.detector.density_map_resolution
     for closure in planted_closures(drive, scans, voxel_m, twin_onto_every_pass=True):
@@ -191,6 +199,8 @@ def planted_rows(drive, kind: str, model_path, scans) -> list[dict]:
             check = gate.check(closure.reference, closure.query, closure.transform, closure.query_trajectory)
             row[f"{name}_accepted"], row[f"{name}_score"] = bool(check.accepted), float(check.score)
             row[f"{name}_right"] = closure.judge(check.transform)["correct"]
+        # a planted closure has no graph for a guard to judge: the consensus gate behind one decides the same
+        row.update({f"consensus+guard_{field}": row[f"consensus_{field}"] for field in ("accepted", "score", "right")})
         rows.append(row)
     return rows
 
@@ -205,10 +215,13 @@ def verdict_of(row: dict, gate: str) -> str:
 
 
 def planted_table(rows: list[dict]) -> str:
-    lines = ["| drive | planted closure | right | stock gate | dpcr gate (confidence) |", "|---|---|---|---|---|"]
+    consensus = bool(rows) and all("consensus_accepted" in r for r in rows)
+    lines = ["| drive | planted closure | right | stock gate | dpcr gate (confidence) |"
+             + (" consensus gate (confidence) |" if consensus else ""), "|---|---|---|---|---|" + ("---|" * consensus)]
     for r in rows:
         lines.append(f"| {r['drive']} | {r['closure']} | {'yes' if r['right'] else 'no'} | "
-                     f"{verdict_of(r, 'stock')} | {verdict_of(r, 'dpcr')} ({r['dpcr_score']:.2f}) |")
+                     f"{verdict_of(r, 'stock')} | {verdict_of(r, 'dpcr')} ({r['dpcr_score']:.2f}) |"
+                     + (f" {verdict_of(r, 'consensus')} ({r['consensus_score']:.2f}) |" if consensus else ""))
     return "\n".join(lines)
 
 
@@ -364,6 +377,10 @@ def main(argv=None) -> int:
 
     parser.add_argument("--handoff", default=HANDOFFS[0], choices=HANDOFFS,
                         help="the transform an accepted decision closure hands the graph (DecisionGate's handoff)")
+    from dpcr_ros.integrations.kiss_slam import CONSENSUS_HANDOFFS
+
+    parser.add_argument("--consensus-handoff", default=CONSENSUS_HANDOFFS[0], choices=CONSENSUS_HANDOFFS,
+                        help="the transform the consensus gate hands the graph (ConsensusGate's handoff)")
     parser.add_argument("--fit-guard", action="store_true",
                         help="print the drift guard's rates fitted on these drives' right closures (fit on drives "
                              "apart from those its figures are reported on)")
@@ -386,13 +403,13 @@ def main(argv=None) -> int:
         runs[drive.name] = {}
         for gate in args.gates:
             stem = run_stem(out, drive.name, gate, models.get(kind), kind, args.min_inliers, args.weight,
-                            args.handoff)
+                            args.handoff, args.consensus_handoff)
             if scans is None and not stem.with_suffix(".json").exists():
                 from tqdm import tqdm
 
                 scans = [drive.scan(k).astype(np.float32) for k in tqdm(range(len(drive)), desc="scanning")]
             record = run_or_load(out, drive, kind, gate, models.get(kind), scans, args.min_inliers, args.weight,
-                                 args.handoff)
+                                 args.handoff, args.consensus_handoff)
             runs[drive.name][gate] = record
             rows.append(record["figures"])
         key = run_stem(out, drive.name, "dpcr", models.get(kind), kind, args.min_inliers).name.rsplit("_", 1)[-1]

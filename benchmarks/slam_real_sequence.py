@@ -35,7 +35,8 @@ from slam_loop_closure import _write_atomic, make_gate, planted_table, table
 SOURCE = "balm_realworld"
 RPE_DELTA_M = 5.0     # the tracked stretch is short
 STRETCH_SCANS = 16    # scans per planted local map (8 s, about 7 m of path)
-MAX_TURN_DEG = 35.0   # KISS-SLAM runs on the scans before the first turn above this between two scans
+MAX_TURN_DEG = 35.0
+PLANTED_GATES = ("stock", "dpcr", "consensus")  # consensus: KISS-SLAM's check, the decision model's veto   # KISS-SLAM runs on the scans before the first turn above this between two scans
 
 
 def trackable_prefix(poses: np.ndarray, max_turn_deg: float) -> int:
@@ -80,7 +81,7 @@ def main(argv=None) -> int:
     rows, runs = [], {}
     for gate_name in args.gates:
         key = cache_key([prefix.name, gate_name, args.local_map_m, args.min_inliers, args.threshold_kind],
-                        model_path if gate_name == "dpcr" else None)
+                        model_path if gate_name in ("dpcr", "consensus") else None)
         stem = out / f"{prefix.name}_{gate_name}_{key}"
         if stem.with_suffix(".json").exists():
             stored = json.loads(stem.with_suffix(".json").read_text())
@@ -116,7 +117,7 @@ def main(argv=None) -> int:
     planted_path = out / f"{sequence.name}_planted_{planted_key}.json"
     if not planted_path.exists():
         voxel_m = config.loop_closer.detector.density_map_resolution
-        gates = {name: make_gate(name, config, args.model, args.threshold_kind) for name in ("stock", "dpcr")}
+        gates = {name: make_gate(name, config, args.model, args.threshold_kind) for name in PLANTED_GATES}
         planted = []
         for closure in planted_revisits(sequence, sequence.scans, STRETCH_SCANS, voxel_m):
             row = {"drive": sequence.name, "closure": closure.name}
@@ -130,9 +131,9 @@ def main(argv=None) -> int:
         _write_atomic(planted_path, lambda name: Path(name).write_text(json.dumps(planted, indent=1)))
     planted = json.loads(planted_path.read_text())
     false_accepted = {gate: sum(r[f"{gate}_accepted"] and not r[f"{gate}_right"] for r in planted)
-                      for gate in ("stock", "dpcr")}
+                      for gate in PLANTED_GATES}
     right_accepted = {gate: sum(r[f"{gate}_accepted"] and r[f"{gate}_right"] for r in planted)
-                      for gate in ("stock", "dpcr")}
+                      for gate in PLANTED_GATES}
     lines = [f"real sequence {sequence.name}: {len(sequence)} scans, {sequence.length_m:.0f} m; KISS-SLAM on scans "
              f"0-{tracked - 1} ({prefix.length_m:.0f} m, before the first turn above {args.max_turn_deg:g} degrees "
              f"between scans), local maps of {args.local_map_m:g} m, proposals checked from {args.min_inliers} BEV "
@@ -141,7 +142,7 @@ def main(argv=None) -> int:
              planted_table(planted), "",
              f"planted: {sum(r['right'] for r in planted)} right, {sum(not r['right'] for r in planted)} false; "
              + "; ".join(f"{gate} gate accepts {right_accepted[gate]} right and {false_accepted[gate]} false "
-                         "(judged by its own transform)" for gate in ("stock", "dpcr"))]
+                         "(judged by its own transform)" for gate in PLANTED_GATES)]
     text = "\n".join(lines)
     print(text)
     _write_atomic(out / "table.md", lambda name: Path(name).write_text(text + "\n"))

@@ -275,3 +275,31 @@ def test_a_kinds_local_map_calibration_maps_the_models_margin_and_keeps_the_gate
     with pytest.raises(DpcrError, match="give GatedKissSLAM a guard"):
         GatedKissSLAM(kiss_slam_config("outdoor"), guarded)
     assert GatedKissSLAM(kiss_slam_config("outdoor"), guarded, DriftGuard()).guard == DriftGuard()
+
+
+def test_the_consensus_gate_adds_only_stock_closures_with_stocks_transform_and_vetoes_the_twins_stock_takes(
+        decision_gate, config):
+    from dpcr_ros.integrations.kiss_slam import VETO_BELOW, ConsensusGate
+
+    stock = StockGate(config)
+    consensus = ConsensusGate(stock, decision_gate)
+    # the street model has a calibration of street closures: the veto is at a probability, not its threshold
+    assert consensus.veto_below == VETO_BELOW
+    twins_stock_took = 0
+    for seed in SEEDS:
+        drive = small_block(seed)
+        for closure in planted_closures(drive, look_alike_scans(drive), twin_onto_every_pass=True):
+            own = stock.check(closure.reference, closure.query, closure.transform, closure.query_trajectory)
+            check = consensus.check(closure.reference, closure.query, closure.transform, closure.query_trajectory)
+            if not own.accepted:  # what KISS-SLAM refuses is refused, unscored
+                assert not check.accepted and check.details == {"stock": False, "handed": "stock"}
+                continue
+            np.testing.assert_array_equal(check.transform, own.transform)  # the stock system's transform
+            if closure.right:
+                assert check.accepted, f"seed {seed}: {closure.name} vetoed ({check.score:.3f})"
+            else:
+                twins_stock_took += 1
+                assert not check.accepted, f"seed {seed}: {closure.name} not vetoed ({check.score:.3f})"
+    assert twins_stock_took >= 3  # KISS-SLAM's overlap test takes twin streets laid onto the original
+    with pytest.raises(DpcrError, match="unknown handoff"):
+        ConsensusGate(stock, decision_gate, handoff="verdict")

@@ -16,7 +16,9 @@ with an identity information matrix.
   (``weight="confidence"``, p = the calibrated confidence, covariance I / p as covariance.py divides it);
 * ``NoClosureGate``: every proposal refused (odometry only, for comparison);
 * ``IcpGate``: every proposal accepted with KISS-SLAM's ICP from MapClosures' guess (the drift guard's own
-  measurement: the guard alone).
+  measurement: the guard alone);
+* ``ConsensusGate``: KISS-SLAM's own check first, the decision model's veto after it: only closures the stock
+  system would add, with its transform, less those the model says are more likely false than right.
 
 ``DriftGuard`` is a second check that needs no learning: a closure whose correction to the pose graph is larger
 than the odometry's drift along the graph between the two maps can explain is refused, whichever gate accepted it.
@@ -256,6 +258,11 @@ class DecisionGate:
                              "handed": handed})
 
 
+    @property
+    def accept_threshold(self) -> float:
+        """The gate's accept threshold, in its units (the confidence ``check`` reports)."""
+        return self.confidence(self.verifier.config.accept_threshold)
+
     def confidence(self, score: float) -> float:
         """The gate's confidence of a model score (the kind's calibration of its margin; none: the score)."""
         if self.calibration is None or not np.isfinite(score):
@@ -329,6 +336,55 @@ def _positions(cloud) -> np.ndarray:
     if hasattr(cloud, "point"):  # open3d.t.geometry.PointCloud (KISS-SLAM's local maps)
         return cloud.point.positions.numpy().astype(np.float64)
     return np.asarray(cloud, np.float64)
+
+
+# ConsensusGate's veto: a stock-accepted closure is refused when the gate's calibrated confidence in it is below
+# this (more likely false than right); a kind without a calibration uses the model's own threshold for the kind
+VETO_BELOW = 0.5
+CONSENSUS_HANDOFFS = ("stock", "better")
+
+
+class ConsensusGate:
+    """KISS-SLAM's stock check, then the decision model's veto: a closure is accepted when ``validate_closure``
+    accepts it and the decision gate's confidence in KISS-SLAM's transform (scored as DecisionGate scores
+    MapClosures' guess) is at least ``veto_below``. Every closure it accepts is one the stock system adds, so on a
+    drive where the model vetoes nothing the trajectory is the stock system's; what it adds is the refusal of
+    look-alikes that fit (KISS-SLAM's overlap test accepts a twin street laid onto the original).
+
+    ``veto_below``: by default VETO_BELOW where the decision gate has a calibration of the drive kind's closures
+    (its confidence is then a probability), else the gate's own accept threshold for the kind. ``handoff``:
+    "stock" (default) hands the graph KISS-SLAM's transform, "better" the better (by KISS-SLAM's voxel overlap)
+    of it and the verdict's. Only stock-accepted proposals are scored, so it costs a model check per closure
+    KISS-SLAM accepts, not per proposal."""
+
+    name = "consensus"
+
+    def __init__(self, stock: StockGate, decision: "DecisionGate", veto_below: float | None = None,
+                 handoff: str = "stock"):
+        if handoff not in CONSENSUS_HANDOFFS:
+            raise DpcrError(f"unknown handoff {handoff!r} (use one of {CONSENSUS_HANDOFFS})")
+        if veto_below is None:
+            veto_below = VETO_BELOW if decision.calibration is not None else decision.accept_threshold
+        self.stock, self.decision = stock, decision
+        self.veto_below, self.handoff = float(veto_below), handoff
+        self.guarded = decision.guarded
+
+    def check(self, reference, query, initial_guess: np.ndarray, query_trajectory) -> ClosureCheck:
+        started = time.perf_counter()
+        stock = self.stock.check(reference, query, initial_guess, query_trajectory)
+        if not stock.accepted:
+            return dataclasses.replace(stock, seconds=time.perf_counter() - started,
+                                       details={"stock": False, "handed": "stock"})
+        verdict = self.decision.check(reference, query, stock.transform, query_trajectory)
+        transform, handed = stock.transform, "stock"
+        if self.handoff == "better":
+            icp = self.decision.icp.for_pair(_positions(reference), _positions(query))
+            if icp.overlap(verdict.transform) > icp.overlap(stock.transform):
+                transform, handed = verdict.transform, "verdict"
+        accepted = bool(verdict.score >= self.veto_below)
+        return ClosureCheck(accepted, np.asarray(transform, float), verdict.information, verdict.score,
+                            time.perf_counter() - started,
+                            {**verdict.details, "stock": True, "handed": handed, "veto_below": self.veto_below})
 
 
 class IcpGate:
