@@ -15,7 +15,7 @@ all drives and per drive kind.
         [--write CHECKPOINT_OUT]
 
 ``--calibrate platt`` first fits, per drive kind, a Platt map of the model's margin (of the kept rule's score) to
-the closures' truth, so that the gate's confidence reads as the probability that a closure of that kind is right
+the closures' truth (``--calibrate-on``: by default on the closures MapClosures proposed, KISS-SLAM's own maps), so that the gate's confidence reads as the probability that a closure of that kind is right
 (the model's own calibration was fitted on single scans or ground-truth-built maps); the thresholds are then in
 those units, and ``--write`` stores the maps too (``local_map_calibration``, read by kiss_slam.DecisionGate.
 from_scorer). ``--held-out DIR ...``: folders of benchmarks/slam_loop_closure.py runs (drives apart from these)
@@ -87,13 +87,26 @@ def kept_margins(rows: list[dict], model_calibration) -> np.ndarray:
     return model_calibration.margins(scores)
 
 
-def fit_kind_calibrations(rows: list[dict], model_calibration) -> dict:
-    """Per drive kind, a Platt map of the kept rule's margin to the closures' truth (calibration.fit_platt)."""
+CALIBRATE_ON = ("proposed", "all")
+
+
+def fit_kind_calibrations(rows: list[dict], model_calibration, on: str = "proposed") -> dict:
+    """Per drive kind, a Platt map of the kept rule's margin to the closures' truth (calibration.fit_platt), fitted
+    on ``on``: "proposed", the closures MapClosures proposed on KISS-SLAM's own maps (what the gate judges in use;
+    the planted closures are ground-truth-built maps, and their look-alikes are over-represented against what
+    MapClosures proposes), or, for a kind whose proposals are not both right and false, on all its closures;
+    "all", every closure, planted too."""
     from dpcr_ros.calibration import fit_platt
 
     fitted = {}
     for kind in sorted({r["kind"] for r in rows}):
         mine = [r for r in rows if r["kind"] == kind]
+        proposed = [r for r in mine if r["source"] == "proposed"]
+        if on == "proposed" and len({bool(r["right"]) for r in proposed}) == 2:
+            mine = proposed
+        elif on == "proposed":
+            print(f"{kind}: the proposals are not both right and false; its calibration is fitted on all its "
+                  "closures, planted too", file=sys.stderr)
         fitted[kind] = fit_platt(kept_margins(mine, model_calibration), np.array([r["right"] for r in mine]))
     return fitted
 
@@ -256,6 +269,8 @@ def main(argv=None) -> int:
     parser.add_argument("--write", default=None, help="write a copy of the checkpoint with the fitted threshold")
     parser.add_argument("--calibrate", choices=("none", "platt"), default="none",
                         help="fit each kind's map of the model's margin first (module docstring)")
+    parser.add_argument("--calibrate-on", choices=CALIBRATE_ON, default=CALIBRATE_ON[0],
+                        help="the closures each kind's calibration is fitted on (fit_kind_calibrations)")
     parser.add_argument("--held-out", nargs="*", default=[],
                         help="folders of slam_loop_closure.py runs on other drives: the reliability there")
     args = parser.parse_args(argv)
@@ -277,7 +292,7 @@ def main(argv=None) -> int:
         from dpcr_ros.scoring import load_decision_model
 
         model_calibration = load_decision_model(model_path).model.calibration
-        calibrations = fit_kind_calibrations(rows, model_calibration)
+        calibrations = fit_kind_calibrations(rows, model_calibration, args.calibrate_on)
         print("per kind, the gate's calibration of the model's margin:",
               {kind: c.to_dict() for kind, c in calibrations.items()})
         rows = recalibrated(rows, model_calibration, calibrations)

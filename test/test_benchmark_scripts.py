@@ -128,3 +128,33 @@ def test_odometry_drift_prints_the_drift_table_and_the_pull_of_consecutive_scans
     # forward and backward pairs opposite, two scans from one pose not at all
     assert pitch["forward"] < -0.02 < 0.02 < pitch["backward"]
     assert abs(pitch["same pose"]) < 0.02
+
+
+def test_the_gates_kind_calibration_is_fitted_on_kiss_slams_own_proposals_unless_they_lack_a_class(monkeypatch):
+    pytest.importorskip("kiss_slam")
+    monkeypatch.syspath_prepend(str(BENCHMARKS))  # the script imports its neighbours
+    calibration = _script("slam_gate_calibration")
+    from dpcr_ros.calibration import TemperatureCalibration
+
+    model = TemperatureCalibration(1.0)  # margin = logit(score)
+    rng = np.random.default_rng(0)
+
+    def rows(kind, source, right, centre, n):
+        scores = 1.0 / (1.0 + np.exp(-(centre + rng.normal(0.0, 1.0, n))))
+        return [{"kind": kind, "source": source, "right": right, "selection": s, "published": s} for s in scores]
+
+    # street proposals: right ones at margin +2, false at -2; planted false closures far below (-6), many of them
+    street = rows("outdoor", "proposed", True, 2.0, 60) + rows("outdoor", "proposed", False, -2.0, 20) + \
+        rows("outdoor", "planted", False, -6.0, 40)
+    corridor = rows("indoor", "proposed", True, 2.0, 20) + rows("indoor", "planted", False, -4.0, 10)
+    fitted = calibration.fit_kind_calibrations(street + corridor, model)
+    on_all = calibration.fit_kind_calibrations(street + corridor, model, on="all")
+    proposals = [r for r in street if r["source"] == "proposed"]
+    margins = calibration.kept_margins(proposals, model)
+    right = np.array([r["right"] for r in proposals], float)
+    # on the proposals, the map fitted on them predicts their share right; the one fitted with the planted
+    # look-alikes too is off there (they pull its slope)
+    assert abs(fitted["outdoor"].scores(margins).mean() - right.mean()) < 0.02
+    assert fitted["outdoor"] != on_all["outdoor"]
+    # corridor proposals are all right: that kind falls back to all its closures
+    assert fitted["indoor"] == on_all["indoor"]
