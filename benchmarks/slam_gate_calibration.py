@@ -26,7 +26,8 @@ whose dpcr proposals give the calibration's reliability on closures it was not f
 the gate refuses every closure, for a kind where the threshold accepts none of the right closures), in a copy of the
 model checkpoint as ``local_map_accept_threshold`` with what they were fitted on
 (``local_map_accept_threshold_fitted_on``): the thresholds DecisionGate.shipped / from_scorer use
-(kiss_slam.local_map_threshold); and ``local_map_accept_threshold_guarded``, the same rule over the closures a
+(kiss_slam.local_map_threshold); ``local_map_veto_threshold``, the consensus gate's (fit_veto); and
+``local_map_accept_threshold_guarded``, the same rule over the closures a
 kiss_slam.DriftGuard lets through (every proposal records its correction of the graph; the planted closures all
 stay), which a gate behind the guard uses (``DecisionGate.shipped(guarded=True)``). Each drive is saved under --out as it finishes, keyed by the model's bytes
 and the code version (common.cache_key), and skipped when run again.
@@ -183,6 +184,22 @@ def fit(rows: list[dict], floor: float = 0.0) -> dict:
     return summary
 
 
+def fit_veto(rows: list[dict], floor: float = 0.0) -> dict:
+    """kiss_slam.ConsensusGate's veto threshold: above the highest score of a closure KISS-SLAM's own check accepted
+    that is false by its transform (the planted look-alikes that fit: the proposals carry no stock decision), at
+    least ``floor``; with the right closures the stock check accepted that it would veto."""
+    kept = "selection_and_published"
+    false = [r[kept] for r in rows if r.get("stock_accepted") and not r.get("stock_right")]
+    right = [r[kept] for r in rows if r.get("stock_accepted") and r.get("stock_right")]
+    if not false:
+        return {"highest_false": None, "threshold": None, "stock_accepted_false": 0, "right_vetoed": 0}
+    threshold = max(max(false) + MARGIN, floor)
+    return {"highest_false": float(max(false)), "threshold": float(threshold), "stock_accepted_false": len(false),
+            "stock_accepted_right": len(right), "right_vetoed": int(sum(score < threshold for score in right)),
+            "right_proposals_under": int(sum(r[kept] < threshold for r in rows
+                                             if r["source"] == "proposed" and r["right"]))}
+
+
 def summarise(rows: list[dict], drives: list, min_inliers: int, floor: float = 0.0) -> dict:
     """Prints the closures' scores as a table and returns the fit (fit, thresholds at least ``floor``) over all
     drives and per drive kind."""
@@ -199,6 +216,8 @@ def summarise(rows: list[dict], drives: list, min_inliers: int, floor: float = 0
     summary = {"drives": list(drives), "min_inliers": min_inliers, "floor": floor, **fit(rows, floor),
                "per_kind": {kind: fit([r for r in rows if r["kind"] == kind], floor)
                             for kind in sorted({r["kind"] for r in rows})},
+               "veto": {kind: fit_veto([r for r in rows if r["kind"] == kind], floor)
+                        for kind in sorted({r["kind"] for r in rows})},
                "planted_false_stock_accepted": sum(bool(r.get("stock_accepted")) and not r.get("stock_right")
                                                    for r in rows if r["source"] == "planted")}
     print(json.dumps(summary, indent=1))
@@ -232,6 +251,11 @@ def write_thresholds(model_path: str, out_path: str, summary: dict, calibrations
     guarded.update({kind: fitted[kept]["threshold"] if fitted[kept]["right_accepted"] else float("inf")
                     for kind, fitted in summary["guarded"].items() if kind in fitted_kinds})
     payload["local_map_accept_threshold_guarded"] = guarded
+    vetoes = payload.get("local_map_veto_threshold")
+    vetoes = dict(vetoes) if isinstance(vetoes, dict) else {}
+    vetoes.update({kind: fitted["threshold"] for kind, fitted in summary["veto"].items()
+                   if kind in fitted_kinds and fitted["threshold"] is not None})
+    payload["local_map_veto_threshold"] = vetoes
     before = payload.get("local_map_accept_threshold_fitted_on") or {}
     per_kind = {kind: values for kind, values in (before.get("per_kind") or {}).items() if kind not in fitted_kinds}
     per_kind.update({kind: {"drives": [d for d in summary["drives"] if _kind_of_spec(d) == kind],
@@ -239,6 +263,7 @@ def write_thresholds(model_path: str, out_path: str, summary: dict, calibrations
                             "highest_false": fitted[kept]["highest_false"], "threshold": fitted[kept]["threshold"],
                             "right_accepted": fitted[kept]["right_accepted"],
                             "guarded": summary["guarded"].get(kind, {}).get(kept),
+                            "veto": summary["veto"].get(kind),
                             "calibration": calibrations[kind].to_dict() if calibrations else None}
                      for kind, fitted in fitted_kinds.items()})
     payload["local_map_accept_threshold_fitted_on"] = {

@@ -221,8 +221,13 @@ def planted_table(rows: list[dict]) -> str:
     for r in rows:
         lines.append(f"| {r['drive']} | {r['closure']} | {'yes' if r['right'] else 'no'} | "
                      f"{verdict_of(r, 'stock')} | {verdict_of(r, 'dpcr')} ({r['dpcr_score']:.2f}) |"
-                     + (f" {verdict_of(r, 'consensus')} ({r['consensus_score']:.2f}) |" if consensus else ""))
+                     + (f" {verdict_of(r, 'consensus')} ({_score_cell(r['consensus_score'])}) |" if consensus else ""))
     return "\n".join(lines)
+
+
+def _score_cell(score: float) -> str:
+    """A confidence, or who refused unscored (the consensus gate scores only what KISS-SLAM's check accepts)."""
+    return "KISS-SLAM's check refuses, unscored" if np.isnan(score) else f"{score:.2f}"
 
 
 def kind_of(drive_name: str) -> str:

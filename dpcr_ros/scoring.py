@@ -392,7 +392,8 @@ def load_decision_model(path: str | os.PathLike | None = None, device: str | tor
     metadata = {key: payload.get(key) for key in ("package_version", "training_data", "validation_metrics",
                                                    "first_cell_m", "scale", "neighbour_caps", "calibration",
                                                    "accept_threshold", "local_map_accept_threshold",
-                                                   "local_map_calibration", "local_map_accept_threshold_guarded")}
+                                                   "local_map_calibration", "local_map_accept_threshold_guarded",
+                                                   "local_map_veto_threshold")}
     metadata["path"] = str(path)
     cascade = load_cascade(payload, path)
     return DecisionScorer(model, device, batch_size, metadata, cascade=cascade)

@@ -279,12 +279,17 @@ def test_a_kinds_local_map_calibration_maps_the_models_margin_and_keeps_the_gate
 
 def test_the_consensus_gate_adds_only_stock_closures_with_stocks_transform_and_vetoes_the_twins_stock_takes(
         decision_gate, config):
-    from dpcr_ros.integrations.kiss_slam import VETO_BELOW, ConsensusGate
+    from dpcr_ros.checkpoint import default_model_path, read_checkpoint
+    from dpcr_ros.integrations.kiss_slam import ConsensusGate
 
     stock = StockGate(config)
     consensus = ConsensusGate(stock, decision_gate)
-    # the street model has a calibration of street closures: the veto is at a probability, not its threshold
-    assert consensus.veto_below == VETO_BELOW
+    # the street model stores its veto (fitted on other drives' look-alikes that KISS-SLAM's check accepted)
+    stored = read_checkpoint(default_model_path("local_map"))["local_map_veto_threshold"]["outdoor"]
+    assert consensus.veto_below == pytest.approx(stored)
+    # a kind without one vetoes under the gate's accept threshold
+    bare = DecisionGate(decision_gate.verifier.scorer, accept_threshold=0.3)
+    assert ConsensusGate(stock, bare).veto_below == pytest.approx(0.3)
     twins_stock_took = 0
     for seed in SEEDS:
         drive = small_block(seed)

@@ -18,7 +18,8 @@ with an identity information matrix.
 * ``IcpGate``: every proposal accepted with KISS-SLAM's ICP from MapClosures' guess (the drift guard's own
   measurement: the guard alone);
 * ``ConsensusGate``: KISS-SLAM's own check first, the decision model's veto after it: only closures the stock
-  system would add, with its transform, less those the model says are more likely false than right.
+  system would add, with its transform, less those the model vetoes (scores below the score of every look-alike
+  that KISS-SLAM's check accepted on the calibration drives).
 
 ``DriftGuard`` is a second check that needs no learning: a closure whose correction to the pose graph is larger
 than the odometry's drift along the graph between the two maps can explain is refused, whichever gate accepted it.
@@ -169,7 +170,7 @@ class DecisionGate:
 
     def __init__(self, scorer, verifier_config=None, icp_voxel_m: float = 0.5, accept_threshold: float | None = None,
                  accept_on: str = "selection_and_published", weight: str = "kiss_slam", handoff: str = "better",
-                 calibration=None, guarded: bool = False):
+                 calibration=None, guarded: bool = False, veto_threshold: float | None = None):
         from dpcr_ros import presets
         from dpcr_ros.pipeline import Verifier
         from dpcr_ros.scorers.stack_gates import KissSlamOverlapScorer
@@ -179,6 +180,8 @@ class DecisionGate:
         # closures, local_map_calibration), else the model's own score; accept_threshold is in the gate's units
         self.calibration = calibration
         self.guarded = bool(guarded)  # accepting at a threshold fitted behind a DriftGuard: GatedKissSLAM needs one
+        # ConsensusGate's veto (gate units) of the kind's closures KISS-SLAM's own check accepted; None: none fitted
+        self.veto_threshold = None if veto_threshold is None else float(veto_threshold)
         self._model_calibration = getattr(getattr(scorer, "model", None), "calibration", None)
         if calibration is not None and self._model_calibration is None:
             raise DpcrError("a gate calibration needs a decision model scorer (its margins)")
@@ -205,14 +208,15 @@ class DecisionGate:
                     accept_on: str = "selection_and_published", weight: str = "kiss_slam",
                     handoff: str = "better", guarded: bool = False) -> "DecisionGate":
         """The gate with a decision scorer (scoring.load_decision_model), with the checkpoint's calibration for
-        ``drive_kind``'s local maps (local_map_calibration; none stored: the model's own score), accepting at
+        ``drive_kind``'s local maps (local_map_calibration; none stored: the model's own score) and its veto for a
+        ConsensusGate (local_map_veto_threshold), accepting at
         ``accept_threshold`` (default: local_map_threshold(scorer, drive_kind), the checkpoint's threshold on
         KISS-SLAM's local maps; ``guarded``: its threshold for a gate behind a DriftGuard)."""
         if accept_threshold is None:
             accept_threshold = local_map_threshold(scorer, drive_kind, guarded)
         return cls(scorer, icp_voxel_m=icp_voxel_m, accept_threshold=accept_threshold, accept_on=accept_on,
                    weight=weight, handoff=handoff, calibration=local_map_calibration(scorer, drive_kind),
-                   guarded=guarded)
+                   guarded=guarded, veto_threshold=local_map_veto_threshold(scorer, drive_kind))
 
     @classmethod
     def shipped(cls, preset: str | None = None, icp_voxel_m: float = 0.5, accept_threshold: float | None = None,
@@ -288,6 +292,16 @@ def local_map_calibration(scorer, drive_kind: str = "outdoor"):
     return calibration_from_dict(stored[drive_kind])
 
 
+def local_map_veto_threshold(scorer, drive_kind: str = "outdoor") -> float | None:
+    """The checkpoint's veto threshold for ConsensusGate on ``drive_kind``'s local maps (``local_map_veto_threshold``,
+    in the gate's units, written by benchmarks/slam_gate_calibration.py --write: above every closure of the
+    calibration drives that KISS-SLAM's own check accepted and that was false), or None."""
+    stored = (getattr(scorer, "metadata", {}) or {}).get("local_map_veto_threshold")
+    if isinstance(stored, dict) and drive_kind in stored:
+        return float(stored[drive_kind])
+    return None
+
+
 def gate_model_path(drive_kind: str = "outdoor"):
     """The shipped gate model for ``drive_kind``'s local maps (GATE_MODELS)."""
     if drive_kind not in GATE_MODELS:
@@ -338,9 +352,6 @@ def _positions(cloud) -> np.ndarray:
     return np.asarray(cloud, np.float64)
 
 
-# ConsensusGate's veto: a stock-accepted closure is refused when the gate's calibrated confidence in it is below
-# this (more likely false than right); a kind without a calibration uses the model's own threshold for the kind
-VETO_BELOW = 0.5
 CONSENSUS_HANDOFFS = ("stock", "better")
 
 
@@ -351,8 +362,9 @@ class ConsensusGate:
     drive where the model vetoes nothing the trajectory is the stock system's; what it adds is the refusal of
     look-alikes that fit (KISS-SLAM's overlap test accepts a twin street laid onto the original).
 
-    ``veto_below``: by default VETO_BELOW where the decision gate has a calibration of the drive kind's closures
-    (its confidence is then a probability), else the gate's own accept threshold for the kind. ``handoff``:
+    ``veto_below``: by default the decision gate's veto threshold for the drive kind (local_map_veto_threshold:
+    above every false closure that KISS-SLAM's check accepted on the calibration drives, the planted look-alikes),
+    else its accept threshold for the kind. ``handoff``:
     "stock" (default) hands the graph KISS-SLAM's transform, "better" the better (by KISS-SLAM's voxel overlap)
     of it and the verdict's. Only stock-accepted proposals are scored, so it costs a model check per closure
     KISS-SLAM accepts, not per proposal."""
@@ -364,7 +376,7 @@ class ConsensusGate:
         if handoff not in CONSENSUS_HANDOFFS:
             raise DpcrError(f"unknown handoff {handoff!r} (use one of {CONSENSUS_HANDOFFS})")
         if veto_below is None:
-            veto_below = VETO_BELOW if decision.calibration is not None else decision.accept_threshold
+            veto_below = decision.veto_threshold if decision.veto_threshold is not None else decision.accept_threshold
         self.stock, self.decision = stock, decision
         self.veto_below, self.handoff = float(veto_below), handoff
         self.guarded = decision.guarded
