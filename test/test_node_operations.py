@@ -119,14 +119,20 @@ class _LifecycleClient:
         self.get = remote.probe.create_client(GetState, f"{prefix}/get_state")
         self.set_parameters = remote.probe.create_client(SetParameters, f"{prefix}/set_parameters")
 
-    def _call(self, client, request, timeout_s: float = 60.0):
+    def _call(self, client, request, timeout_s: float = 60.0, attempts: int = 1):
+        """The service's answer; a request that may be repeated (``attempts`` > 1: a query, a parameter set to the
+        same value) is sent again when unanswered: with the service just discovered, DDS can drop a response whose
+        reader the server has not matched yet (a full CI run lost the first get_state once, rerun alone it passes)."""
         assert spin_until(self.remote.executor, client.service_is_ready, 30.0), f"{client.srv_name} not available"
-        future = client.call_async(request)
-        assert spin_until(self.remote.executor, future.done, timeout_s), f"{client.srv_name} did not answer"
-        return future.result()
+        for _ in range(attempts):
+            future = client.call_async(request)
+            if spin_until(self.remote.executor, future.done, timeout_s / attempts):
+                return future.result()
+            client.remove_pending_request(future)
+        raise AssertionError(f"{client.srv_name} did not answer in {timeout_s:g} s ({attempts} requests)")
 
     def state(self) -> int:
-        return self._call(self.get, GetState.Request()).current_state.id
+        return self._call(self.get, GetState.Request(), attempts=4).current_state.id
 
     def transition(self, transition_id: int) -> bool:
         return self._call(self.change, ChangeState.Request(transition=Transition(id=transition_id))).success
@@ -134,7 +140,8 @@ class _LifecycleClient:
     def set_string(self, name: str, value: str) -> bool:
         parameter = ParameterMsg(name=name, value=ParameterValue(type=ParameterType.PARAMETER_STRING,
                                                                   string_value=value))
-        return self._call(self.set_parameters, SetParameters.Request(parameters=[parameter])).results[0].successful
+        return self._call(self.set_parameters, SetParameters.Request(parameters=[parameter]),
+                          attempts=4).results[0].successful
 
 
 def _subscribed(remote: _Remote) -> bool:
