@@ -171,6 +171,11 @@ def held_out_rows(folders: list[str]) -> list[dict]:
     return rows
 
 
+def threshold_above(false_scores, floor: float = 0.0) -> float:
+    """The threshold rule: MARGIN above the highest false closure's score, at least ``floor``."""
+    return max(float(np.max(false_scores)) + MARGIN, floor)
+
+
 def fit(rows: list[dict], floor: float = 0.0) -> dict:
     """Per accept rule: the highest false closure's score, the threshold (it plus MARGIN, at least ``floor``) and
     the right closures it accepts."""
@@ -178,7 +183,7 @@ def fit(rows: list[dict], floor: float = 0.0) -> dict:
     for rule in ACCEPT_RULES:
         right = np.array([r[rule] for r in rows if r["right"]])
         false = np.array([r[rule] for r in rows if not r["right"]])
-        threshold = max(float(false.max() + MARGIN), floor) if len(false) else float("nan")
+        threshold = threshold_above(false, floor) if len(false) else float("nan")
         summary[rule] = {"highest_false": float(false.max()) if len(false) else None, "threshold": threshold,
                          "right_accepted": int((right >= threshold).sum())}
     return summary
@@ -193,8 +198,8 @@ def fit_veto(rows: list[dict], floor: float = 0.0) -> dict:
     right = [r[kept] for r in rows if r.get("stock_accepted") and r.get("stock_right")]
     if not false:
         return {"highest_false": None, "threshold": None, "stock_accepted_false": 0, "right_vetoed": 0}
-    threshold = max(max(false) + MARGIN, floor)
-    return {"highest_false": float(max(false)), "threshold": float(threshold), "stock_accepted_false": len(false),
+    threshold = threshold_above(false, floor)
+    return {"highest_false": float(max(false)), "threshold": threshold, "stock_accepted_false": len(false),
             "stock_accepted_right": len(right), "right_vetoed": int(sum(score < threshold for score in right)),
             "right_proposals_under": int(sum(r[kept] < threshold for r in rows
                                              if r["source"] == "proposed" and r["right"]))}
@@ -241,21 +246,15 @@ def write_thresholds(model_path: str, out_path: str, summary: dict, calibrations
         payload["local_map_calibration"] = stored
     # a kind whose threshold keeps none of the held-out drives' right closures gets none: the gate refuses every
     # closure there (a threshold just above the false closures seen would still let an unseen one through)
-    thresholds = payload.get("local_map_accept_threshold")
-    thresholds = dict(thresholds) if isinstance(thresholds, dict) else {}
-    thresholds.update({kind: fitted[kept]["threshold"] if fitted[kept]["right_accepted"] else float("inf")
-                       for kind, fitted in fitted_kinds.items()})
-    payload["local_map_accept_threshold"] = thresholds
-    guarded = payload.get("local_map_accept_threshold_guarded")
-    guarded = dict(guarded) if isinstance(guarded, dict) else {}
-    guarded.update({kind: fitted[kept]["threshold"] if fitted[kept]["right_accepted"] else float("inf")
-                    for kind, fitted in summary["guarded"].items() if kind in fitted_kinds})
-    payload["local_map_accept_threshold_guarded"] = guarded
-    vetoes = payload.get("local_map_veto_threshold")
-    vetoes = dict(vetoes) if isinstance(vetoes, dict) else {}
-    vetoes.update({kind: fitted["threshold"] for kind, fitted in summary["veto"].items()
-                   if kind in fitted_kinds and fitted["threshold"] is not None})
-    payload["local_map_veto_threshold"] = vetoes
+    _merge_per_kind(payload, "local_map_accept_threshold",
+                    {kind: fitted[kept]["threshold"] if fitted[kept]["right_accepted"] else float("inf")
+                     for kind, fitted in fitted_kinds.items()})
+    _merge_per_kind(payload, "local_map_accept_threshold_guarded",
+                    {kind: fitted[kept]["threshold"] if fitted[kept]["right_accepted"] else float("inf")
+                     for kind, fitted in summary["guarded"].items() if kind in fitted_kinds})
+    _merge_per_kind(payload, "local_map_veto_threshold",
+                    {kind: fitted["threshold"] for kind, fitted in summary["veto"].items()
+                     if kind in fitted_kinds and fitted["threshold"] is not None})
     before = payload.get("local_map_accept_threshold_fitted_on") or {}
     per_kind = {kind: values for kind, values in (before.get("per_kind") or {}).items() if kind not in fitted_kinds}
     per_kind.update({kind: {"drives": [d for d in summary["drives"] if _kind_of_spec(d) == kind],
@@ -276,6 +275,13 @@ def write_thresholds(model_path: str, out_path: str, summary: dict, calibrations
                 "where that threshold accepts none of the right closures"}
     write_payload(out_path, payload)
     print(f"wrote {out_path} with local_map_accept_threshold {payload['local_map_accept_threshold']}")
+
+
+def _merge_per_kind(payload: dict, key: str, values: dict) -> None:
+    """``payload[key]`` (a value per drive kind) with ``values`` replacing their kinds' entries; an older
+    checkpoint's single number there is dropped."""
+    stored = payload.get(key)
+    payload[key] = {**(stored if isinstance(stored, dict) else {}), **values}
 
 
 def _kind_of_spec(spec: str) -> str:

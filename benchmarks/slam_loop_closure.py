@@ -53,6 +53,7 @@ GATES = ("stock", "dpcr", "none")
 # further gates: "icp" (every proposal accepted with KISS-SLAM's ICP), and any gate with "+guard" (a DriftGuard after
 # it: closures odometry's drift cannot explain are refused), e.g. --gates stock dpcr dpcr+guard icp+guard
 MORE_GATES = ("icp", "consensus")
+MODEL_GATES = ("dpcr", "consensus")  # the gates that run the decision model: their runs are keyed by its bytes
 # five drives of each kind, apart from the gate calibration's held-out seeds (slam_gate_calibration: 10-16)
 DEFAULT_DRIVES = tuple(f"town:{seed}" for seed in range(5)) + tuple(f"corridors:{seed}" for seed in range(5))
 
@@ -138,9 +139,9 @@ def run_stem(out: Path, drive_name: str, gate_name: str, model_path, kind: str, 
     from dpcr_ros.integrations.kiss_slam import DriftGuard, gate_model_path
 
     base = gate_name.removesuffix("+guard")
-    model = (model_path or gate_model_path(kind)) if base in ("dpcr", "consensus") else None
+    model = (model_path or gate_model_path(kind)) if base in MODEL_GATES else None
     configuration = [drive_name, gate_name, LOCAL_MAP_M[kind], min_inliers]
-    if base in ("dpcr", "consensus"):
+    if base in MODEL_GATES:
         configuration += [weight, handoff]
     if base == "consensus":
         configuration.append(consensus_handoff)
@@ -186,11 +187,12 @@ def planted_rows(drive, kind: str, model_path, scans) -> list[dict]:
     config = kiss_slam_config(kind, LOCAL_MAP_M[kind])
     if scans is None:  # only the look-alikes' scans are needed
         scans = look_alike_scans(drive)
-    # the decision gate at its own threshold and at its threshold behind the drift guard (a planted closure has no
+    # each decision gate at its own threshold and at its threshold behind the drift guard (a planted closure has no
     # graph for the guard to judge, so only the threshold differs)
     gates = {"stock": make_gate("stock", config, model_path, kind), "dpcr": make_gate("dpcr", config, model_path, kind),
              "dpcr+guard": make_gate("dpcr", config, model_path, kind, guarded=True),
-             "consensus": make_gate("consensus", config, model_path, kind)}
+             "consensus": make_gate("consensus", config, model_path, kind),
+             "consensus+guard": make_gate("consensus", config, model_path, kind, guarded=True)}
     rows = []
     voxel_m = config.loop_closer.detector.density_map_resolution
     for closure in planted_closures(drive, scans, voxel_m, twin_onto_every_pass=True):
@@ -199,8 +201,6 @@ def planted_rows(drive, kind: str, model_path, scans) -> list[dict]:
             check = gate.check(closure.reference, closure.query, closure.transform, closure.query_trajectory)
             row[f"{name}_accepted"], row[f"{name}_score"] = bool(check.accepted), float(check.score)
             row[f"{name}_right"] = closure.judge(check.transform)["correct"]
-        # a planted closure has no graph for a guard to judge: the consensus gate behind one decides the same
-        row.update({f"consensus+guard_{field}": row[f"consensus_{field}"] for field in ("accepted", "score", "right")})
         rows.append(row)
     return rows
 

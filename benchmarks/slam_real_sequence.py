@@ -30,13 +30,13 @@ from pathlib import Path
 import numpy as np
 
 from common import SHARED, cache_key
-from slam_loop_closure import _write_atomic, make_gate, planted_table, table
+from slam_loop_closure import MODEL_GATES, _write_atomic, make_gate, planted_table, table
 
 SOURCE = "balm_realworld"
 RPE_DELTA_M = 5.0     # the tracked stretch is short
 STRETCH_SCANS = 16    # scans per planted local map (8 s, about 7 m of path)
-MAX_TURN_DEG = 35.0
-PLANTED_GATES = ("stock", "dpcr", "consensus")  # consensus: KISS-SLAM's check, the decision model's veto   # KISS-SLAM runs on the scans before the first turn above this between two scans
+MAX_TURN_DEG = 35.0   # KISS-SLAM runs on the scans before the first turn above this between two scans
+PLANTED_GATES = ("stock", "dpcr", "consensus")  # consensus: KISS-SLAM's check, the decision model's veto
 
 
 def trackable_prefix(poses: np.ndarray, max_turn_deg: float) -> int:
@@ -81,7 +81,7 @@ def main(argv=None) -> int:
     rows, runs = [], {}
     for gate_name in args.gates:
         key = cache_key([prefix.name, gate_name, args.local_map_m, args.min_inliers, args.threshold_kind],
-                        model_path if gate_name in ("dpcr", "consensus") else None)
+                        model_path if gate_name in MODEL_GATES else None)
         stem = out / f"{prefix.name}_{gate_name}_{key}"
         if stem.with_suffix(".json").exists():
             stored = json.loads(stem.with_suffix(".json").read_text())
