@@ -1,6 +1,6 @@
 """The shipped checkpoints describe themselves (shipping.py): no machine path, no optimiser state, their version,
-steps, data sources with licences, the weights' terms and their own accept threshold; the model card's table is
-the one they give."""
+steps, data sources with licences, the weights' terms and their own accept threshold (the SLAM gate's models: one
+per drive kind); the model card's table is the one they give."""
 
 from pathlib import Path
 
@@ -34,8 +34,12 @@ def test_a_shipped_checkpoint_describes_itself_and_holds_no_machine_path(preset)
     assert "extra" not in payload  # no optimiser state in a released file
     assert payload["model_version"] and payload["training_steps"] > 0 and payload["weights_terms"]
     assert payload["data_sources"] and all(row["licence"] for row in payload["data_sources"])
-    assert payload.get("accept_threshold") is not None and "calibration" in payload
-    assert payload["accept_threshold_fitted_on"]["sources"]
+    if preset.startswith("local_map"):  # the SLAM gate's: thresholds per drive kind, fitted on KISS-SLAM's maps
+        assert payload["local_map_accept_threshold"]
+        assert payload["local_map_accept_threshold_fitted_on"]["drives"]
+    else:  # the node's: its own accept threshold on single scans, with the calibration and data that fitted it
+        assert payload.get("accept_threshold") is not None and "calibration" in payload
+        assert payload["accept_threshold_fitted_on"]["sources"]
 
 
 def test_the_model_card_table_is_the_one_the_shipped_checkpoints_give():

@@ -88,7 +88,7 @@ def test_the_decision_gate_refuses_every_planted_twin_street_and_accepts_most_re
                 assert not judged["correct"]  # no ICP makes a twin 60 m away right
                 assert not check.accepted, f"seed {seed}: {closure.name} accepted ({check.score:.3f})"
                 false_scores.append(check.score)
-    # at its threshold the gate accepted 42 of the 81 right town closures of the held-out drives (the model card)
+    # at its threshold the gate accepts 78 of the 81 right town closures of the calibration drives (the model card)
     assert right_accepted >= 3, f"{right_accepted} of 6 revisits accepted (scores {np.round(right_scores, 3)})"
     assert np.median(right_scores) > max(false_scores)
 
@@ -99,12 +99,13 @@ def test_the_gate_takes_the_checkpoints_local_map_threshold_for_the_drive_kind(d
     from dpcr_ros.checkpoint import default_model_path, read_checkpoint
 
     stored = read_checkpoint(default_model_path("local_map"))["local_map_accept_threshold"]
-    assert set(stored) == {"outdoor", "indoor"}
+    assert set(stored) == {"outdoor"}  # the street model was calibrated on street drives only
     # thresholds are in the gate's units (its kind's calibration of the model's margin, where it has one)
     assert decision_gate.confidence(decision_gate.verifier.config.accept_threshold) == pytest.approx(stored["outdoor"])
-    assert stored["outdoor"] < 1.0
-    indoor = DecisionGate.from_scorer(decision_gate.verifier.scorer, "indoor")
-    assert indoor.confidence(indoor.verifier.config.accept_threshold) == pytest.approx(stored["indoor"])
+    assert 0.3 <= stored["outdoor"] <= 0.9  # a confidence that reads as a probability (issue 29)
+    # a kind the checkpoint has no threshold for is refused by name, not given the street one
+    with pytest.raises(DpcrError, match="no local-map threshold for 'indoor'"):
+        DecisionGate.from_scorer(decision_gate.verifier.scorer, "indoor")
     # corridor maps get the indoor gate model (kiss_slam.GATE_MODELS), at its own checkpoint's indoor threshold
     indoor_stored = read_checkpoint(default_model_path("local_map_indoor"))["local_map_accept_threshold"]
     corridors = DecisionGate.shipped(drive_kind="indoor")
