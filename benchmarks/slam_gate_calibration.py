@@ -246,12 +246,14 @@ def write_thresholds(model_path: str, out_path: str, summary: dict, calibrations
         payload["local_map_calibration"] = stored
     # a kind whose threshold keeps none of the held-out drives' right closures gets none: the gate refuses every
     # closure there (a threshold just above the false closures seen would still let an unseen one through)
+    def kept_threshold(fitted: dict) -> float:
+        return fitted[kept]["threshold"] if fitted[kept]["right_accepted"] else float("inf")
+
     _merge_per_kind(payload, "local_map_accept_threshold",
-                    {kind: fitted[kept]["threshold"] if fitted[kept]["right_accepted"] else float("inf")
-                     for kind, fitted in fitted_kinds.items()})
+                    {kind: kept_threshold(fitted) for kind, fitted in fitted_kinds.items()})
     _merge_per_kind(payload, "local_map_accept_threshold_guarded",
-                    {kind: fitted[kept]["threshold"] if fitted[kept]["right_accepted"] else float("inf")
-                     for kind, fitted in summary["guarded"].items() if kind in fitted_kinds})
+                    {kind: kept_threshold(fitted) for kind, fitted in summary["guarded"].items()
+                     if kind in fitted_kinds})
     _merge_per_kind(payload, "local_map_veto_threshold",
                     {kind: fitted["threshold"] for kind, fitted in summary["veto"].items()
                      if kind in fitted_kinds and fitted["threshold"] is not None})
