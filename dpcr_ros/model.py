@@ -5,7 +5,9 @@ Score = softmax(v)_t where v = (v_t, v_f) are the network's two logits (column 0
 point: [1, tag] (tag 1 = source, 0 = target), the fit features when the model has them (fit_features.py), and the
 evidence mark when it has the front end's evidence (evidence.py), whose scalars then join the network's global
 feature before its head through a small encoder (``EVIDENCE_WIDTH``). A model without geometry (``geometry``
-False: the evidence-only ablation) is that encoder and a linear head alone. With ``rigid_inputs`` the source is
+False: the evidence-only ablation) is that encoder and a linear head alone; with ``evidence_head`` a model with both
+adds that head's logits to the network's, so the evidence reaches the decision directly and the network learns
+what the geometry adds to it (the head can start from an evidence-only model). With ``rigid_inputs`` the source is
 gridded in a frame of its own and moved rigidly, and the point budget keeps points by fixed priorities
 (kpcnn.budgeted_parts), so that a score does not jump under changes of the pose far inside the criterion. The
 merged cloud is multiplied by ``scale`` before anything else (paper Sec. 4.5: 0.4 for ETH-like outdoor scans), so
@@ -53,6 +55,8 @@ class DecisionModelConfig:
     evidence: Evidence = field(default_factory=Evidence)      # the front end's evidence (evidence.py)
     geometry: bool = True        # False: the evidence-only ablation (no network over the merged cloud)
     rigid_inputs: bool = False   # the source gridded in its own frame, the budget by fixed priorities
+    evidence_head: bool = False  # with the geometry too: the evidence's own linear head, its logits added to the
+                                 # network's (the evidence-only model's head, so that one can start it)
 
     def __post_init__(self):
         if not self.scale > 0:
@@ -69,11 +73,14 @@ class DecisionModelConfig:
                              f"evidence gives {context}")
         if not self.geometry and not self.evidence.active:
             raise ValueError("a model without geometry needs the evidence")
+        if self.evidence_head and not (self.geometry and self.evidence.active):
+            raise ValueError("evidence_head adds the evidence's logits to the network's: it needs both the evidence "
+                             "and the geometry (a model without geometry has that head alone)")
 
     @classmethod
     def with_fit(cls, network: KPCNNConfig, scale: float, budget: PointBudget, fit: FitFeatures,
-                 evidence: Evidence | None = None, geometry: bool = True, rigid_inputs: bool = False
-                 ) -> "DecisionModelConfig":
+                 evidence: Evidence | None = None, geometry: bool = True, rigid_inputs: bool = False,
+                 evidence_head: bool = False) -> "DecisionModelConfig":
         """The config of a model with (or, inactive, without) the fit features and the evidence, its network
         widened to take them."""
         evidence = evidence or Evidence()
@@ -81,7 +88,7 @@ class DecisionModelConfig:
         network = KPCNNConfig.from_dict({**network.to_dict(), "in_features": len(names),
                                          "context_features": EVIDENCE_WIDTH if evidence.active else 0})
         return cls(network=network, scale=scale, input_features=names, budget=budget, fit=fit, evidence=evidence,
-                   geometry=geometry, rigid_inputs=rigid_inputs)
+                   geometry=geometry, rigid_inputs=rigid_inputs, evidence_head=evidence_head)
 
     def to_dict(self) -> dict:
         values = {"network": self.network.to_dict(), "scale": float(self.scale),
@@ -94,6 +101,8 @@ class DecisionModelConfig:
             values["geometry"] = False
         if self.rigid_inputs:
             values["rigid_inputs"] = True
+        if self.evidence_head:
+            values["evidence_head"] = True
         return values
 
     @classmethod
@@ -105,7 +114,8 @@ class DecisionModelConfig:
                    budget=PointBudget.from_dict(values.get("point_budget")),
                    fit=FitFeatures.from_dict(values.get("fit_features")),
                    evidence=Evidence.from_dict(values.get("evidence")),
-                   geometry=bool(values.get("geometry", True)), rigid_inputs=bool(values.get("rigid_inputs", False)))
+                   geometry=bool(values.get("geometry", True)), rigid_inputs=bool(values.get("rigid_inputs", False)),
+                   evidence_head=bool(values.get("evidence_head", False)))
 
     def prepare(self, points: np.ndarray, tags: np.ndarray, matches: np.ndarray | None = None, label: int = -1,
                 rng: np.random.Generator | None = None, moved: np.ndarray | None = None) -> PreparedCloud:
@@ -154,7 +164,7 @@ class DecisionModel(nn.Module):
                                           nn.Linear(EVIDENCE_WIDTH, EVIDENCE_WIDTH), nn.LeakyReLU(0.1))
         if self.config.geometry:
             self.network = KPCNN(self.config.network)
-        else:
+        if not self.config.geometry or self.config.evidence_head:
             self.evidence_head = nn.Linear(EVIDENCE_WIDTH, self.config.network.num_classes)
         self.calibration = calibration or TemperatureCalibration()  # identity unless a checkpoint carries one
 
@@ -167,7 +177,10 @@ class DecisionModel(nn.Module):
             context = self.evidence(batch.evidence)
         if not self.config.geometry:
             return self.evidence_head(context)
-        return self.network(batch, context)
+        logits = self.network(batch, context)
+        if self.config.evidence_head:
+            logits = logits + self.evidence_head(context)
+        return logits
 
     @torch.no_grad()
     def margins(self, batch: KPCNNBatch) -> torch.Tensor:

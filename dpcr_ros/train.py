@@ -77,6 +77,8 @@ class TrainConfig:
                                                  "head_width": 256, "blocks_per_level": 2, "scale": 1.0})
     best_metric: str = "roc_auc"         # validation figure that picks best.pt (one of BEST_METRICS)
     init_from: str = ""                  # fine-tune: start from this checkpoint's network and weights
+    init_evidence_from: str = ""         # with model.evidence_head: start the evidence encoder and its head from
+                                         # this evidence-only checkpoint (the same evidence settings)
     kind_weights: dict = field(default_factory=dict)  # loss weight per sample kind (KIND_NAMES), e.g. near misses
 
     def check(self) -> None:
@@ -211,7 +213,7 @@ def model_config_of(settings: dict, dataset: MergedCloudDataset, train_indices: 
                     config: TrainConfig) -> DecisionModelConfig:
     """A new model's config from the training config's ``model`` settings (network, scale, point_budget,
     fit_features, evidence, geometry, rigid_inputs), its neighbour caps calibrated on training samples."""
-    extras = ("scale", "point_budget", "fit_features", "evidence", "geometry", "rigid_inputs")
+    extras = ("scale", "point_budget", "fit_features", "evidence", "geometry", "rigid_inputs", "evidence_head")
     network = KPCNNConfig.from_dict({k: v for k, v in settings.items() if k not in extras}
                                     | {"neighbour_caps": [40] * len(settings["widths"])})
     scale = float(settings.get("scale", 1.0))
@@ -222,29 +224,37 @@ def model_config_of(settings: dict, dataset: MergedCloudDataset, train_indices: 
             calibrate_caps(dataset, train_indices, network, scale, config, budget))})
     return DecisionModelConfig.with_fit(network, scale, budget, FitFeatures.from_dict(settings.get("fit_features")),
                                         Evidence.from_dict(settings.get("evidence")), geometry,
-                                        bool(settings.get("rigid_inputs", False)))
+                                        bool(settings.get("rigid_inputs", False)),
+                                        bool(settings.get("evidence_head", False)))
 
 
 def widened_config(start: DecisionModelConfig, settings: dict) -> DecisionModelConfig:
     """A fine-tune's config: the start's network, caps, scale and budget, widened by what the training config's
-    ``model`` settings add where the start has none (fit features, the evidence) and with its rigid_inputs."""
+    ``model`` settings add where the start has none (fit features, the evidence, the evidence's own head) and with
+    its rigid_inputs."""
     fit = start.fit if start.fit.active else FitFeatures.from_dict(settings.get("fit_features"))
     evidence = start.evidence if start.evidence.active else Evidence.from_dict(settings.get("evidence"))
     rigid = start.rigid_inputs or bool(settings.get("rigid_inputs", False))
+    head = start.evidence_head or bool(settings.get("evidence_head", False))
     return DecisionModelConfig.with_fit(start.network, start.scale, start.budget, fit, evidence, start.geometry,
-                                        rigid)
+                                        rigid, head)
 
 
 def widened_state(start: dict, fresh: dict) -> dict:
     """The weights of ``start`` for a model whose first convolution takes more input features or whose head takes
     the evidence: a tensor whose input axis grew gets the new rows as zeros (so the widened model first gives the
-    start's outputs); a module the start lacks (the evidence encoder) keeps its fresh weights; every other tensor
-    must match."""
+    start's outputs); a module the start lacks keeps its fresh weights (the evidence encoder) or, the evidence's own
+    head, zeros (its logits add to the network's, so the widened model first gives the start's outputs); every other
+    tensor must match."""
     state = {}
     for key, value in fresh.items():
         stored = start.get(key)
         if stored is None and key.startswith("evidence.") and not any(k.startswith("evidence.") for k in start):
             state[key] = value
+            continue
+        if stored is None and key.startswith("evidence_head.") and not any(k.startswith("evidence_head.")
+                                                                           for k in start):
+            state[key] = torch.zeros_like(value)
             continue
         if stored is None:
             raise CheckpointError(f"init_from: the start checkpoint lacks {key}")
@@ -259,6 +269,22 @@ def widened_state(start: dict, fresh: dict) -> dict:
         widened.narrow(grown[0], 0, stored.shape[grown[0]]).copy_(stored)
         state[key] = widened
     return state
+
+
+def evidence_state(path: str, model_config: DecisionModelConfig, state: dict) -> dict:
+    """``state`` with its evidence encoder and the evidence's own head taken from the evidence-only checkpoint at
+    ``path`` (``init_evidence_from``): the start of a model that adds the evidence's logits to the network's."""
+    other = read_checkpoint(path)
+    evidence_only = DecisionModelConfig.from_dict(other["config"])
+    if evidence_only.geometry or not model_config.evidence_head:
+        raise CheckpointError(f"init_evidence_from: {files.data_name(path)} must be an evidence-only model "
+                              f"(model.geometry=false) and this model needs model.evidence_head=true")
+    if evidence_only.evidence != model_config.evidence:
+        raise CheckpointError(f"init_evidence_from: {files.data_name(path)} has other evidence settings "
+                              f"({evidence_only.evidence.to_dict()} against {model_config.evidence.to_dict()})")
+    taken = {key: value for key, value in other["state_dict"].items()
+             if key.startswith(("evidence.", "evidence_head."))}
+    return {**state, **taken}
 
 
 def weighted_loss(logits: torch.Tensor, targets: torch.Tensor, class_weights: torch.Tensor | None,
@@ -395,14 +421,16 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
         if rank == 0:
             caps = list(model_config.network.neighbour_caps)
             print(f"train: fine-tuning {config.init_from}: its network, caps {caps} and scale {model_config.scale} "
-                  f"(of the config's model settings only the fit features, the evidence and rigid_inputs are "
-                  f"used, where the start has none)", file=sys.stderr)
+                  f"(of the config's model settings only the fit features, the evidence, evidence_head and "
+                  f"rigid_inputs are used, where the start has none)", file=sys.stderr)
     else:
         model_config = model_config_of(config.model, dataset, train_indices, config)
     torch.manual_seed(config.seed)
     model = DecisionModel(model_config)
     if start is not None:
         model.load_state_dict(widened_state(start["state_dict"], model.state_dict()))
+        if config.init_evidence_from:
+            model.load_state_dict(evidence_state(config.init_evidence_from, model_config, model.state_dict()))
     model = model.to(device)
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     steps_per_epoch = len(epoch_batches(train_indices, labels, config, 0, rank, world))
@@ -446,7 +474,9 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
                    "train_config": {**asdict(config), "data": (files.data_name(config.data) if isinstance(
                        config.data, str) else [files.data_name(d) for d in config.data]),
                                     "out": files.data_name(config.out), "init_from": files.data_name(config.init_from)
-                                    if config.init_from else ""}}
+                                    if config.init_from else "",
+                                    "init_evidence_from": files.data_name(config.init_evidence_from)
+                                    if config.init_evidence_from else ""}}
     if start is not None:  # what the fine-tuned model started from (a resumed run keeps it from its last.pt)
         description["init_from"] = {"checkpoint": files.data_name(config.init_from),
                                     "training_data": start.get("training_data", {}),

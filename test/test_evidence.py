@@ -167,6 +167,42 @@ def test_a_start_widened_to_take_the_evidence_scores_as_it_did(tmp_path, rng):
     assert not head[:, -32:].any()  # the evidence enters with zero weight: the first scores are the start's
 
 
+def test_the_evidence_head_adds_an_evidence_only_models_logits_to_the_networks_and_starts_from_it(tmp_path, rng):
+    from dpcr_ros.checkpoint import load_checkpoint
+    from dpcr_ros.train import MergedCloudDataset
+
+    data = write_matched_dataset(tmp_path / "data", rng)
+    run(tiny_config(data, tmp_path / "geometry"), progress=False)
+    evidence_only = json.dumps({**TINY_MODEL, "geometry": False, "evidence": EVIDENCE.to_dict()})
+    run(tiny_config(data, tmp_path / "evidence", model=evidence_only, epochs=20, batch_size=8, learning_rate=0.01),
+        progress=False)
+    both = json.dumps({**TINY_MODEL, "evidence": EVIDENCE.to_dict(), "evidence_head": True})
+    run(tiny_config(data, tmp_path / "both", epochs=1, learning_rate=0.0, weight_decay=0.0, model=both,
+                    init_from=tmp_path / "geometry" / "last.pt",
+                    init_evidence_from=tmp_path / "evidence" / "best.pt"), progress=False)
+    tuned = read_checkpoint(tmp_path / "both" / "last.pt")
+    assert tuned["config"]["evidence_head"] is True
+    assert tuned["training_data"]["train_config"]["init_evidence_from"] == "best.pt"  # named, not a path
+    start = read_checkpoint(tmp_path / "evidence" / "best.pt")["state_dict"]
+    for key, value in start.items():  # the evidence encoder and its head are the evidence-only model's
+        assert torch.equal(tuned["state_dict"][key], value), key
+    # on data: the logits are the network's (which sees the evidence only through zero weights so far) plus the
+    # evidence-only model's, so the model separates the matched dataset at least as the evidence alone does
+    model, _ = load_checkpoint(tmp_path / "both" / "last.pt")
+    cheap, _ = load_checkpoint(tmp_path / "evidence" / "best.pt")
+    samples = MergedCloudDataset(data)
+    batch = collate([model.config.prepare(s.points, s.tags, s.matches, s.label)
+                     for s in (samples[i] for i in range(len(samples)))])
+    with torch.no_grad():
+        context = model.evidence(batch.evidence)
+        np.testing.assert_allclose(model(batch).numpy(), (model.network(batch, context) + cheap(batch)).numpy(),
+                                   atol=1e-5)
+    wrong = json.dumps({**TINY_MODEL, "evidence": EVIDENCE.to_dict()})
+    with pytest.raises(Exception, match="evidence_head"):
+        run(tiny_config(data, tmp_path / "bad", epochs=1, model=wrong, init_from=tmp_path / "geometry" / "last.pt",
+                        init_evidence_from=tmp_path / "evidence" / "best.pt"), progress=False)
+
+
 def write_matched_dataset(root, rng, pairs=12):
     """Tiny merged clouds with matches: a correct cloud's matches agree (residual 1-5 cm), a wrong one's do not."""
     root.mkdir(parents=True, exist_ok=True)
