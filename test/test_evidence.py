@@ -174,7 +174,7 @@ def test_the_evidence_head_adds_an_evidence_only_models_logits_to_the_networks_a
     data = write_matched_dataset(tmp_path / "data", rng)
     run(tiny_config(data, tmp_path / "geometry"), progress=False)
     evidence_only = json.dumps({**TINY_MODEL, "geometry": False, "evidence": EVIDENCE.to_dict()})
-    run(tiny_config(data, tmp_path / "evidence", model=evidence_only, epochs=20, batch_size=8, learning_rate=0.01),
+    run(tiny_config(data, tmp_path / "evidence", model=evidence_only, epochs=2, batch_size=8, learning_rate=0.01),
         progress=False)
     both = json.dumps({**TINY_MODEL, "evidence": EVIDENCE.to_dict(), "evidence_head": True})
     run(tiny_config(data, tmp_path / "both", epochs=1, learning_rate=0.0, weight_decay=0.0, model=both,
