@@ -246,15 +246,13 @@ def widened_state(start: dict, fresh: dict) -> dict:
     start's outputs); a module the start lacks keeps its fresh weights (the evidence encoder) or, the evidence's own
     head, zeros (its logits add to the network's, so the widened model first gives the start's outputs); every other
     tensor must match."""
+    lacking = {prefix for prefix in ("evidence.", "evidence_head.") if not any(k.startswith(prefix) for k in start)}
     state = {}
     for key, value in fresh.items():
         stored = start.get(key)
-        if stored is None and key.startswith("evidence.") and not any(k.startswith("evidence.") for k in start):
-            state[key] = value
-            continue
-        if stored is None and key.startswith("evidence_head.") and not any(k.startswith("evidence_head.")
-                                                                           for k in start):
-            state[key] = torch.zeros_like(value)
+        module = next((prefix for prefix in lacking if key.startswith(prefix)), None)
+        if stored is None and module is not None:
+            state[key] = torch.zeros_like(value) if module == "evidence_head." else value
             continue
         if stored is None:
             raise CheckpointError(f"init_from: the start checkpoint lacks {key}")
@@ -429,8 +427,8 @@ def run(config: TrainConfig, stop_after_iterations: int | None = None, progress:
     model = DecisionModel(model_config)
     if start is not None:
         model.load_state_dict(widened_state(start["state_dict"], model.state_dict()))
-        if config.init_evidence_from:
-            model.load_state_dict(evidence_state(config.init_evidence_from, model_config, model.state_dict()))
+    if stored is None and config.init_evidence_from:  # a fine-tune's or a new model's start (a resume has its own)
+        model.load_state_dict(evidence_state(config.init_evidence_from, model_config, model.state_dict()))
     model = model.to(device)
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     steps_per_epoch = len(epoch_batches(train_indices, labels, config, 0, rank, world))

@@ -187,7 +187,7 @@ def test_the_evidence_head_adds_an_evidence_only_models_logits_to_the_networks_a
     for key, value in start.items():  # the evidence encoder and its head are the evidence-only model's
         assert torch.equal(tuned["state_dict"][key], value), key
     # on data: the logits are the network's (which sees the evidence only through zero weights so far) plus the
-    # evidence-only model's, so the model separates the matched dataset at least as the evidence alone does
+    # evidence-only model's
     model, _ = load_checkpoint(tmp_path / "both" / "last.pt")
     cheap, _ = load_checkpoint(tmp_path / "evidence" / "best.pt")
     samples = MergedCloudDataset(data)
