@@ -107,16 +107,34 @@ def prune_threshold(cheap_scores: np.ndarray, labels: np.ndarray, max_correct_sh
     return float(min(threshold, ceiling))
 
 
+def false_loop_threshold(scores: np.ndarray, owners: np.ndarray, false_loop: np.ndarray,
+                         max_false_loop_rate: float) -> float:
+    """The lowest threshold (accepted = score >= threshold) at which at most ``max_false_loop_rate`` of the false-loop
+    pairs have any hypothesis accepted: just above the best score of the (k + 1)-th highest-scored false loop, k =
+    floor(rate x their number). ``owners``: each score's pair index; ``false_loop``: per pair. -inf when no false loop
+    has a scored hypothesis (the rule then binds nothing)."""
+    if not 0 <= max_false_loop_rate <= 1:
+        raise ValueError(f"max_false_loop_rate must be in [0, 1], got {max_false_loop_rate}")
+    loops = [pair for pair in np.unique(owners) if false_loop[pair]]
+    best = np.sort([scores[owners == pair].max() for pair in loops])[::-1]
+    allowed = int(np.floor(max_false_loop_rate * len(best)))  # this many false loops may pass
+    if allowed >= len(best):
+        return -np.inf
+    return float(np.nextafter(best[allowed], np.inf))
+
+
 def calibrate(checkpoint: str, data: list[str], out: str, max_false_accept_rate: float = 0.01, batch_size: int = 16,
               num_workers: int = 1, device: str = "cpu", pairs: list[str] | None = None, preset: str = "indoor",
               method: str = "temperature", max_kept: int = 100, use_svc: bool = False, cascade: str = "",
-              max_pruned_correct: float = 0.005) -> dict:
+              max_pruned_correct: float = 0.005, max_false_loop_rate: float | None = None) -> dict:
     """Fit, measure and write; returns what was stored (and prints nothing). ``data``: dataset directories of
     labelled merged clouds; ``pairs``: pair folders whose front-end hypotheses are scored and pooled (pair_margins);
     both may be given, and are then pooled together. ``cascade``: an evidence-only checkpoint to carry as the
     model's cheap first stage (scoring.Cascade): it is calibrated by the same method on the same hypotheses of
     ``pairs``, and its ``prune_below`` is fitted there (prune_threshold: at most ``max_pruned_correct`` of the
-    right hypotheses under it, and at most half the accept threshold)."""
+    right hypotheses under it, and at most half the accept threshold). ``max_false_loop_rate`` (with ``pairs``): the
+    accept threshold is also raised until at most that share of the false loops of ``pairs`` would be accepted
+    (false_loop_threshold); None leaves the threshold to the false-accept rule alone."""
     from dpcr_ros import metrics
     from dpcr_ros.evaluate.merged_clouds import dataset_margins
     from dpcr_ros.evaluate.pairs import load_pair_list
@@ -146,6 +164,7 @@ def calibrate(checkpoint: str, data: list[str], out: str, max_false_accept_rate:
         loaded = [pair for folder in pairs for pair in load_pair_list(folder)]
         margins, labels, owners, cheap_margins = pair_margins(model, loaded, preset, max_kept, use_svc, device,
                                                               cheap)
+        pair_owners, pair_false_loop = owners, np.array([pair.false_loop for pair in loaded], bool)
         parts_margins.append(margins)
         parts_labels.append(labels)
         sources.append({"pairs": [files.data_name(p) for p in pairs], "pair_count": len(loaded),
@@ -153,12 +172,27 @@ def calibrate(checkpoint: str, data: list[str], out: str, max_false_accept_rate:
                         "preset": preset, "max_kept": max_kept, "svc": use_svc})
     if not parts_margins:
         raise DpcrError("calibrate needs --data or --pairs")
+    if max_false_loop_rate is not None and not pairs:
+        raise DpcrError("calibrate --max-false-loop-rate fits on the false loops of --pairs")
     margins, labels = np.concatenate(parts_margins), np.concatenate(parts_labels)
     calibration = fit_platt(margins, labels) if method == "platt" else fit_temperature(margins, labels)
     before = calibration_figures(margins, labels, TemperatureCalibration())
     after = calibration_figures(margins, labels, calibration)
     scores = calibration.scores(margins)
     correct_accepted, threshold = metrics.accepted_at_false_accept_rate(scores, labels == 1, max_false_accept_rate)
+    rule = ("the lowest calibrated score threshold (accepted = score >= threshold) at which at most "
+            "max_false_accept_rate of the wrong samples (merged clouds, pooled hypotheses) are accepted")
+    false_loop_rule = {}
+    if max_false_loop_rate is not None:
+        pair_scores = scores[len(labels) - len(pair_owners):]  # the pairs' part comes last
+        loop_threshold = false_loop_threshold(pair_scores, pair_owners, pair_false_loop, max_false_loop_rate)
+        false_loop_rule = {"max_false_loop_rate": float(max_false_loop_rate),
+                           "false_loops": int(pair_false_loop.sum()),
+                           "false_accept_rule_threshold": float(threshold), "false_loop_rule_threshold": loop_threshold,
+                           "binding": "false_loop" if loop_threshold > threshold else "false_accept"}
+        threshold = max(float(threshold), loop_threshold)
+        correct_accepted = float((scores[labels == 1] >= threshold).mean()) if (labels == 1).any() else 0.0
+        rule += (", raised until at most max_false_loop_rate of the false-loop pairs have a hypothesis accepted")
     wrong = scores[labels != 1]
     fitted_on = {"sources": sources, "samples": int(len(labels)), "correct": int((labels == 1).sum()),
                  "wrong": int((labels != 1).sum()), "uncalibrated": before, "calibrated": after}
@@ -166,9 +200,7 @@ def calibrate(checkpoint: str, data: list[str], out: str, max_false_accept_rate:
     payload["accept_threshold"] = float(threshold)
     payload["accept_threshold_fitted_on"] = {
         "max_false_accept_rate": float(max_false_accept_rate), "false_accept_rate": float((wrong >= threshold).mean()),
-        "correct_accepted": float(correct_accepted), "sources": sources,
-        "rule": "the lowest calibrated score threshold (accepted = score >= threshold) at which at most "
-                "max_false_accept_rate of the wrong samples (merged clouds, pooled hypotheses) are accepted"}
+        "correct_accepted": float(correct_accepted), "sources": sources, **false_loop_rule, "rule": rule}
     if cheap is not None:
         pair_labels = parts_labels[-1]
         cheap_calibration = (fit_platt(cheap_margins, pair_labels) if method == "platt"
@@ -220,6 +252,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="share of the right hypotheses of --pairs the cascade may prune (default 0.005)")
     parser.add_argument("--out", required=True, help="the calibrated checkpoint to write (may be --checkpoint)")
     parser.add_argument("--max-false-accept-rate", type=float, default=0.01)
+    parser.add_argument("--max-false-loop-rate", type=float, default=None,
+                        help="also raise the accept threshold until at most this share of the false loops of "
+                             "--pairs would be accepted (0: none of them); off by default")
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--num-workers", type=int, default=1)
     parser.add_argument("--device", default="cpu")
@@ -229,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         stored = calibrate(args.checkpoint, args.data, args.out, args.max_false_accept_rate, args.batch_size,
                            args.num_workers, args.device, args.pairs, args.preset, args.method, args.max_kept,
-                           args.svc, args.cascade, args.max_pruned_correct)
+                           args.svc, args.cascade, args.max_pruned_correct, args.max_false_loop_rate)
     except (CheckpointError, DatasetError, DpcrError, ValueError) as error:
         print(f"calibrate: error: {error}", file=sys.stderr)
         return 2

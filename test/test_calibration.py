@@ -112,6 +112,24 @@ def test_calibrate_stores_the_temperature_and_the_threshold_of_one_percent_false
     assert json.dumps(payload["calibration"]["fitted_on"])  # plain values only
 
 
+def test_the_false_loop_rule_puts_the_threshold_just_above_the_false_loops_it_may_not_let_through():
+    from dpcr_ros.calibrate import false_loop_threshold
+
+    # four pairs: 0 and 2 are false loops whose best scores are 0.7 and 0.9; 1 and 3 overlap (scores up to 0.95)
+    scores = np.array([0.2, 0.7, 0.5, 0.95, 0.9, 0.1, 0.8, 0.6])
+    owners = np.array([0, 0, 1, 1, 2, 2, 3, 3])
+    false_loop = np.array([True, False, True, False])
+    none_pass = false_loop_threshold(scores, owners, false_loop, 0.0)
+    assert 0.9 < none_pass < 0.9 + 1e-9  # the best false loop is refused, and nothing above it is lost
+    assert not (scores[false_loop[owners]] >= none_pass).any()
+    one_passes = false_loop_threshold(scores, owners, false_loop, 0.5)
+    assert 0.7 < one_passes < 0.7 + 1e-9  # one of the two may pass: the 0.9 loop does, the 0.7 loop does not
+    assert false_loop_threshold(scores, owners, false_loop, 1.0) == -np.inf
+    assert false_loop_threshold(scores, owners, np.zeros(4, bool), 0.0) == -np.inf  # no false loop: binds nothing
+    with pytest.raises(ValueError, match="max_false_loop_rate"):
+        false_loop_threshold(scores, owners, false_loop, 1.5)
+
+
 def test_the_dataset_report_gives_the_ece_of_the_scores_and_of_the_uncalibrated_ones(rng):
     from dpcr_ros.evaluate.merged_clouds import dataset_report
 

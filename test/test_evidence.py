@@ -256,7 +256,12 @@ def test_calibrate_carries_an_evidence_only_cascade_fitted_on_the_calibration_pa
     save_checkpoint(tmp_path / "cheap.pt", model_with(geometry=False))
     stored = calibrate(str(tmp_path / "model.pt"), [], str(tmp_path / "calibrated.pt"),
                        pairs=[str(tmp_path / "calibration")], method="platt", max_kept=20,
-                       cascade=str(tmp_path / "cheap.pt"), max_pruned_correct=0.1)
+                       cascade=str(tmp_path / "cheap.pt"), max_pruned_correct=0.1, max_false_loop_rate=0.0)
+    fitted = stored["accept_threshold_fitted_on"]
+    assert fitted["false_loops"] == 1 and np.isfinite(fitted["false_loop_rule_threshold"])
+    assert stored["accept_threshold"] == max(fitted["false_accept_rule_threshold"], fitted["false_loop_rule_threshold"])
+    # the false loop is the right pair's own clouds, so refusing it leaves none of the right pair's hypotheses
+    assert fitted["correct_accepted"] == 0.0
     assert 0.0 <= stored["cascade"]["prune_below"] <= 0.5 * stored["accept_threshold"] + 1e-9
     assert stored["cascade"]["prune_fitted_on"]["correct_pruned"] <= 0.1 + 1e-9
     scorer = load_decision_model(tmp_path / "calibrated.pt")
