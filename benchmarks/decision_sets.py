@@ -172,6 +172,9 @@ def run_set(pairs: list, models: dict, config: VerifierConfig, criterion, max_ke
             entry["near_misses_accepted"] = [int((near & accepted).sum()), int(overlapping.sum())]
             entry["unscored_share"] = row["unscored"][0] / max(1, row["unscored"][1])
             entry["false_loops_accepted"] = [int((~overlapping & accepted).sum()), int((~overlapping).sum())]
+            selected_scores = np.array([s["score"] for s in row["selected"]], np.float64)
+            entry["false_loop_selection_scores"] = sorted(  # how far each false loop is from the threshold
+                (float(v) for v in selected_scores[~overlapping] if np.isfinite(v)), reverse=True)
             entry["pooled"] = (scores, labels)
         figures[name] = entry
     return figures

@@ -92,6 +92,9 @@ def test_decision_sets_scores_models_and_the_inlier_count_on_the_same_hypotheses
     figures = json.loads((tmp_path / "out" / "decision_sets.json").read_text())["rendered"]
     assert figures["pairs"] == 3 and figures["false_loops"] == 1
     assert figures["tiny"]["hypotheses"] == figures["inlier count"]["hypotheses"] > 0
+    loop_scores = figures["tiny"]["false_loop_selection_scores"]  # the one false loop's selection, if it had one
+    assert len(loop_scores) <= 1 and figures["tiny"]["false_loops_accepted"][0] == sum(
+        score >= figures["tiny"]["accept_threshold"] for score in loop_scores)
     assert (tmp_path / "out" / "reliability_rendered.png").is_file()
     assert len(list((tmp_path / "cache").rglob("*.npz"))) == 3  # the front end's hypotheses, kept for reruns
 
