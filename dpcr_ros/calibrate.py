@@ -164,7 +164,7 @@ def calibrate(checkpoint: str, data: list[str], out: str, max_false_accept_rate:
         loaded = [pair for folder in pairs for pair in load_pair_list(folder)]
         margins, labels, owners, cheap_margins = pair_margins(model, loaded, preset, max_kept, use_svc, device,
                                                               cheap)
-        pair_owners, pair_false_loop = owners, np.array([pair.false_loop for pair in loaded], bool)
+        false_loop = np.array([pair.false_loop for pair in loaded], bool)
         parts_margins.append(margins)
         parts_labels.append(labels)
         sources.append({"pairs": [files.data_name(p) for p in pairs], "pair_count": len(loaded),
@@ -184,10 +184,9 @@ def calibrate(checkpoint: str, data: list[str], out: str, max_false_accept_rate:
             "max_false_accept_rate of the wrong samples (merged clouds, pooled hypotheses) are accepted")
     false_loop_rule = {}
     if max_false_loop_rate is not None:
-        pair_scores = scores[len(labels) - len(pair_owners):]  # the pairs' part comes last
-        loop_threshold = false_loop_threshold(pair_scores, pair_owners, pair_false_loop, max_false_loop_rate)
-        false_loop_rule = {"max_false_loop_rate": float(max_false_loop_rate),
-                           "false_loops": int(pair_false_loop.sum()),
+        pair_scores = scores[len(labels) - len(owners):]  # the pairs' part comes last
+        loop_threshold = false_loop_threshold(pair_scores, owners, false_loop, max_false_loop_rate)
+        false_loop_rule = {"max_false_loop_rate": float(max_false_loop_rate), "false_loops": int(false_loop.sum()),
                            "false_accept_rule_threshold": float(threshold), "false_loop_rule_threshold": loop_threshold,
                            "binding": "false_loop" if loop_threshold > threshold else "false_accept"}
         threshold = max(float(threshold), loop_threshold)
